@@ -1,0 +1,72 @@
+"""Env steps per second through each game's public API, beside Gymnasium references.
+
+    python benchmarks/env_throughput.py [--steps 20000]
+
+CompetitiveCartpoles-v0 through the ParallelEnv API against Gymnasium's
+InvertedPendulum-v5 (one MuJoCo cartpole), random actions, one thread, measured in the
+same run. The last line is the ratio (goal ≥ 2.0: two players at twice Gymnasium's rate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import gymnasium as gym
+import numpy as np
+from stackarena.envs import make
+
+
+def parallel_env_rate(name: str, steps: int, seed: int = 0) -> float:
+    env = make(name)
+    rng = np.random.default_rng(seed)
+    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    actions_table = {
+        a: rng.uniform(s.low, s.high, (steps, *s.shape)).astype(np.float32)
+        for a, s in spaces.items()
+    }
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for t in range(steps):
+        if not env.agents:
+            env.reset()
+        env.step({a: actions_table[a][t] for a in env.possible_agents})
+    return steps / (time.perf_counter() - start)
+
+
+def gymnasium_rate(env_id: str, steps: int, seed: int = 0) -> float:
+    env = gym.make(env_id)
+    rng = np.random.default_rng(seed)
+    space = env.action_space
+    actions = rng.uniform(space.low, space.high, (steps, *space.shape)).astype(np.float32)
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for t in range(steps):
+        _, _, terminated, truncated, _ = env.step(actions[t])
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def best_of(fn, repeats: int, *args) -> float:
+    return max(fn(*args) for _ in range(repeats))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+
+    ours = best_of(parallel_env_rate, args.repeats, "CompetitiveCartpoles-v0", args.steps)
+    ref = best_of(gymnasium_rate, args.repeats, "InvertedPendulum-v5", args.steps)
+    print(f"CompetitiveCartpoles-v0 (ParallelEnv): {ours:10.0f} steps/s")
+    print(f"InvertedPendulum-v5 (Gymnasium):       {ref:10.0f} steps/s")
+    print(f"ratio cartpoles/inverted-pendulum: {ours / ref:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""Shared plumbing of the StackArena MuJoCo games: one model, seeding, agent bookkeeping.
+
+Each game subclasses `MujocoParallelEnv` and fills in four hooks, as Gymnasium's MuJoCo
+envs do: `reset_model()`, `_apply_actions(actions)`, `_get_obs()` and
+`_after_step() -> (rewards, terminated, truncated, infos)`. Everything else (the
+PettingZoo contract, seeding, action validation) lives here once.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+
+def load_model(asset: str) -> mujoco.MjModel:
+    """Load an MJCF file shipped in `stackarena/envs/assets/`."""
+    xml = resources.files("stackarena.envs").joinpath("assets", asset).read_text()
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def name_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
+    """Id of a named MJCF element; a missing name is an error, never -1."""
+    index = mujoco.mj_name2id(model, kind, name)
+    if index < 0:
+        raise KeyError(f"the model has no {kind.name.removeprefix('mjOBJ_').lower()} {name!r}")
+    return index
+
+
+class MujocoParallelEnv(ParallelEnv):
+    """A two-player MuJoCo game behind PettingZoo's `ParallelEnv` API."""
+
+    env_id: str = ""
+    possible_agents: ClassVar[list[str]] = []
+
+    def __init__(self, model: mujoco.MjModel, frame_skip: int, max_steps: int) -> None:
+        if frame_skip < 1:
+            raise ValueError(f"frame_skip must be ≥ 1, got {frame_skip}")
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be ≥ 1, got {max_steps}")
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.frame_skip = frame_skip
+        self.max_steps = max_steps
+        self.agents: list[str] = []
+        self.steps = 0
+        self._np_random, self._np_random_seed = seeding.np_random(None)
+        self._observation_spaces: dict[str, spaces.Box] = {}
+        self._action_spaces: dict[str, spaces.Box] = {}
+        self.metadata = {"name": self.env_id, "render_modes": [], "is_parallelizable": True}
+
+    # PettingZoo contract ------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self._action_spaces[agent]
+
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per env step."""
+        return float(self.model.opt.timestep) * self.frame_skip
+
+    @property
+    def np_random(self) -> np.random.Generator:
+        return self._np_random
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+        if seed is not None:
+            self._np_random, self._np_random_seed = seeding.np_random(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.steps = 0
+        self.agents = list(self.possible_agents)
+        self.reset_model()
+        mujoco.mj_forward(self.model, self.data)
+        return self._get_obs(), {agent: {} for agent in self.agents}
+
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[
+        dict[str, np.ndarray],
+        dict[str, float],
+        dict[str, bool],
+        dict[str, bool],
+        dict[str, dict[str, Any]],
+    ]:
+        if not self.agents:
+            raise RuntimeError("step() called on a finished game; call reset() first")
+        self._apply_actions(self._check_actions(actions))
+        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        self.steps += 1
+        rewards, terminated, infos = self._after_step()
+        truncated = not terminated and self.steps >= self.max_steps
+        observations = self._get_obs()
+        agents = self.agents
+        terminations = dict.fromkeys(agents, terminated)
+        truncations = dict.fromkeys(agents, truncated)
+        if terminated or truncated:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+    def close(self) -> None:
+        pass
+
+    # Validation -----------------------------------------------------------------------
+    def _check_actions(self, actions: dict[str, Any]) -> list[np.ndarray]:
+        """The agents' actions in `possible_agents` order, as float arrays of the right
+        shape with finite entries (bounds are the game's to apply: MuJoCo clamps
+        actuator controls to their ctrlrange)."""
+        checked = []
+        for agent in self.possible_agents:
+            try:
+                action = actions[agent]
+            except KeyError:
+                raise ValueError(f"no action for {agent}") from None
+            if not isinstance(action, np.ndarray):
+                action = np.asarray(action, dtype=np.float64)
+            shape = self._action_spaces[agent].shape
+            if action.shape != shape:
+                raise ValueError(f"{agent}'s action has shape {action.shape}, expected {shape}")
+            # a·a is NaN or inf exactly when an entry is: one cheap reduction.
+            if not math.isfinite(action.dot(action)):
+                raise ValueError(f"{agent}'s action is not finite: {action}")
+            checked.append(action)
+        return checked
+
+    # Hooks ----------------------------------------------------------------------------
+    def reset_model(self) -> None:
+        raise NotImplementedError
+
+    def _apply_actions(self, actions: list[np.ndarray]) -> None:
+        raise NotImplementedError
+
+    def _get_obs(self) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def _after_step(self) -> tuple[dict[str, float], bool, dict[str, dict[str, Any]]]:
+        raise NotImplementedError
+
+    def state(self) -> np.ndarray:
+        raise NotImplementedError

@@ -1,0 +1,45 @@
+"""`platform demo`: a few games of a StackArena game between scripted players."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+import typer
+from stackarena.envs import UnknownEnvError, make
+
+
+def register(app: typer.Typer) -> None:
+    app.command("demo")(demo)
+
+
+def demo(
+    env: Annotated[str, typer.Argument(help="Env id or short name.")] = "cartpoles",
+    games: Annotated[int, typer.Option(min=1, help="Games to play.")] = 5,
+    seed: Annotated[int, typer.Option(help="Seed of the first game.")] = 0,
+    force_ratio: Annotated[float, typer.Option(help="Player 0's max force / player 1's.")] = 1.0,
+) -> None:
+    """Play GAMES games of random pushes against a balancing controller; print scores."""
+    from stackarena.platform.cli import fail
+
+    try:
+        game = make(env, force_ratio=force_ratio)
+    except (UnknownEnvError, ValueError) as error:
+        fail(str(error))
+        return
+    rng = np.random.default_rng(seed)
+    for index in range(games):
+        obs, _ = game.reset(seed=seed + index)
+        score = 0.0
+        infos: dict = {}
+        while game.agents:
+            push = rng.uniform(-1, 1, 1).astype(np.float32)
+            o = obs["player_1"]
+            hold = np.clip(np.array([10 * o[2] + 2 * o[3] + 0.1 * o[1]], np.float32), -1, 1)
+            obs, rewards, _, _, infos = game.step({"player_0": push, "player_1": hold})
+            score += rewards["player_0"]
+        outcome = infos["player_0"]["outcome"]
+        typer.echo(
+            f"game {index}: random pusher vs balancer  score {score:+7.0f}  "
+            f"length {game.steps:4d}  winner {outcome}"
+        )
