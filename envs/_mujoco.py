@@ -132,6 +132,43 @@ class MujocoParallelEnv(ParallelEnv):
             checked.append(action)
         return checked
 
+    # Snapshots: everything to continue a game identically (for training checkpoints) ---
+    _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def snapshot(self) -> dict[str, Any]:
+        """The game's full state as tensors and plain values (`torch.load`-safe)."""
+        import torch
+
+        physics = np.empty(mujoco.mj_stateSize(self.model, self._STATE_SPEC))
+        mujoco.mj_getState(self.model, self.data, physics, self._STATE_SPEC)
+        return {
+            "physics": torch.from_numpy(physics),
+            "steps": self.steps,
+            "agents": list(self.agents),
+            "rng": self._np_random.bit_generator.state,
+            "game": self._game_state(),
+        }
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        physics = snapshot["physics"].numpy()
+        mujoco.mj_setState(self.model, self.data, physics, self._STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)
+        self.steps = int(snapshot["steps"])
+        self.agents = list(snapshot["agents"])
+        self._np_random.bit_generator.state = snapshot["rng"]
+        self._set_game_state(snapshot["game"])
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """The current observations (as the last reset or step returned them)."""
+        return self._get_obs()
+
+    def _game_state(self) -> dict[str, Any]:
+        """Game bookkeeping beyond the physics (scores, flags), as plain values."""
+        return {}
+
+    def _set_game_state(self, state: dict[str, Any]) -> None:
+        pass
+
     # Hooks ----------------------------------------------------------------------------
     def reset_model(self) -> None:
         raise NotImplementedError

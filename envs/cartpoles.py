@@ -135,6 +135,13 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
         self._fallen = [False, False]
         self._winner = "ongoing"
 
+    def _game_state(self) -> dict[str, Any]:
+        return {"fallen": list(self._fallen), "winner": self._winner}
+
+    def _set_game_state(self, state: dict[str, Any]) -> None:
+        self._fallen = [bool(f) for f in state["fallen"]]
+        self._winner = str(state["winner"])
+
     def _apply_actions(self, actions: list[np.ndarray]) -> None:
         ctrl = self.data.ctrl  # clamped to ctrlrange [-1, 1] by MuJoCo
         ctrl[0] = actions[0][0]

@@ -1,0 +1,105 @@
+"""Typed configs of the learners, with the paper's defaults per game (SPEC §1)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+ALGORITHMS = ("maddpg", "st-maddpg")
+
+
+@dataclass(frozen=True)
+class MADDPGConfig:
+    """MADDPG and ST-MADDPG: the same learner, with or without the Stackelberg term."""
+
+    algo: str = "maddpg"  # "maddpg" (plain gradients) or "st-maddpg" (leader's total derivative)
+    leader: int | None = None  # ST-MADDPG's leader: 0 (player_0) or 1 (player_1)
+    lam: float = 1.0  # λ, regularization of the follower's Hessian in the implicit map
+    cg_iters: int = 5  # conjugate-gradient iterations for the inverse-Hessian-vector product
+    cg_tol: float = 1e-10  # CG stops early when ‖r‖ ≤ cg_tol·‖b‖
+    steps: int = 100_000  # env steps of training
+    warmup_steps: int = 10_000  # uniform random actions for the first steps
+    update_after: int = 1_000  # env steps before the first update
+    batch_size: int = 100  # replay batch per update
+    buffer_size: int = 1_000_000  # replay capacity (transitions)
+    lr: float = 1e-3  # Adam step size of the actors
+    critic_lr: float | None = None  # Adam step size of the critic (None: lr)
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # Polyak rate of the target networks (0.995 averaging)
+    hidden: tuple[int, ...] = (256, 256)  # hidden units of actors and critic
+    activation: str = "relu"  # actors' activation
+    critic_activation: str = "silu"  # critic's activation; must be smooth for ST-MADDPG
+    noise: float = 0.1  # Gaussian exploration noise, a fraction of the action limit
+    seed: int = 0  # seed of networks, exploration, replay sampling and the env
+    checkpoint_every: int = 10_000  # env steps between checkpoints (0: only at the end)
+    log_every: int = 1_000  # env steps between averaged update metrics
+    device: str = "cpu"  # torch device: cpu or cuda
+    env_options: dict[str, Any] = field(default_factory=dict)  # arguments of the game
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+    @property
+    def stackelberg(self) -> bool:
+        return self.algo == "st-maddpg"
+
+    def replace(self, **changes: Any) -> MADDPGConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["hidden"] = list(self.hidden)
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> MADDPGConfig:
+        values = dict(values)
+        if "hidden" in values:
+            values["hidden"] = tuple(values["hidden"])
+        return cls(**values)
+
+
+def check_config(c: MADDPGConfig) -> None:
+    """Raise ValueError with one clear sentence for the first bad field."""
+    if c.algo not in ALGORITHMS:
+        raise ValueError(f"unknown algo {c.algo!r}; known: {', '.join(ALGORITHMS)}")
+    if c.stackelberg and c.leader not in (0, 1):
+        raise ValueError(f"st-maddpg needs leader 0 or 1, got {c.leader!r}")
+    if not c.stackelberg and c.leader is not None:
+        raise ValueError("maddpg has no leader; use algo st-maddpg")
+    positive_ints = ["steps", "batch_size", "buffer_size", "log_every"]
+    non_negative_ints = ["cg_iters", "warmup_steps", "update_after", "checkpoint_every"]
+    for name in positive_ints + non_negative_ints:
+        value = getattr(c, name)
+        low = 1 if name in positive_ints else 0
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+    for name in ["lam", "cg_tol", "lr", "gamma", "tau", "noise"]:
+        value = getattr(c, name)
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+    if c.critic_lr is not None and (not math.isfinite(c.critic_lr) or c.critic_lr < 0):
+        raise ValueError(f"critic_lr must be a finite number ≥ 0, got {c.critic_lr!r}")
+    if not 0 < c.tau <= 1 or not 0 <= c.gamma <= 1:
+        raise ValueError("tau must lie in (0, 1] and gamma in [0, 1]")
+    if not c.hidden or any(not isinstance(h, int) or h < 1 for h in c.hidden):
+        raise ValueError(f"hidden must be positive layer sizes, got {c.hidden!r}")
+
+
+CONFIG_FIELDS = {f.name for f in fields(MADDPGConfig)}
+
+# The paper's settings per game (SPEC §1); everything else is the dataclass default.
+ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "CompetitiveCartpoles-v0": {"lr": 1e-3, "lam": 1.0},
+}
+
+
+def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> MADDPGConfig:
+    """The paper's config of `algo` on `env_id`, with `overrides` applied."""
+    values: dict[str, Any] = {"algo": algo, **ENV_DEFAULTS.get(env_id, {})}
+    if algo == "st-maddpg":
+        values["leader"] = 0
+    values.update(overrides)
+    return MADDPGConfig(**values)

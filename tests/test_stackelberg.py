@@ -1,0 +1,176 @@
+"""The leader's regularized total derivative against independent computations."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from stackarena.agents.networks import Actor, Critic
+from stackarena.agents.stackelberg import (
+    conjugate_gradient,
+    critic_game_gradients,
+    flat,
+    total_derivative,
+)
+from torch.func import functional_call, grad, hessian, jacrev
+
+torch.set_default_dtype(torch.float64)
+
+
+# A quadratic zero-sum game with a closed-form Stackelberg gradient -----------------------
+# J(x, y) = ½ xᵀAx + xᵀBy + ½ yᵀCy; player 1 (x) maximizes J, player 2 (y) minimizes it.
+def quadratic_game(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    n, m = 4, 3
+    ma = torch.randn(n, n, generator=g)
+    mc = torch.randn(m, m, generator=g)
+    a = -(ma @ ma.T + n * torch.eye(n))  # concave in x
+    c = mc @ mc.T + m * torch.eye(m)  # convex in y
+    b = torch.randn(n, m, generator=g)
+    x = torch.randn(n, generator=g, requires_grad=True)
+    y = torch.randn(m, generator=g, requires_grad=True)
+    j = 0.5 * x @ a @ x + x @ b @ y + 0.5 * y @ c @ y
+    return a, b, c, x, y, j
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.5, 10.0])
+def test_quadratic_game_player_1_leading_matches_closed_form(lam: float) -> None:
+    a, b, c, x, y, j = quadratic_game()
+    (g_leader,), diag = total_derivative(-j, j, [x], [y], lam=lam, cg_iters=50)
+    # Paper: ∇^λ J = ∇x J − ∇xy J (∇²y J + λI)⁻¹ ∇y J; the leader descends on −∇^λ J.
+    with torch.no_grad():
+        grad_x, grad_y = a @ x + b @ y, b.T @ x + c @ y
+        expected = grad_x - b @ torch.linalg.solve(c + lam * torch.eye(3), grad_y)
+    torch.testing.assert_close(g_leader, -expected, rtol=1e-6, atol=1e-6)
+    assert diag["cg_residual"] < 1e-8
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.5, 10.0])
+def test_quadratic_game_player_2_leading_matches_closed_form(lam: float) -> None:
+    a, b, c, x, y, j = quadratic_game(1)
+    (g_leader,), _ = total_derivative(j, -j, [y], [x], lam=lam, cg_iters=50)
+    # The follower minimizes −J, whose Hessian is −A: λI regularizes −A, never A.
+    with torch.no_grad():
+        grad_x, grad_y = a @ x + b @ y, b.T @ x + c @ y
+        expected = grad_y + b.T @ torch.linalg.solve(-a + lam * torch.eye(4), grad_x)
+    torch.testing.assert_close(g_leader, expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("leader", [0, 1])
+def test_small_lambda_approaches_the_exact_total_derivative(leader: int) -> None:
+    _a, _b, _c, x, y, j = quadratic_game(2)
+    losses = (-j, j) if leader == 0 else (j, -j)
+    params = ([x], [y]) if leader == 0 else ([y], [x])
+    errors = []
+    exact, _ = total_derivative(*losses, *params, lam=0.0, cg_iters=50)
+    for lam in [1.0, 1e-2, 1e-4, 1e-6]:
+        (g,), _ = total_derivative(*losses, *params, lam=lam, cg_iters=50)
+        errors.append(float((g - exact[0]).norm()))
+    assert errors == sorted(errors, reverse=True) and errors[-1] < 1e-5 * errors[0]
+
+
+def test_conjugate_gradient_solves_and_stops_on_negative_curvature() -> None:
+    g = torch.Generator().manual_seed(0)
+    m = torch.randn(6, 6, generator=g)
+    spd = m @ m.T + torch.eye(6)
+    b = torch.randn(6, generator=g)
+    result = conjugate_gradient(lambda v: spd @ v, b, iters=20)
+    torch.testing.assert_close(result.x, torch.linalg.solve(spd, b))
+    assert result.min_curvature > 0
+    indefinite = conjugate_gradient(lambda v: -v, b, iters=5)
+    assert indefinite.iterations == 0 and indefinite.min_curvature < 0
+
+
+# Tiny networks: the fast path against materialized Hessians and an explicit solve -----
+def tiny_game(critic_activation: str = "silu", seed: int = 0):
+    torch.manual_seed(seed)
+    obs_dims, act_dims, state_dim, batch = (3, 4), (2, 3), 5, 16
+    actors = (
+        Actor(obs_dims[0], act_dims[0], (6, 5), 1.5, "tanh"),
+        Actor(obs_dims[1], act_dims[1], (6, 5), 0.7, "relu"),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        critic = Critic(state_dim, act_dims, (7, 6), critic_activation)
+    state = torch.randn(batch, state_dim)
+    obs = (torch.randn(batch, obs_dims[0]), torch.randn(batch, obs_dims[1]))
+    return critic, actors, state, obs
+
+
+def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float):
+    """g_L from the SPEC's formula, every matrix materialized by torch.func."""
+    follower = 1 - leader
+    params = [{k: v.detach() for k, v in a.named_parameters()} for a in actors]
+    names = [list(p) for p in params]
+    shapes = [[v.shape for v in p.values()] for p in params]
+
+    def unflatten(vec, i):
+        out, k = {}, 0
+        for name, shape in zip(names[i], shapes[i], strict=True):
+            n = shape.numel()
+            out[name] = vec[k : k + n].view(shape)
+            k += n
+        return out
+
+    def j_of(th_l, th_f):
+        th = [None, None]
+        th[leader], th[follower] = unflatten(th_l, leader), unflatten(th_f, follower)
+        a0 = functional_call(actors[0], th[0], (obs[0],))
+        a1 = functional_call(actors[1], th[1], (obs[1],))
+        return critic(state, a0, a1).mean()
+
+    th_l = flat(list(params[leader].values()))
+    th_f = flat(list(params[follower].values()))
+    sign_l = -1.0 if leader == 0 else 1.0
+    f_l = lambda tl, tf: sign_l * j_of(tl, tf)  # noqa: E731
+    f_f = lambda tl, tf: -sign_l * j_of(tl, tf)  # noqa: E731
+    h_ff = hessian(f_f, argnums=1)(th_l, th_f)
+    mixed = jacrev(grad(f_f, argnums=1), argnums=0)(th_l, th_f)  # [j, i] = ∂²f_F/∂θF_j∂θL_i
+    b = grad(f_l, argnums=1)(th_l, th_f)
+    x = torch.linalg.solve(h_ff + lam * torch.eye(len(th_f)), b)
+    direct = grad(f_l, argnums=0)(th_l, th_f)
+    return direct - mixed.T @ x, direct, grad(f_f, argnums=1)(th_l, th_f)
+
+
+@pytest.mark.parametrize("leader", [0, 1])
+@pytest.mark.parametrize("lam", [0.5, 5.0])
+def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float) -> None:
+    critic, actors, state, obs = tiny_game()
+    grads, diag = critic_game_gradients(
+        critic, actors, state, obs, leader=leader, lam=lam, cg_iters=200, cg_tol=1e-14
+    )
+    expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, lam)
+    got_l, got_f = flat(grads[leader]), flat(grads[1 - leader])
+    assert diag["cg_nonpositive"] == 0.0
+    torch.testing.assert_close(got_l, expected_l, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(got_f, expected_f, rtol=1e-8, atol=1e-12)
+    assert diag["implicit_norm"] > 0.0
+
+
+def test_fast_path_agrees_with_generic_double_backward() -> None:
+    critic, actors, state, obs = tiny_game(seed=3)
+    j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean()
+    p0, p1 = list(actors[0].parameters()), list(actors[1].parameters())
+    generic, _ = total_derivative(-j, j, p0, p1, lam=2.0, cg_iters=300, cg_tol=1e-14)
+    fast, _ = critic_game_gradients(critic, actors, state, obs, 0, 2.0, 300, 1e-14)
+    torch.testing.assert_close(flat(fast[0]), flat(generic), rtol=1e-6, atol=1e-10)
+
+
+@pytest.mark.parametrize("leader", [0, 1])
+def test_large_lambda_gives_plain_gradient_small_lambda_exact_total_derivative(leader) -> None:
+    critic, actors, state, obs = tiny_game(seed=1)
+    _, direct, _ = explicit_leader_gradient(critic, actors, state, obs, leader, 1.0)
+    big, _ = critic_game_gradients(critic, actors, state, obs, leader, 1e9, 50)
+    torch.testing.assert_close(flat(big[leader]), direct, rtol=1e-6, atol=1e-12)
+
+
+def test_relu_critic_kills_the_implicit_term_and_warns() -> None:
+    with pytest.warns(UserWarning, match="Stackelberg term vanishes"):
+        Critic(5, (2, 3), (7, 6), "relu")
+    critic, actors, state, obs = tiny_game("relu")
+    _, diag = critic_game_gradients(critic, actors, state, obs, 0, 1.0, 20)
+    assert diag["implicit_norm"] == 0.0
+    critic, actors, state, obs = tiny_game("silu")
+    _, diag = critic_game_gradients(critic, actors, state, obs, 0, 1.0, 20)
+    assert diag["implicit_norm"] > 0.0
