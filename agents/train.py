@@ -5,12 +5,13 @@ Checkpoint policy: every `checkpoint_every` env steps and at the end, two files 
 
 - `actors-<step>.pt`: both actors with their architecture (small; kept; what
   tournaments load);
-- `state.pt`: everything to continue identically: networks, optimizers, the replay
-  buffer's filled part, step counters, the generators of exploration, replay sampling,
-  torch and the env, and the env's mid-game state (overwritten at each checkpoint).
+- `state-<step>.pt`: everything to continue identically: networks, optimizers, the
+  replay buffer's filled part, step counters, the generators of exploration, replay
+  sampling, torch and the env, and the env's mid-game state. The last two are kept.
 
-`train` resumes from `state.pt` when it exists, so an interrupted run continues with
-the same numbers as an uninterrupted one.
+`train(..., resume="latest")` continues from the newest state file, `resume=STEP` from
+that step's, so an interrupted run continues with the same numbers as an uninterrupted
+one; `resume=None` starts afresh.
 """
 
 from __future__ import annotations
@@ -31,7 +32,12 @@ from stackarena.agents.replay import ReplayBuffer
 
 MetricsCallback = Callable[[int, dict[str, float]], None]
 CheckpointCallback = Callable[[int, Path, str], None]
-STATE_FILE = "state.pt"
+KEEP_STATES = 2
+
+
+def state_files(run_dir: Path) -> list[Path]:
+    """The run's resumable states, oldest first."""
+    return sorted(run_dir.glob("state-*.pt"))
 
 
 @dataclass(frozen=True)
@@ -66,7 +72,7 @@ def train(
     run_dir: str | Path | None = None,
     on_metrics: MetricsCallback | None = None,
     on_checkpoint: CheckpointCallback | None = None,
-    resume: bool = True,
+    resume: int | str | None = "latest",
 ) -> TrainResult:
     """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps."""
     c = config
@@ -82,8 +88,15 @@ def train(
     step, episodes = 0, 0
     episode_return, episode_length = 0.0, 0
     last_checkpoint: Path | None = None
-    state_path = run_dir / STATE_FILE if run_dir else None
-    if resume and state_path is not None and state_path.exists():
+    state_path: Path | None = None
+    if run_dir is not None and resume == "latest":
+        states = state_files(run_dir)
+        state_path = states[-1] if states else None
+    elif run_dir is not None and isinstance(resume, int):
+        state_path = run_dir / f"state-{resume:09d}.pt"
+        if not state_path.exists():
+            raise FileNotFoundError(f"no state to resume from at step {resume} in {run_dir}")
+    if state_path is not None:
         saved = load_checkpoint(state_path)
         learner.load_state_dict(saved["learner"])
         buffer.load_state_dict(saved["buffer"])
@@ -112,7 +125,7 @@ def train(
         }
         sha = save_checkpoint(run_dir / actors_file, actors_payload)
         save_checkpoint(
-            run_dir / STATE_FILE,
+            run_dir / f"state-{step:09d}.pt",
             {
                 "step": step,
                 "episodes": episodes,
@@ -130,6 +143,8 @@ def train(
                 "env": env.snapshot(),
             },
         )
+        for old in state_files(run_dir)[:-KEEP_STATES]:
+            old.unlink()
         last_checkpoint = run_dir / actors_file
         if on_checkpoint is not None:
             on_checkpoint(step, last_checkpoint, sha)

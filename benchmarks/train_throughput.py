@@ -15,7 +15,6 @@ import argparse
 import time
 
 import torch
-
 from stackarena.agents.config import default_config
 from stackarena.agents.train import train
 from stackarena.envs import make

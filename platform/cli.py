@@ -49,9 +49,10 @@ def root(
 
 
 def _register() -> None:
-    from stackarena.platform import cli_demo
+    from stackarena.platform import cli_demo, cli_sweep
 
     cli_demo.register(app)
+    cli_sweep.register(app)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -61,7 +61,10 @@ def test_interrupted_run_resumes_with_the_same_numbers(algo: str, tmp_path: Path
 
     with pytest.raises(Interrupt):
         train(cfg, make("cartpoles"), run_dir=tmp_path / "resumed", on_metrics=stop_at_750)
-    assert load_checkpoint(tmp_path / "resumed" / "state.pt")["step"] == 600
+    assert sorted(p.name for p in (tmp_path / "resumed").glob("state-*.pt")) == [
+        "state-000000300.pt",
+        "state-000000600.pt",
+    ]
     resumed = train(cfg, make("cartpoles"), run_dir=tmp_path / "resumed")
     assert resumed.steps == straight.steps == 900
     a = load_checkpoint(straight.last_checkpoint)["learner"]["actors"]

@@ -1,0 +1,220 @@
+"""`platform sweep` and `platform runs`."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from stackarena.agents.config import ALGORITHMS
+from stackarena.envs import UnknownEnvError, make, spec
+from stackarena.platform.grid import (
+    Grid,
+    GridError,
+    parse_env_options,
+    parse_number_list,
+    parse_overrides,
+    runs,
+)
+from stackarena.platform.store import StoreError, check_url, default_url
+
+RootOption = Annotated[
+    Path, typer.Option("--root", help="Run root: checkpoints and the SQLite store.")
+]
+DbOption = Annotated[
+    str | None,
+    typer.Option("--db", help="SQLAlchemy URL of the store (default: SQLite under --root)."),
+]
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sweep")(sweep)
+    app.command("runs")(list_runs)
+
+
+def check_root(root: Path) -> None:
+    """Refuse a root that exists as a file or cannot be created or written."""
+    if root.exists() and not root.is_dir():
+        raise GridError(f"--root {root} is not a directory")
+    existing = root
+    while not existing.exists():
+        existing = existing.parent
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise GridError(f"--root {root} is not writable")
+
+
+def resolve_store(root: Path, db: str | None) -> str:
+    check_root(root)
+    url = db or default_url(root)
+    check_url(url)
+    return url
+
+
+def sweep(
+    env: Annotated[str, typer.Argument(help="Game: a short name (cartpoles) or a versioned id.")],
+    algo: Annotated[str, typer.Option(help="Algorithms, comma-separated.")] = "maddpg,st-maddpg",
+    leader: Annotated[str, typer.Option(help="ST-MADDPG leaders, comma-separated (0, 1).")] = "0,1",
+    lambdas: Annotated[
+        str | None,
+        typer.Option("--lambda", help="λ values, comma-separated (default: the paper's)."),
+    ] = None,
+    seeds: Annotated[int, typer.Option(help="Seeds per setting.")] = 3,
+    steps: Annotated[int, typer.Option(help="Env steps per run.")] = 100_000,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Config override KEY=VALUE (repeatable).")
+    ] = None,
+    env_option: Annotated[
+        list[str] | None, typer.Option("--env-option", help="Game argument KEY=VALUE (repeatable).")
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Runs trained at once (Ray workers).")] = 2,
+    address: Annotated[
+        str | None, typer.Option(help="Address of a running Ray cluster (default: local Ray).")
+    ] = None,
+    device: Annotated[str, typer.Option(help="Torch device: cpu or cuda.")] = "cpu",
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+    name: Annotated[
+        str | None, typer.Option(help="Sweep name (default: the game's short name).")
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the grid; write nothing.")
+    ] = False,
+) -> None:
+    """Train seeded agent pairs for MADDPG and each ST-MADDPG leader × λ on Ray.
+
+    Rerunning the same command resumes: finished runs are skipped, interrupted runs
+    continue from their last checkpoint, failed runs are retried.
+    """
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.progress import Progress
+    from stackarena.platform.sweep import SweepRequest, run_sweep
+
+    try:
+        env_spec = spec(env)
+        algos = tuple(a.strip() for a in algo.split(","))
+        for a in algos:
+            if a not in ALGORITHMS:
+                raise GridError(f"--algo: unknown algorithm {a!r}; known: {', '.join(ALGORITHMS)}")
+        leaders = tuple(int(x) for x in parse_number_list(leader, "--leader", integer=True))
+        if any(x not in (0, 1) for x in leaders):
+            raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")
+        default_lams = {"CompetitiveCartpoles-v0": "1", "HopperAdversary-v0": "5000",
+                        "Fencing-v0": "50,500,1000"}  # fmt: skip
+        lams = tuple(parse_number_list(lambdas or default_lams.get(env_spec.id, "1"), "--lambda"))
+        if seeds < 1:
+            raise GridError(f"--seeds must be ≥ 1, got {seeds}")
+        if steps < 1:
+            raise GridError(f"--steps must be ≥ 1, got {steps}")
+        if workers < 1:
+            raise GridError(f"--workers must be ≥ 1, got {workers}")
+        if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+            raise GridError(f"--device must be cpu or cuda, got {device!r}")
+        overrides = parse_overrides(set_ or [])
+        options = parse_env_options(env_option or [])
+        try:
+            make(env_spec.id, **options)
+        except (TypeError, ValueError) as error:
+            raise GridError(f"--env-option: {error}") from None
+        grid = Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options)
+        sweep_name = name or env_spec.short_name
+        specs = runs(grid, sweep_name, device)
+        if dry_run:
+            print_grid(sweep_name, grid, specs)
+            return
+        url = resolve_store(root, db)
+    except (GridError, StoreError, UnknownEnvError) as error:
+        raise UsageError(str(error)) from None
+
+    command = shlex.join(["platform", *sys.argv[1:]])
+    request = SweepRequest(grid, sweep_name, root, url, workers, address, device, command)
+    typer.echo(f"sweep {sweep_name}: {len(specs)} runs ({len(grid.settings())} settings × "
+               f"{seeds} seeds) on {env_spec.id}, store {url}", err=True)  # fmt: skip
+    try:
+        outcome = run_sweep(request, Progress())
+    except (GridError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    typer.echo(f"sweep {sweep_name}: {outcome.done} runs trained, {outcome.skipped} already done, "
+               f"{outcome.failed} failed in {outcome.seconds:.1f}s")  # fmt: skip
+    for key, reason in outcome.failures.items():
+        typer.echo(f"  run {key[:12]} failed: {reason}", err=True)
+    if outcome.failed:
+        raise typer.Exit(1)
+
+
+def print_grid(name: str, grid: Grid, specs: list) -> None:
+    typer.echo(f"sweep {name} on {grid.env_id}: {len(specs)} runs, {grid.steps} steps each")
+    for s in specs:
+        c = s.config
+        typer.echo(f"  {s.setting.name:32s} seed[{s.seed_index}]={c.seed:<11d} lr={c.lr:g} "
+                   f"batch={c.batch_size} key={s.key[:12]}")  # fmt: skip
+
+
+def list_runs(
+    sweep_name: Annotated[str | None, typer.Argument(help="Sweep to list (default: all).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+    export: Annotated[
+        Path | None, typer.Option(help="Write the runs to FILE (.csv or .parquet) via pandas.")
+    ] = None,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """List sweeps and their runs: setting, leader, λ, seed, status, steps, last metrics."""
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.queries import run_table
+
+    try:
+        if db is None and not (root / "arena.db").exists():
+            raise StoreError(f"no store under {root} (run a sweep first, or pass --root/--db)")
+        url = resolve_store(root, db)
+        rows = run_table(url, sweep_name)
+    except (GridError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    if export is not None:
+        import pandas as pd
+
+        frame = pd.DataFrame(rows)
+        if export.suffix == ".parquet":
+            frame.to_parquet(export)
+        elif export.suffix == ".csv":
+            frame.to_csv(export, index=False)
+        else:
+            raise UsageError(f"--export: use a .csv or .parquet file, got {export}")
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2, default=str))
+        return
+    _print_runs(rows)
+
+
+def _print_runs(rows: list[dict[str, Any]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(show_edge=False)
+    for col in [
+        "sweep",
+        "setting",
+        "leader",
+        "lam",
+        "seed",
+        "status",
+        "steps",
+        "score",
+        "critic_loss",
+    ]:
+        table.add_column(col)
+    for r in rows:
+        table.add_row(
+            r["sweep"], r["setting"], "-" if r["leader"] is None else str(r["leader"]),
+            "-" if r["lam"] is None else f"{r['lam']:g}", str(r["seed_index"]), r["status"],
+            f"{r['steps_done']}/{r['steps']}", _fmt(r["last_metrics"].get("episode/score")),
+            _fmt(r["last_metrics"].get("update/critic_loss")),
+        )  # fmt: skip
+    Console().print(table)
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4g}"

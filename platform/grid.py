@@ -1,0 +1,198 @@
+"""Sweep grids: parsing the CLI's lists and enumerating runs (pure, no I/O).
+
+The grid of a sweep is the MADDPG baseline plus ST-MADDPG for each leader × λ, each for
+every seed. Run seeds derive from the sweep name, the setting and the seed index; a run
+is identified by the sha256 of its resolved config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import re
+import typing
+from dataclasses import dataclass
+from typing import Any
+
+from stackarena.agents.config import CONFIG_FIELDS, MADDPGConfig, default_config
+
+# Fields the grid itself sets; `--set` may change every other config field.
+MANAGED = {"algo", "leader", "lam", "seed", "device", "env_options", "steps"}
+_NUMBER = re.compile(r"[0-9]+(\.[0-9]*)?([eE][+-]?[0-9]+)?|\.[0-9]+([eE][+-]?[0-9]+)?")
+
+
+class GridError(ValueError):
+    """Bad sweep input (one line for the user)."""
+
+
+def parse_number_list(text: str, what: str, integer: bool = False) -> list[float]:
+    """'50,500,1000' → [50.0, 500.0, 1000.0]; ASCII digits only, finite, ≥ 0, no repeats."""
+    items = text.split(",")
+    values: list[float] = []
+    for item in items:
+        item = item.strip()
+        if not item:
+            raise GridError(f"{what}: empty entry in {text!r}")
+        if not item.isascii() or not _NUMBER.fullmatch(item):
+            raise GridError(f"{what}: {item!r} is not a non-negative number (ASCII digits)")
+        value = float(item)
+        if not math.isfinite(value):
+            raise GridError(f"{what}: {item!r} is not finite")
+        if integer and value != int(value):
+            raise GridError(f"{what}: {item!r} is not an integer")
+        if value in values:
+            raise GridError(f"{what}: {item!r} appears twice")
+        values.append(value)
+    return values
+
+
+def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise GridError(f"{what}: expected KEY=VALUE, got {pair!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _field_types() -> dict[str, Any]:
+    return typing.get_type_hints(MADDPGConfig)
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` pairs into typed config values."""
+    types = _field_types()
+    out: dict[str, Any] = {}
+    for key, raw in parse_assignments(pairs, "--set").items():
+        if key not in CONFIG_FIELDS or key in MANAGED:
+            allowed = ", ".join(sorted(CONFIG_FIELDS - MANAGED))
+            raise GridError(f"--set: unknown key {key!r}; settable: {allowed}")
+        out[key] = _coerce(key, raw, types[key])
+    return out
+
+
+def _coerce(key: str, raw: str, kind: Any) -> Any:
+    try:
+        if kind is int:
+            return int(raw)
+        if kind is float:
+            value = float(raw)
+            if not math.isfinite(value):
+                raise ValueError
+            return value
+        if kind == tuple[int, ...]:
+            return tuple(int(x) for x in raw.split(","))
+        if kind == (float | None):
+            return None if raw.lower() == "none" else float(raw)
+        if kind is str:
+            return raw
+    except ValueError:
+        raise GridError(
+            f"--set {key}: {raw!r} is not a valid {getattr(kind, '__name__', kind)}"
+        ) from None
+    raise GridError(f"--set {key}: cannot be set from the command line")
+
+
+def parse_env_options(pairs: list[str]) -> dict[str, Any]:
+    """`--env-option KEY=VALUE` pairs; numbers become numbers."""
+    out: dict[str, Any] = {}
+    for key, raw in parse_assignments(pairs, "--env-option").items():
+        try:
+            number = float(raw)
+            out[key] = int(number) if number.is_integer() and "." not in raw else number
+        except ValueError:
+            out[key] = raw
+    return out
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One algorithm setting of the grid."""
+
+    algo: str
+    leader: int | None = None
+    lam: float | None = None
+
+    @property
+    def name(self) -> str:
+        if self.algo == "maddpg":
+            return "maddpg"
+        return f"{self.algo}-leader{self.leader}-lam{self.lam:g}"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: its setting, seed and fully resolved config."""
+
+    setting: Setting
+    seed_index: int
+    config: MADDPGConfig
+    env_id: str
+
+    @property
+    def key(self) -> str:
+        payload = {"env_id": self.env_id, "config": self.config.to_dict()}
+        payload["config"].pop("device")  # the same run on CPU or GPU
+        text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Grid:
+    env_id: str
+    algos: tuple[str, ...]
+    leaders: tuple[int, ...]
+    lambdas: tuple[float, ...]
+    seeds: int
+    steps: int
+    overrides: dict[str, Any]
+    env_options: dict[str, Any]
+
+    def settings(self) -> list[Setting]:
+        out = []
+        for algo in self.algos:
+            if algo == "maddpg":
+                out.append(Setting("maddpg"))
+            else:
+                out += [
+                    Setting(algo, leader, lam) for leader in self.leaders for lam in self.lambdas
+                ]
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["overrides"] = {
+            k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()
+        }
+        return json.loads(json.dumps(out))
+
+
+def derive_seed(*parts: object) -> int:
+    """A 31-bit seed from the sweep name, setting and seed index (stable across runs)."""
+    digest = hashlib.sha256("/".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def runs(grid: Grid, sweep_name: str, device: str = "cpu") -> list[RunSpec]:
+    out = []
+    for setting in grid.settings():
+        for index in range(grid.seeds):
+            values: dict[str, Any] = {
+                **grid.overrides,
+                "steps": grid.steps,
+                "seed": derive_seed(sweep_name, setting.name, index),
+                "device": device,
+                "env_options": dict(grid.env_options),
+            }
+            if setting.leader is not None:
+                values["leader"] = setting.leader
+                values["lam"] = setting.lam
+            try:
+                config = default_config(grid.env_id, setting.algo, **values)
+            except (TypeError, ValueError) as error:
+                raise GridError(str(error)) from None
+            out.append(RunSpec(setting, index, config, grid.env_id))
+    return out

@@ -1,0 +1,36 @@
+"""The Ray side of a sweep: the training task and the board it reports to.
+
+Imported only when a sweep runs on Ray, never at import time of the package.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import ray
+from stackarena.platform.sweep import execute_run
+
+
+@ray.remote(num_cpus=0)
+class Board:
+    """Collects the workers' records until the driver drains them."""
+
+    def __init__(self) -> None:
+        self.records: list[tuple[str, dict[str, Any]]] = []
+
+    def report(self, kind: str, record: dict[str, Any]) -> None:
+        self.records.append((kind, record))
+
+    def drain(self) -> list[tuple[str, dict[str, Any]]]:
+        out, self.records = self.records, []
+        return out
+
+
+@ray.remote(num_cpus=1, max_retries=0)
+def train_task(job: dict[str, Any], board: Any) -> dict:
+    def report(kind: str, record: dict[str, Any]) -> None:
+        ref = board.report.remote(kind, record)
+        if kind == "checkpoint":  # stored before the run goes on
+            ray.get(ref)
+
+    return execute_run(job, report)

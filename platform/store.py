@@ -1,0 +1,182 @@
+"""The experiment store: SQLAlchemy 2.0 models and how a store is opened.
+
+Default: a SQLite file (WAL, foreign keys on, busy timeout) under the run root; any
+SQLAlchemy URL otherwise (PostgreSQL for many machines). The driver is the only
+writer; workers send their records to it. The schema is versioned in `schema_info`
+and created or upgraded once, by the driver, when it opens the store.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    create_engine,
+    event,
+    inspect,
+    select,
+)
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import ArgumentError, OperationalError
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
+
+SCHEMA_VERSION = 1
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class SchemaInfo(Base):
+    __tablename__ = "schema_info"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    version: Mapped[int]
+
+
+class Sweep(Base):
+    __tablename__ = "sweeps"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    env_id: Mapped[str] = mapped_column(String(100))  # versioned, e.g. CompetitiveCartpoles-v0
+    grid: Mapped[dict[str, Any]]
+    command: Mapped[str] = mapped_column(Text, default="")
+    code_version: Mapped[str] = mapped_column(String(50))
+    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    runs: Mapped[list[Run]] = relationship(back_populates="sweep", order_by="Run.id")
+
+
+class Run(Base):
+    __tablename__ = "runs"
+    __table_args__ = (UniqueConstraint("sweep_id", "key"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    sweep_id: Mapped[int] = mapped_column(ForeignKey("sweeps.id", ondelete="CASCADE"))
+    key: Mapped[str] = mapped_column(String(64))  # sha256 of the resolved config
+    setting: Mapped[str] = mapped_column(String(100))
+    algo: Mapped[str] = mapped_column(String(30))
+    leader: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    lam: Mapped[float | None] = mapped_column(Float, nullable=True)
+    seed_index: Mapped[int]
+    seed: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(20), default="pending")
+    config: Mapped[dict[str, Any]]
+    steps_done: Mapped[int] = mapped_column(Integer, default=0)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    started: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    finished: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    sweep: Mapped[Sweep] = relationship(back_populates="runs")
+    checkpoints: Mapped[list[Checkpoint]] = relationship(order_by="Checkpoint.step")
+
+
+class Checkpoint(Base):
+    __tablename__ = "checkpoints"
+    __table_args__ = (UniqueConstraint("run_id", "step"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    step: Mapped[int]
+    path: Mapped[str] = mapped_column(Text)  # relative to the run root
+    sha256: Mapped[str] = mapped_column(String(64))
+    roles: Mapped[list[Any]]  # the agent of each player index in the file
+
+
+class Metric(Base):
+    __tablename__ = "metrics"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    step: Mapped[int]
+    name: Mapped[str] = mapped_column(String(100))
+    value: Mapped[float]
+
+
+class StoreError(Exception):
+    """The store cannot be opened or used (one line for the user)."""
+
+
+def default_url(root: Path) -> str:
+    return f"sqlite:///{(root / 'arena.db').resolve()}"
+
+
+def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.execute("PRAGMA busy_timeout=30000")
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.close()
+
+
+def check_url(url: str) -> None:
+    """Refuse a URL that cannot be opened, before anything is written."""
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise StoreError(f"cannot parse the database URL {url!r}") from None
+    if parsed.get_backend_name() == "sqlite":
+        database = parsed.database
+        if database and database != ":memory:":
+            parent = Path(database).resolve().parent
+            existing = parent
+            while not existing.exists():
+                existing = existing.parent
+            import os
+
+            if not os.access(existing, os.W_OK):
+                raise StoreError(f"cannot write the SQLite database under {parent}")
+        return
+    try:
+        engine = create_engine(url, connect_args=_connect_timeout(parsed.get_backend_name()))
+        with engine.connect():
+            pass
+        engine.dispose()
+    except (OperationalError, ArgumentError, ImportError) as error:
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise StoreError(
+            f"cannot reach the database {parsed.render_as_string()}: {reason}"
+        ) from None
+
+
+def _connect_timeout(backend: str) -> dict[str, Any]:
+    return {"connect_timeout": 5} if backend == "postgresql" else {}
+
+
+def open_store(url: str) -> Engine:
+    """Open (create or upgrade) the store at `url` and return its engine."""
+    parsed = make_url(url)
+    backend = parsed.get_backend_name()
+    engine = create_engine(url, connect_args=_connect_timeout(backend))
+    if backend == "sqlite":
+        event.listen(engine, "connect", _sqlite_pragmas)
+    try:
+        tables = set(inspect(engine).get_table_names())
+        if "schema_info" in tables:
+            with Session(engine) as session:
+                version = session.scalar(select(SchemaInfo.version))
+            if version is not None and version > SCHEMA_VERSION:
+                raise StoreError(
+                    f"the store has schema version {version}, newer than this StackArena's "
+                    f"{SCHEMA_VERSION}; upgrade StackArena"
+                )
+        Base.metadata.create_all(engine)  # new tables of this version; no column changes yet
+        with Session(engine) as session, session.begin():
+            info = session.get(SchemaInfo, 1)
+            if info is None:
+                session.add(SchemaInfo(id=1, version=SCHEMA_VERSION))
+            else:
+                info.version = SCHEMA_VERSION
+    except OperationalError as error:
+        raise StoreError(f"cannot open the store {parsed.render_as_string()}: {error}") from None
+    return engine

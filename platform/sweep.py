@@ -1,0 +1,276 @@
+"""Running a sweep: the driver, its Ray workers, and the sequential fallback.
+
+The driver writes the store; workers train and send it their records: progress now
+and then (for the live view), and at each checkpoint the checkpoint with the metrics
+logged since the last one, which the driver writes in one transaction. A run resumes
+from the state of its last stored checkpoint, so the store and the run directory never
+disagree about what was done.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import delete, select
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session
+from stackarena.platform.grid import Grid, GridError, RunSpec, runs
+from stackarena.platform.progress import Progress
+from stackarena.platform.store import Checkpoint, Metric, Run, Sweep, open_store, utcnow
+
+
+@dataclass(frozen=True)
+class SweepRequest:
+    grid: Grid
+    name: str
+    root: Path
+    db_url: str
+    workers: int = 1
+    address: str | None = None
+    device: str = "cpu"
+    command: str = ""
+
+
+@dataclass
+class SweepOutcome:
+    sweep_id: int
+    done: int
+    failed: int
+    skipped: int
+    seconds: float
+    failures: dict[str, str] = field(default_factory=dict)
+
+
+# Worker side ------------------------------------------------------------------------
+def run_dir_of(root: Path, sweep: str, run_key: str) -> Path:
+    return root / "runs" / sweep / run_key[:16]
+
+
+def execute_run(job: dict[str, Any], report: Callable[[str, dict[str, Any]], None]) -> dict:
+    """Train one run (on a worker or in-process); send records through `report`."""
+    import torch
+    from stackarena.agents.config import MADDPGConfig
+    from stackarena.agents.train import train
+    from stackarena.envs import make
+
+    torch.set_num_threads(1)
+    config = MADDPGConfig.from_dict(job["config"])
+    env = make(job["env_id"], **config.env_options)
+    run_dir = Path(job["run_dir"])
+    root = Path(job["root"])
+    pending: list[tuple[int, str, float]] = []
+    last_progress = [0.0]
+
+    def on_metrics(step: int, metrics: dict[str, float]) -> None:
+        pending.extend((step, name, float(value)) for name, value in metrics.items())
+        now = time.monotonic()
+        if now - last_progress[0] > 1.0:
+            last_progress[0] = now
+            report("progress", {"key": job["key"], "step": step,
+                                "rate": metrics.get("perf/steps_per_s")})  # fmt: skip
+
+    def on_checkpoint(step: int, path: Path, sha256: str) -> None:
+        record = {"key": job["key"], "step": step, "path": str(path.relative_to(root)),
+                  "sha256": sha256, "metrics": list(pending)}  # fmt: skip
+        pending.clear()
+        report("checkpoint", record)
+
+    if job["resume_step"] is None and run_dir.exists():
+        shutil.rmtree(run_dir)  # nothing of it was stored: start afresh
+    result = train(config, env, run_dir=run_dir, on_metrics=on_metrics,
+                   on_checkpoint=on_checkpoint, resume=job["resume_step"])  # fmt: skip
+    return {"key": job["key"], "steps": result.steps, "seconds": result.seconds}
+
+
+# Driver side ------------------------------------------------------------------------
+def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]) -> Sweep:
+    """The sweep row with its runs; refuse a name reused with another grid."""
+    from importlib.metadata import version
+
+    grid_json = request.grid.to_json()
+    sweep = session.scalar(select(Sweep).where(Sweep.name == request.name))
+    if sweep is None:
+        sweep = Sweep(name=request.name, env_id=request.grid.env_id, grid=grid_json,
+                      command=request.command, code_version=version("stackarena"))  # fmt: skip
+        session.add(sweep)
+        session.flush()
+    elif sweep.grid != grid_json:
+        raise GridError(
+            f"sweep {request.name!r} exists with another grid ({describe(sweep.grid)}); rerun it "
+            f"with that grid to resume it, or give the new grid a new name with --name "
+            f"(e.g. --name {request.name}-2)"
+        )
+    known = {run.key for run in sweep.runs}
+    for spec in specs:
+        if spec.key not in known:
+            s = spec.setting
+            session.add(Run(sweep_id=sweep.id, key=spec.key, setting=s.name, algo=s.algo,
+                            leader=s.leader, lam=s.lam, seed_index=spec.seed_index,
+                            seed=spec.config.seed, config=spec.config.to_dict()))  # fmt: skip
+    session.flush()
+    return sweep
+
+
+def describe(grid: dict[str, Any]) -> str:
+    return (f"{grid['env_id']}, algos {','.join(grid['algos'])}, leaders "
+            f"{','.join(map(str, grid['leaders']))}, lambdas "
+            f"{','.join(f'{x:g}' for x in grid['lambdas'])}, {grid['seeds']} seeds, "
+            f"{grid['steps']} steps")  # fmt: skip
+
+
+class Driver:
+    """The single writer of the store during a sweep."""
+
+    def __init__(self, engine: Engine, sweep_id: int, progress: Progress) -> None:
+        self.engine = engine
+        self.sweep_id = sweep_id
+        self.progress = progress
+        self.run_ids: dict[str, int] = {}
+
+    def handle(self, kind: str, record: dict[str, Any]) -> None:
+        if kind == "progress":
+            self.progress.step(record["key"], record["step"], record.get("rate"))
+            return
+        run_id = self.run_ids[record["key"]]
+        with Session(self.engine) as session, session.begin():
+            run = session.get_one(Run, run_id)
+            session.add(Checkpoint(run_id=run_id, step=record["step"], path=record["path"],
+                                   sha256=record["sha256"], roles=["player_0", "player_1"]))  # fmt: skip
+            session.add_all(
+                Metric(run_id=run_id, step=s, name=n, value=v) for s, n, v in record["metrics"]
+            )
+            run.steps_done = record["step"]
+        self.progress.step(record["key"], record["step"], None)
+
+    def start(self, run: Run) -> dict[str, Any]:
+        """Mark `run` running and return its job; drop records past its last checkpoint."""
+        with Session(self.engine) as session, session.begin():
+            run = session.get_one(Run, run.id)
+            last = session.scalar(
+                select(Checkpoint.step).where(Checkpoint.run_id == run.id)
+                .order_by(Checkpoint.step.desc()).limit(1)
+            )  # fmt: skip
+            cutoff = last if last is not None else -1
+            session.execute(delete(Metric).where(Metric.run_id == run.id, Metric.step > cutoff))
+            run.status, run.started, run.steps_done = "running", utcnow(), max(cutoff, 0)
+            run.attempts += 1
+            self.run_ids[run.key] = run.id
+            return {"key": run.key, "config": run.config, "resume_step": last,
+                    "env_id": run.sweep.env_id}  # fmt: skip
+
+    def finish(self, key: str, result: dict | None, error: str | None) -> None:
+        with Session(self.engine) as session, session.begin():
+            run = session.get_one(Run, self.run_ids[key])
+            run.finished = utcnow()
+            if error is None and result is not None:
+                run.status, run.error = "done", None
+                run.seconds += result["seconds"]
+            else:
+                run.status, run.error = "failed", error
+        self.progress.finish(key, ok=error is None)
+
+
+def run_sweep(
+    request: SweepRequest, progress: Progress | None = None, use_ray: bool = True
+) -> SweepOutcome:
+    """Train every run of the grid not done yet; resume the interrupted ones."""
+    specs = runs(request.grid, request.name, request.device)
+    request.root.mkdir(parents=True, exist_ok=True)
+    engine = open_store(request.db_url)
+    with Session(engine) as session, session.begin():
+        sweep_id = register_sweep(session, request, specs).id
+        keys = {spec.key for spec in specs}
+        all_runs = session.scalars(select(Run).where(Run.sweep_id == sweep_id).order_by(Run.id))
+        grid_runs = [r for r in all_runs if r.key in keys]
+        todo = [r for r in grid_runs if r.status != "done"]
+        skipped = len(grid_runs) - len(todo)
+        for run in todo:
+            session.expunge(run)
+    progress = progress or Progress(quiet=True)
+    progress.begin(total=len(todo) + skipped, done=skipped, steps_per_run=request.grid.steps,
+                   keys=[r.key for r in todo])  # fmt: skip
+    driver = Driver(engine, sweep_id, progress)
+    start = time.perf_counter()
+
+    def job_of(run_id: int) -> dict[str, Any]:
+        with Session(engine) as session:
+            job = driver.start(session.get_one(Run, run_id))
+        job["run_dir"] = str(run_dir_of(request.root, request.name, job["key"]))
+        job["root"] = str(request.root)
+        return job
+
+    ids = [run.id for run in todo]
+    failures: dict[str, str] = {}
+    if use_ray:
+        _run_on_ray(ids, job_of, driver, request, failures)
+    else:
+        for run_id in ids:
+            job = job_of(run_id)
+            try:
+                result = execute_run(job, driver.handle)
+                driver.finish(job["key"], result, None)
+            except Exception as error:
+                failures[job["key"]] = _one_line(error)
+                driver.finish(job["key"], None, traceback.format_exc())
+    progress.end()
+    engine.dispose()
+    return SweepOutcome(sweep_id, len(ids) - len(failures), len(failures), skipped,
+                        time.perf_counter() - start, failures)  # fmt: skip
+
+
+def _one_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0] if text else ''}"
+
+
+def _run_on_ray(
+    ids: list[int],
+    job_of: Callable[[int], dict[str, Any]],
+    driver: Driver,
+    request: SweepRequest,
+    failures: dict,
+) -> None:
+    import ray
+    from stackarena.platform.ray_workers import Board, train_task
+
+    if not ids:
+        return
+    owns_ray = not ray.is_initialized()
+    if owns_ray:
+        ray.init(address=request.address, num_cpus=None if request.address else request.workers,
+                 include_dashboard=False, logging_level="ERROR", log_to_driver=False,
+                 configure_logging=True)  # fmt: skip
+    try:
+        board = Board.remote()  # type: ignore[attr-defined]
+        waiting = list(ids)
+        running: dict[Any, dict] = {}
+        while waiting or running:
+            while waiting and len(running) < request.workers:
+                job = job_of(waiting.pop(0))
+                running[train_task.remote(job, board)] = job
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
+            for kind, record in ray.get(board.drain.remote()):
+                driver.handle(kind, record)
+            for ref in ready:
+                job = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except Exception as error:  # the task raised, or its worker died
+                    cause = getattr(error, "cause", None) or error
+                    failures[job["key"]] = _one_line(cause)
+                    for kind, record in ray.get(board.drain.remote()):
+                        driver.handle(kind, record)
+                    driver.finish(job["key"], None, "".join(traceback.format_exception(cause)))
+                    continue
+                for kind, record in ray.get(board.drain.remote()):
+                    driver.handle(kind, record)
+                driver.finish(job["key"], result, None)
+    finally:
+        if owns_ray:
+            ray.shutdown()
