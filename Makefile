@@ -4,6 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.stackarena-installed
+ROOT ?= arena
 
 .PHONY: demo test lint typecheck clean
 
@@ -14,8 +15,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# The main job on the embedded defaults (local Ray, SQLite under $(ROOT)/): a small real
+# sweep of MADDPG and ST-MADDPG (both leaders) on cartpoles, then the table of its runs.
+# Rerunning it resumes: finished runs are skipped.
 demo: $(STAMP)
-	$(BIN)/platform demo cartpoles --games 5
+	$(BIN)/platform demo cartpoles --games 3
+	$(BIN)/platform sweep cartpoles --lambda 1 --seeds 2 --steps 3000 \
+	  --set warmup_steps=1000 --set checkpoint_every=1000 --set hidden=64,64 \
+	  --workers 2 --root $(ROOT) --name demo
+	$(BIN)/platform runs demo --root $(ROOT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -28,4 +36,4 @@ test: lint typecheck
 	$(BIN)/python -m pytest -q
 
 clean:
-	rm -rf $(VENV) arena .pytest_cache .typecheck
+	rm -rf $(VENV) $(ROOT) .pytest_cache .typecheck

@@ -31,7 +31,9 @@ from stackarena.agents.maddpg import MADDPG, GameSpec
 from stackarena.agents.replay import ReplayBuffer
 
 MetricsCallback = Callable[[int, dict[str, float]], None]
-CheckpointCallback = Callable[[int, Path, str], None]
+# Called after each checkpoint; may return the oldest step whose state must be kept
+# (e.g. the last one a store has recorded); None keeps the last KEEP_STATES states.
+CheckpointCallback = Callable[[int, Path, str], "int | None"]
 KEEP_STATES = 2
 
 
@@ -143,11 +145,16 @@ def train(
                 "env": env.snapshot(),
             },
         )
-        for old in state_files(run_dir)[:-KEEP_STATES]:
-            old.unlink()
         last_checkpoint = run_dir / actors_file
-        if on_checkpoint is not None:
-            on_checkpoint(step, last_checkpoint, sha)
+        keep = on_checkpoint(step, last_checkpoint, sha) if on_checkpoint is not None else None
+        states = state_files(run_dir)
+        old = (
+            states[:-KEEP_STATES]
+            if keep is None
+            else [p for p in states if int(p.stem.split("-")[1]) < keep]
+        )
+        for path in old:
+            path.unlink()
 
     sums: dict[str, float] = defaultdict(float)
     count = 0

@@ -134,8 +134,9 @@ class RunSpec:
 
     @property
     def key(self) -> str:
-        payload = {"env_id": self.env_id, "config": self.config.to_dict()}
-        payload["config"].pop("device")  # the same run on CPU or GPU
+        config = self.config.to_dict()
+        config.pop("device")  # the same run on CPU or GPU
+        payload = {"env_id": self.env_id, "config": config}
         text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 

@@ -17,9 +17,15 @@ class Board:
 
     def __init__(self) -> None:
         self.records: list[tuple[str, dict[str, Any]]] = []
+        self.confirmed: dict[str, int] = {}
 
-    def report(self, kind: str, record: dict[str, Any]) -> None:
+    def report(self, kind: str, record: dict[str, Any]) -> int | None:
+        """Queue a record; return the run's last checkpoint step the store confirmed."""
         self.records.append((kind, record))
+        return self.confirmed.get(record["key"])
+
+    def confirm(self, key: str, step: int) -> None:
+        self.confirmed[key] = max(step, self.confirmed.get(key, 0))
 
     def drain(self) -> list[tuple[str, dict[str, Any]]]:
         out, self.records = self.records, []
@@ -28,9 +34,10 @@ class Board:
 
 @ray.remote(num_cpus=1, max_retries=0)
 def train_task(job: dict[str, Any], board: Any) -> dict:
-    def report(kind: str, record: dict[str, Any]) -> None:
+    def report(kind: str, record: dict[str, Any]) -> int | None:
         ref = board.report.remote(kind, record)
-        if kind == "checkpoint":  # stored before the run goes on
-            ray.get(ref)
+        if kind == "checkpoint":  # raises once the driver is gone: the run stops
+            return ray.get(ref)
+        return None
 
     return execute_run(job, report)

@@ -9,6 +9,7 @@ disagree about what was done.
 
 from __future__ import annotations
 
+import logging
 import shutil
 import time
 import traceback
@@ -52,8 +53,16 @@ def run_dir_of(root: Path, sweep: str, run_key: str) -> Path:
     return root / "runs" / sweep / run_key[:16]
 
 
-def execute_run(job: dict[str, Any], report: Callable[[str, dict[str, Any]], None]) -> dict:
-    """Train one run (on a worker or in-process); send records through `report`."""
+Report = Callable[[str, dict[str, Any]], "int | None"]
+
+
+def execute_run(job: dict[str, Any], report: Report) -> dict:
+    """Train one run (on a worker or in-process); send records through `report`.
+
+    A checkpoint report returns the last checkpoint step the store has confirmed: the
+    run keeps every state from that step on, so it can always resume from the store's
+    last checkpoint even if the driver dies between receiving and writing a record.
+    """
     import torch
     from stackarena.agents.config import MADDPGConfig
     from stackarena.agents.train import train
@@ -75,11 +84,12 @@ def execute_run(job: dict[str, Any], report: Callable[[str, dict[str, Any]], Non
             report("progress", {"key": job["key"], "step": step,
                                 "rate": metrics.get("perf/steps_per_s")})  # fmt: skip
 
-    def on_checkpoint(step: int, path: Path, sha256: str) -> None:
+    def on_checkpoint(step: int, path: Path, sha256: str) -> int:
         record = {"key": job["key"], "step": step, "path": str(path.relative_to(root)),
                   "sha256": sha256, "metrics": list(pending)}  # fmt: skip
         pending.clear()
-        report("checkpoint", record)
+        confirmed = report("checkpoint", record)
+        return (job["resume_step"] or 0) if confirmed is None else confirmed
 
     if job["resume_step"] is None and run_dir.exists():
         shutil.rmtree(run_dir)  # nothing of it was stored: start afresh
@@ -133,20 +143,24 @@ class Driver:
         self.progress = progress
         self.run_ids: dict[str, int] = {}
 
-    def handle(self, kind: str, record: dict[str, Any]) -> None:
+    def handle(self, kind: str, record: dict[str, Any]) -> int | None:
+        """Write one worker record; return the checkpoint step now stored."""
         if kind == "progress":
             self.progress.step(record["key"], record["step"], record.get("rate"))
-            return
+            return None
         run_id = self.run_ids[record["key"]]
         with Session(self.engine) as session, session.begin():
             run = session.get_one(Run, run_id)
-            session.add(Checkpoint(run_id=run_id, step=record["step"], path=record["path"],
-                                   sha256=record["sha256"], roles=["player_0", "player_1"]))  # fmt: skip
+            session.add(
+                Checkpoint(run_id=run_id, step=record["step"], path=record["path"],
+                           sha256=record["sha256"], roles=["player_0", "player_1"])
+            )  # fmt: skip
             session.add_all(
                 Metric(run_id=run_id, step=s, name=n, value=v) for s, n, v in record["metrics"]
             )
             run.steps_done = record["step"]
         self.progress.step(record["key"], record["step"], None)
+        return int(record["step"])
 
     def start(self, run: Run) -> dict[str, Any]:
         """Mark `run` running and return its job; drop records past its last checkpoint."""
@@ -244,7 +258,7 @@ def _run_on_ray(
     owns_ray = not ray.is_initialized()
     if owns_ray:
         ray.init(address=request.address, num_cpus=None if request.address else request.workers,
-                 include_dashboard=False, logging_level="ERROR", log_to_driver=False,
+                 include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False,
                  configure_logging=True)  # fmt: skip
     try:
         board = Board.remote()  # type: ignore[attr-defined]
@@ -255,8 +269,7 @@ def _run_on_ray(
                 job = job_of(waiting.pop(0))
                 running[train_task.remote(job, board)] = job
             ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
-            for kind, record in ray.get(board.drain.remote()):
-                driver.handle(kind, record)
+            drain(board, driver)
             for ref in ready:
                 job = running.pop(ref)
                 try:
@@ -264,13 +277,21 @@ def _run_on_ray(
                 except Exception as error:  # the task raised, or its worker died
                     cause = getattr(error, "cause", None) or error
                     failures[job["key"]] = _one_line(cause)
-                    for kind, record in ray.get(board.drain.remote()):
-                        driver.handle(kind, record)
+                    drain(board, driver)
                     driver.finish(job["key"], None, "".join(traceback.format_exception(cause)))
                     continue
-                for kind, record in ray.get(board.drain.remote()):
-                    driver.handle(kind, record)
+                drain(board, driver)
                 driver.finish(job["key"], result, None)
     finally:
         if owns_ray:
             ray.shutdown()
+
+
+def drain(board: Any, driver: Driver) -> None:
+    """Write the board's records, then confirm the stored checkpoints to the workers."""
+    import ray
+
+    for kind, record in ray.get(board.drain.remote()):
+        stored = driver.handle(kind, record)
+        if stored is not None:
+            board.confirm.remote(record["key"], stored)

@@ -15,7 +15,14 @@ from stackarena.agents.stackelberg import (
 )
 from torch.func import functional_call, grad, hessian, jacrev
 
-torch.set_default_dtype(torch.float64)
+
+@pytest.fixture(autouse=True)
+def double_precision():
+    """The explicit solves are compared in float64; other modules keep float32."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 # A quadratic zero-sum game with a closed-form Stackelberg gradient -----------------------

@@ -1,0 +1,170 @@
+"""`platform sweep` and `platform runs` through the real CLI, the store and Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from stackarena.platform.cli import app, main
+from stackarena.platform.grid import Grid, runs
+from stackarena.platform.store import default_url
+from stackarena.platform.sweep import SweepRequest, run_sweep
+from typer.testing import CliRunner
+
+TINY = ["--set", "warmup_steps=100", "--set", "update_after=50", "--set", "hidden=16,16",
+        "--set", "batch_size=16", "--set", "log_every=100",
+        "--set", "buffer_size=5000"]  # fmt: skip
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+
+
+def counts(db: Path) -> dict[str, int]:
+    with sqlite3.connect(db) as c:
+        return {t: c.execute(f"select count(*) from {t}").fetchone()[0]
+                for t in ["sweeps", "runs", "checkpoints", "metrics"]}  # fmt: skip
+
+
+def cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([*PLATFORM, *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout)  # fmt: skip
+
+
+def test_tiny_sweep_through_the_cli_on_ray(tmp_path: Path) -> None:
+    root = tmp_path / "arena"
+    args = ["sweep", "cartpoles", "--algo", "maddpg,st-maddpg", "--leader", "0", "--lambda", "1",
+            "--seeds", "2", "--steps", "300", "--set", "checkpoint_every=150", *TINY,
+            "--root", str(root), "--workers", "2"]  # fmt: skip
+    done = cli(*args)
+    assert done.returncode == 0, done.stderr
+    assert "4 runs trained, 0 already done, 0 failed" in done.stdout
+    c = counts(root / "arena.db")
+    assert c["sweeps"] == 1 and c["runs"] == 4 and c["checkpoints"] == 8  # at 150 and 300
+    with sqlite3.connect(root / "arena.db") as db:
+        per_run = db.execute(
+            "select run_id, count(*) from metrics where name='update/critic_loss' group by run_id"
+        ).fetchall()
+        assert [n for _, n in per_run] == [3, 3, 3, 3]  # logged at 100, 200, 300
+        assert db.execute("select count(*) from runs where status='done'").fetchone()[0] == 4
+    again = cli(*args)
+    assert "0 runs trained, 4 already done" in again.stdout
+    assert counts(root / "arena.db") == c
+    listed = cli("runs", "--json", "--root", str(root))
+    rows = json.loads(listed.stdout)
+    assert {r["setting"] for r in rows} == {"maddpg", "st-maddpg-leader0-lam1"}
+    assert all(r["steps_done"] == 300 for r in rows)
+    other = cli(*[a if a != "2" else "3" for a in args])
+    assert other.returncode == 2 and "exists with another grid" in other.stderr
+    assert "--name" in other.stderr and counts(root / "arena.db") == c
+
+
+def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_path: Path) -> None:
+    root = tmp_path / "arena"
+    args = [*PLATFORM, "sweep", "cartpoles", "--algo", "maddpg", "--seeds", "1", "--steps",
+            "3000", "--set", "checkpoint_every=500", *TINY, "--root", str(root),
+            "--workers", "1"]  # fmt: skip
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)  # fmt: skip
+    db = root / "arena.db"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        if db.exists():
+            with sqlite3.connect(db) as c:
+                n = c.execute("select count(*) from checkpoints").fetchone()[0]
+            if n >= 2:
+                break
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    with sqlite3.connect(db) as c:
+        killed_at = c.execute("select max(step) from checkpoints").fetchone()[0]
+        status = c.execute("select status from runs").fetchone()[0]
+    assert 1000 <= killed_at < 3000 and status == "running"
+    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    with sqlite3.connect(db) as c:
+        assert c.execute("select count(*), max(attempts) from runs").fetchone() == (1, 2)
+        steps = [s for (s,) in c.execute("select step from checkpoints order by step")]
+        assert steps == list(range(500, 3001, 500))  # none twice, none lost
+        logged = [s for (s,) in c.execute(
+            "select step from metrics where name='update/critic_loss' order by step")]  # fmt: skip
+        assert logged == list(range(100, 3001, 100))
+        # states before the last one the store confirmed are pruned
+        state_files = sorted(p.name for p in root.glob("runs/*/*/state-*.pt"))
+        assert state_files[-1] == "state-000003000.pt" and len(state_files) <= 3
+
+
+def test_same_seed_same_final_metrics(tmp_path: Path) -> None:
+    grid = Grid("CompetitiveCartpoles-v0", ("st-maddpg",), (1,), (1.0,), 1, 300,
+                {"warmup_steps": 100, "update_after": 50, "hidden": (16, 16), "batch_size": 16,
+                 "log_every": 100, "buffer_size": 5000}, {})  # fmt: skip
+    finals = []
+    for name in ["a", "b"]:
+        root = tmp_path / name
+        run_sweep(SweepRequest(grid, "same", root, default_url(root)), use_ray=False)
+        with sqlite3.connect(root / "arena.db") as c:
+            finals.append(c.execute("select name, value from metrics where step=300 and "
+                                    "name not like 'perf/%' order by name").fetchall())  # fmt: skip
+    assert finals[0] == finals[1] and len(finals[0]) > 5
+    assert runs(grid, "same")[0].config.seed == runs(grid, "same")[0].config.seed
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["sweep", "cartpole"], "unknown env 'cartpole'"),
+        (["sweep", "cartpoles", "--lambda", "50,,x"], "empty entry"),
+        (["sweep", "cartpoles", "--lambda", "50,x"], "'x' is not a non-negative number"),
+        (["sweep", "cartpoles", "--lambda", "-1"], "not a non-negative number"),
+        (["sweep", "cartpoles", "--lambda", "inf"], "not a non-negative number"),
+        (["sweep", "cartpoles", "--lambda", "１０"], "ASCII digits"),
+        (["sweep", "cartpoles", "--leader", "2"], "leaders are 0 and 1"),
+        (["sweep", "cartpoles", "--seeds", "0"], "--seeds must be ≥ 1"),
+        (["sweep", "cartpoles", "--set", "bogus=1"], "unknown key 'bogus'"),
+        (["sweep", "cartpoles", "--set", "batch_size=x"], "not a valid int"),
+        (["sweep", "cartpoles", "--env-option", "force_ratio=0"], "force_ratio must be"),
+        (["sweep", "cartpoles", "--db", "nosuchdriver://x"], "database"),
+        (["sweep", "cartpoles", "--db", "postgresql://u:p@127.0.0.1:1/x"], "cannot reach"),
+    ],
+)
+def test_bad_input_one_line_exit_2_nothing_written(args, message, tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(app, [*args, "--root", str(tmp_path / "arena")])
+    if result.exit_code != 2:  # UsageError leaves through main(); run it the same way
+        with pytest.raises(SystemExit) as exit_info:
+            main([*args, "--root", str(tmp_path / "arena")])
+        assert exit_info.value.code == 2
+    assert not (tmp_path / "arena").exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_input_message_is_one_line(tmp_path: Path) -> None:
+    done = cli("sweep", "cartpoles", "--lambda", "50,,x", "--root", str(tmp_path / "a"))
+    assert done.returncode == 2
+    assert done.stderr.strip() == "error: --lambda: empty entry in '50,,x'"
+    assert not (tmp_path / "a").exists()
+
+
+def test_unwritable_root_is_refused(tmp_path: Path) -> None:
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    (tmp_path / "file").write_text("x")
+    done = cli("sweep", "cartpoles", "--root", str(tmp_path / "file"))
+    assert done.returncode == 2 and "not a directory" in done.stderr
+    if os.geteuid() != 0:  # root writes anywhere
+        locked.chmod(0o500)
+        done = cli("sweep", "cartpoles", "--root", str(locked / "arena"))
+        assert done.returncode == 2 and "not writable" in done.stderr
+
+
+def test_dry_run_prints_the_paper_grid_and_writes_nothing(tmp_path: Path) -> None:
+    done = cli("sweep", "cartpoles", "--lambda", "50,500,1000", "--seeds", "10", "--dry-run",
+               "--root", str(tmp_path / "a"))  # fmt: skip
+    assert done.returncode == 0
+    assert "70 runs" in done.stdout  # MADDPG + 2 leaders × 3 λ = 7 settings × 10 seeds
+    assert not (tmp_path / "a").exists()
