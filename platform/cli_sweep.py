@@ -213,7 +213,7 @@ def _print_runs(rows: list[dict[str, Any]]) -> None:
             f"{r['steps_done']}/{r['steps']}", _fmt(r["last_metrics"].get("episode/score")),
             _fmt(r["last_metrics"].get("update/critic_loss")),
         )  # fmt: skip
-    Console().print(table)
+    Console(width=None if sys.stdout.isatty() else 160).print(table)
 
 
 def _fmt(value: float | None) -> str:
