@@ -119,12 +119,20 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cursor.close()
 
 
-def check_url(url: str) -> None:
-    """Refuse a URL that cannot be opened, before anything is written."""
+def normalize_url(url: str) -> str:
+    """`postgresql://` means the psycopg (3) driver, which StackArena installs."""
     try:
         parsed = make_url(url)
     except ArgumentError:
         raise StoreError(f"cannot parse the database URL {url!r}") from None
+    if parsed.drivername == "postgresql":
+        parsed = parsed.set(drivername="postgresql+psycopg")
+    return parsed.render_as_string(hide_password=False)
+
+
+def check_url(url: str) -> None:
+    """Refuse a URL that cannot be opened, before anything is written."""
+    parsed = make_url(normalize_url(url))
     if parsed.get_backend_name() == "sqlite":
         database = parsed.database
         if database and database != ":memory:":
@@ -138,7 +146,7 @@ def check_url(url: str) -> None:
                 raise StoreError(f"cannot write the SQLite database under {parent}")
         return
     try:
-        engine = create_engine(url, connect_args=_connect_timeout(parsed.get_backend_name()))
+        engine = create_engine(parsed, connect_args=_connect_timeout(parsed.get_backend_name()))
         with engine.connect():
             pass
         engine.dispose()
@@ -155,6 +163,7 @@ def _connect_timeout(backend: str) -> dict[str, Any]:
 
 def open_store(url: str) -> Engine:
     """Open (create or upgrade) the store at `url` and return its engine."""
+    url = normalize_url(url)
     parsed = make_url(url)
     backend = parsed.get_backend_name()
     engine = create_engine(url, connect_args=_connect_timeout(backend))

@@ -168,3 +168,32 @@ def test_dry_run_prints_the_paper_grid_and_writes_nothing(tmp_path: Path) -> Non
     assert done.returncode == 0
     assert "70 runs" in done.stdout  # MADDPG + 2 leaders × 3 λ = 7 settings × 10 seeds
     assert not (tmp_path / "a").exists()
+
+
+PG_URL = os.environ.get("STACKARENA_TEST_PG_URL")
+
+
+@pytest.mark.postgres
+@pytest.mark.skipif(not PG_URL, reason="STACKARENA_TEST_PG_URL is not set (.ci/run starts one)")
+def test_store_on_postgresql(tmp_path: Path) -> None:
+    import sqlalchemy as sa
+
+    assert PG_URL is not None
+    grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (0,), (1.0,), 2, 200,
+                {"warmup_steps": 100, "update_after": 50, "hidden": (16, 16), "batch_size": 16,
+                 "log_every": 100, "checkpoint_every": 100, "buffer_size": 5000}, {})  # fmt: skip
+    name = f"pg-{tmp_path.name}"
+    request = SweepRequest(grid, name, tmp_path, PG_URL)
+    first = run_sweep(request, use_ray=False)
+    again = run_sweep(request, use_ray=False)
+    assert (first.done, again.done, again.skipped) == (2, 0, 2)
+    from stackarena.platform.store import open_store
+
+    engine = open_store(PG_URL)
+    with engine.connect() as c:
+        sweep_id = c.execute(sa.text("select id from sweeps where name=:n"), {"n": name}).scalar()
+        runs_n = c.execute(sa.text("select count(*) from runs where sweep_id=:s"), {"s": sweep_id})
+        ckpt_n = c.execute(sa.text("select count(*) from checkpoints join runs on runs.id = "
+                                   "checkpoints.run_id where sweep_id=:s"), {"s": sweep_id})  # fmt: skip
+        assert (runs_n.scalar(), ckpt_n.scalar()) == (2, 4)
+    engine.dispose()
