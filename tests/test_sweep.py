@@ -193,7 +193,10 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
     with engine.connect() as c:
         sweep_id = c.execute(sa.text("select id from sweeps where name=:n"), {"n": name}).scalar()
         runs_n = c.execute(sa.text("select count(*) from runs where sweep_id=:s"), {"s": sweep_id})
-        ckpt_n = c.execute(sa.text("select count(*) from checkpoints join runs on runs.id = "
-                                   "checkpoints.run_id where sweep_id=:s"), {"s": sweep_id})  # fmt: skip
+        ckpt_query = sa.text(
+            "select count(*) from checkpoints join runs on runs.id = checkpoints.run_id "
+            "where sweep_id=:s"
+        )
+        ckpt_n = c.execute(ckpt_query, {"s": sweep_id})
         assert (runs_n.scalar(), ckpt_n.scalar()) == (2, 4)
     engine.dispose()
