@@ -96,6 +96,14 @@ ENV_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+# The paper's λ grid per game, the sweep's default --lambda.
+SWEEP_LAMBDAS: dict[str, tuple[float, ...]] = {
+    "CompetitiveCartpoles-v0": (1.0,),
+    "HopperAdversary-v0": (5000.0,),
+    "Fencing-v0": (50.0, 500.0, 1000.0),
+}
+
+
 def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> MADDPGConfig:
     """The paper's config of `algo` on `env_id`, with `overrides` applied."""
     values: dict[str, Any] = {"algo": algo, **ENV_DEFAULTS.get(env_id, {})}

@@ -20,13 +20,12 @@ def demo(
     force_ratio: Annotated[float, typer.Option(help="Player 0's max force / player 1's.")] = 1.0,
 ) -> None:
     """Play GAMES games of random pushes against a balancing controller; print scores."""
-    from stackarena.platform.cli import fail
+    from stackarena.platform.cli import UsageError
 
     try:
         game = make(env, force_ratio=force_ratio)
     except (UnknownEnvError, ValueError) as error:
-        fail(str(error))
-        return
+        raise UsageError(str(error)) from None
     rng = np.random.default_rng(seed)
     for index in range(games):
         obs, _ = game.reset(seed=seed + index)

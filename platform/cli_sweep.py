@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import shlex
 import sys
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from stackarena.agents.config import ALGORITHMS
+from stackarena.agents.config import ALGORITHMS, SWEEP_LAMBDAS
 from stackarena.envs import UnknownEnvError, make, spec
 from stackarena.platform.grid import (
     Grid,
@@ -20,7 +19,7 @@ from stackarena.platform.grid import (
     parse_overrides,
     runs,
 )
-from stackarena.platform.store import StoreError, check_url, default_url
+from stackarena.platform.store import StoreError, can_create_in, check_url, default_url
 
 RootOption = Annotated[
     Path, typer.Option("--root", help="Run root: checkpoints and the SQLite store.")
@@ -40,10 +39,7 @@ def check_root(root: Path) -> None:
     """Refuse a root that exists as a file or cannot be created or written."""
     if root.exists() and not root.is_dir():
         raise GridError(f"--root {root} is not a directory")
-    existing = root
-    while not existing.exists():
-        existing = existing.parent
-    if not os.access(existing, os.W_OK | os.X_OK):
+    if not can_create_in(root):
         raise GridError(f"--root {root} is not writable")
 
 
@@ -102,9 +98,8 @@ def sweep(
         leaders = tuple(int(x) for x in parse_number_list(leader, "--leader", integer=True))
         if any(x not in (0, 1) for x in leaders):
             raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")
-        default_lams = {"CompetitiveCartpoles-v0": "1", "HopperAdversary-v0": "5000",
-                        "Fencing-v0": "50,500,1000"}  # fmt: skip
-        lams = tuple(parse_number_list(lambdas or default_lams.get(env_spec.id, "1"), "--lambda"))
+        default_lams = ",".join(f"{x:g}" for x in SWEEP_LAMBDAS.get(env_spec.id, (1.0,)))
+        lams = tuple(parse_number_list(lambdas or default_lams, "--lambda"))
         if seeds < 1:
             raise GridError(f"--seeds must be ≥ 1, got {seeds}")
         if steps < 1:

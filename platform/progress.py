@@ -45,7 +45,7 @@ class Progress:
         else:
             self._line(force=True)
 
-    def step(self, key: str, step: int, rate: float | None) -> None:
+    def step(self, key: str, step: int) -> None:
         if self.first.get(key, 0) < 0:
             self.first[key] = step
         self.steps[key] = step

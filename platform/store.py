@@ -9,6 +9,7 @@ and created or upgraded once, by the driver, when it opens the store.
 from __future__ import annotations
 
 import datetime as dt
+import os
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -130,6 +131,14 @@ def normalize_url(url: str) -> str:
     return parsed.render_as_string(hide_password=False)
 
 
+def can_create_in(path: Path) -> bool:
+    """Whether `path` exists as a writable folder or can be made as one."""
+    existing = path
+    while not existing.exists():
+        existing = existing.parent
+    return existing.is_dir() and os.access(existing, os.W_OK | os.X_OK)
+
+
 def check_url(url: str) -> None:
     """Refuse a URL that cannot be opened, before anything is written."""
     parsed = make_url(normalize_url(url))
@@ -137,12 +146,7 @@ def check_url(url: str) -> None:
         database = parsed.database
         if database and database != ":memory:":
             parent = Path(database).resolve().parent
-            existing = parent
-            while not existing.exists():
-                existing = existing.parent
-            import os
-
-            if not os.access(existing, os.W_OK):
+            if not can_create_in(parent):
                 raise StoreError(f"cannot write the SQLite database under {parent}")
         return
     try:

@@ -81,8 +81,7 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
         now = time.monotonic()
         if now - last_progress[0] > 1.0:
             last_progress[0] = now
-            report("progress", {"key": job["key"], "step": step,
-                                "rate": metrics.get("perf/steps_per_s")})  # fmt: skip
+            report("progress", {"key": job["key"], "step": step})
 
     def on_checkpoint(step: int, path: Path, sha256: str) -> int:
         record = {"key": job["key"], "step": step, "path": str(path.relative_to(root)),
@@ -146,7 +145,7 @@ class Driver:
     def handle(self, kind: str, record: dict[str, Any]) -> int | None:
         """Write one worker record; return the checkpoint step now stored."""
         if kind == "progress":
-            self.progress.step(record["key"], record["step"], record.get("rate"))
+            self.progress.step(record["key"], record["step"])
             return None
         run_id = self.run_ids[record["key"]]
         with Session(self.engine) as session, session.begin():
@@ -159,7 +158,7 @@ class Driver:
                 Metric(run_id=run_id, step=s, name=n, value=v) for s, n, v in record["metrics"]
             )
             run.steps_done = record["step"]
-        self.progress.step(record["key"], record["step"], None)
+        self.progress.step(record["key"], record["step"])
         return int(record["step"])
 
     def start(self, run: Run) -> dict[str, Any]:
@@ -202,13 +201,11 @@ def run_sweep(
         keys = {spec.key for spec in specs}
         all_runs = session.scalars(select(Run).where(Run.sweep_id == sweep_id).order_by(Run.id))
         grid_runs = [r for r in all_runs if r.key in keys]
-        todo = [r for r in grid_runs if r.status != "done"]
+        todo = [(r.id, r.key) for r in grid_runs if r.status != "done"]
         skipped = len(grid_runs) - len(todo)
-        for run in todo:
-            session.expunge(run)
     progress = progress or Progress(quiet=True)
     progress.begin(total=len(todo) + skipped, done=skipped, steps_per_run=request.grid.steps,
-                   keys=[r.key for r in todo])  # fmt: skip
+                   keys=[key for _, key in todo])  # fmt: skip
     driver = Driver(engine, sweep_id, progress)
     start = time.perf_counter()
 
@@ -219,7 +216,7 @@ def run_sweep(
         job["root"] = str(request.root)
         return job
 
-    ids = [run.id for run in todo]
+    ids = [run_id for run_id, _ in todo]
     failures: dict[str, str] = {}
     if use_ray:
         _run_on_ray(ids, job_of, driver, request, failures)
