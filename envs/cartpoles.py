@@ -67,6 +67,9 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
 
     env_id = "CompetitiveCartpoles-v0"
     possible_agents = AGENTS
+    state_labels = ("cart 0 x", "cart 0 v", "pole 0 angle", "pole 0 ang. vel.", "cart 1 x",
+                    "cart 1 v", "pole 1 angle", "pole 1 ang. vel.", "player 0 fallen",
+                    "player 1 fallen")  # fmt: skip
 
     def __init__(
         self,

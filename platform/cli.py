@@ -44,10 +44,11 @@ def root(
 
 
 def _register() -> None:
-    from stackarena.platform import cli_demo, cli_sweep
+    from stackarena.platform import cli_demo, cli_sweep, cli_tournament
 
     cli_demo.register(app)
     cli_sweep.register(app)
+    cli_tournament.register(app)
 
 
 def main(argv: list[str] | None = None) -> None:

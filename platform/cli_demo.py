@@ -6,6 +6,7 @@ from typing import Annotated
 
 import numpy as np
 import typer
+from stackarena.agents.scripted import CartpoleBalancer
 from stackarena.envs import UnknownEnvError, make
 
 
@@ -27,14 +28,14 @@ def demo(
     except (UnknownEnvError, ValueError) as error:
         raise UsageError(str(error)) from None
     rng = np.random.default_rng(seed)
+    balancer = CartpoleBalancer(game.action_space("player_1"))
     for index in range(games):
         obs, _ = game.reset(seed=seed + index)
         score = 0.0
         infos: dict = {}
         while game.agents:
             push = rng.uniform(-1, 1, 1).astype(np.float32)
-            o = obs["player_1"]
-            hold = np.clip(np.array([10 * o[2] + 2 * o[3] + 0.1 * o[1]], np.float32), -1, 1)
+            hold = balancer.act(obs["player_1"][None])[0]
             obs, rewards, _, _, infos = game.step({"player_0": push, "player_1": hold})
             score += rewards["player_0"]
         outcome = infos["player_0"]["outcome"]

@@ -106,3 +106,43 @@ class Progress:
             self._live.update(self._render())
         else:
             self._line(force)
+
+
+class CountProgress:
+    """Progress of counted work (games): done/total, rate, ETA."""
+
+    def __init__(self, what: str = "games", quiet: bool = False, every: float = 5.0) -> None:
+        self.what, self.quiet, self.every = what, quiet, every
+        self.live = sys.stderr.isatty()
+
+    def begin(self, total: int, done: int) -> None:
+        self.total, self.done, self.start_done = total, done, done
+        self.start = time.monotonic()
+        self.last_line = 0.0
+        self._line(force=True)
+
+    def advance(self, n: int) -> None:
+        self.done += n
+        self._line()
+
+    def end(self) -> None:
+        self._line(force=True, final=True)
+
+    def summary(self) -> str:
+        elapsed = time.monotonic() - self.start
+        rate = (self.done - self.start_done) / elapsed if elapsed > 0 else 0.0
+        left = self.total - self.done
+        eta = _duration(left / rate) if rate > 0 and left > 0 else "-"
+        return (f"{self.what} {self.done}/{self.total} stored | {rate:,.1f} {self.what}/s | "
+                f"elapsed {_duration(elapsed)} | ETA {eta}")  # fmt: skip
+
+    def _line(self, force: bool = False, final: bool = False) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if self.live:
+            end = "\n" if final else ""
+            print(f"\r{self.summary()}", end=end, file=sys.stderr, flush=True)
+        elif force or now - self.last_line >= self.every:
+            self.last_line = now
+            print(self.summary(), file=sys.stderr, flush=True)

@@ -31,7 +31,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games
 
 
 def utcnow() -> dt.datetime:
@@ -102,6 +102,43 @@ class Metric(Base):
     step: Mapped[int]
     name: Mapped[str] = mapped_column(String(100))
     value: Mapped[float]
+
+
+class Tournament(Base):
+    __tablename__ = "tournaments"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    sweep_id: Mapped[int] = mapped_column(ForeignKey("sweeps.id", ondelete="CASCADE"))
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    kind: Mapped[str] = mapped_column(String(30))  # round-robin, heuristic, cross-setting
+    config: Mapped[dict[str, Any]]
+    env_id: Mapped[str] = mapped_column(String(100))
+    games_expected: Mapped[int]
+    command: Mapped[str] = mapped_column(Text, default="")
+    created: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    sweep: Mapped[Sweep] = relationship()
+
+
+class Game(Base):
+    __tablename__ = "games"
+    __table_args__ = (UniqueConstraint("tournament_id", "p0", "p1", "game_index"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    tournament_id: Mapped[int] = mapped_column(
+        ForeignKey("tournaments.id", ondelete="CASCADE"), index=True
+    )
+    p0: Mapped[str] = mapped_column(String(100))  # AgentRef label of player 0
+    p1: Mapped[str] = mapped_column(String(100))
+    setting: Mapped[str] = mapped_column(String(200))
+    game_index: Mapped[int]
+    seed: Mapped[int]
+    env_id: Mapped[str] = mapped_column(String(100))
+    score: Mapped[float]  # player 0's return
+    length: Mapped[int]
+    outcome: Mapped[str] = mapped_column(String(30))
+    returns: Mapped[dict[str, Any]]
+    stats: Mapped[dict[str, Any]]
+    trajectory: Mapped[str | None] = mapped_column(Text, nullable=True)  # relative to the root
+    sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    bytes: Mapped[int] = mapped_column(Integer, default=0)
 
 
 class StoreError(Exception):

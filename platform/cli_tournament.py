@@ -1,0 +1,187 @@
+"""`platform tournament ...` and `platform replay`."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from stackarena.platform.cli_sweep import DbOption, RootOption, resolve_store
+from stackarena.platform.grid import GridError
+from stackarena.platform.store import StoreError
+
+tournament_app = typer.Typer(
+    help="Play tournaments of a sweep's agents into the store.", no_args_is_help=True
+)
+
+Workers = Annotated[int, typer.Option(help="Chunks played at once (Ray workers).")]
+Address = Annotated[str | None, typer.Option(help="Address of a running Ray cluster.")]
+Trajectories = Annotated[
+    str,
+    typer.Option(help="Trajectories to keep: all, none, or N (the first N games of each pairing)."),
+]
+Settings = Annotated[
+    list[str] | None, typer.Option("--setting", help="Only these settings (repeatable).")
+]
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(tournament_app, name="tournament")
+    app.command("replay")(replay)
+
+
+def _existing_store(root: Path, db: str | None) -> str:
+    if db is None and not (root / "arena.db").exists():
+        raise StoreError(f"no store under {root} (run a sweep first, or pass --root/--db)")
+    return resolve_store(root, db)
+
+
+def _run(kind: str, sweep: str, root: Path, db: str | None, **options) -> None:
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.progress import CountProgress
+    from stackarena.tournaments.run import TournamentRequest, parse_trajectories, run_tournament
+
+    try:
+        if options["workers"] < 1:
+            raise GridError(f"--workers must be ≥ 1, got {options['workers']}")
+        options["trajectories"] = parse_trajectories(options["trajectories"])
+        url = _existing_store(root, db)
+        request = TournamentRequest(
+            sweep=sweep,
+            kind=kind,
+            root=root,
+            db_url=url,
+            command=shlex.join(["platform", *sys.argv[1:]]),
+            **options,
+        )
+        outcome = run_tournament(request, CountProgress())
+    except (GridError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    typer.echo(
+        f"tournament {outcome.tournament_id} ({outcome.name}): {outcome.played} games "
+        f"played, {outcome.skipped} already stored, {outcome.expected} in all, "
+        f"{outcome.seconds:.1f}s"
+    )
+
+
+@tournament_app.command("round-robin")
+def round_robin(
+    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
+    games: Annotated[int, typer.Option(help="Games per pairing.")] = 20,
+    setting: Settings = None,
+    trajectories: Trajectories = "1",
+    workers: Workers = 2,
+    address: Address = None,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Cross-seed round-robin: within each setting, every seed's player 0 against every
+    seed's player 1, GAMES games each."""
+    _run(
+        "round-robin",
+        sweep,
+        root,
+        db,
+        games=games,
+        settings=tuple(setting or ()),
+        trajectories=trajectories,
+        workers=workers,
+        address=address,
+    )
+
+
+@tournament_app.command("heuristic")
+def heuristic(
+    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
+    opponent: Annotated[str, typer.Option(help="Scripted opponent (random, zero, balancer, …).")],
+    games: Annotated[int, typer.Option(help="Games per agent.")] = 100,
+    role: Annotated[int, typer.Option(help="Player index the trained agents play (0 or 1).")] = 0,
+    setting: Settings = None,
+    trajectories: Trajectories = "1",
+    workers: Workers = 2,
+    address: Address = None,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Every trained agent of one role against a named scripted opponent."""
+    _run(
+        "heuristic",
+        sweep,
+        root,
+        db,
+        games=games,
+        opponent=opponent,
+        role=role,
+        settings=tuple(setting or ()),
+        trajectories=trajectories,
+        workers=workers,
+        address=address,
+    )
+
+
+@tournament_app.command("cross-setting")
+def cross_setting(
+    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
+    games: Annotated[int, typer.Option(help="Games per pairing.")] = 20,
+    trajectories: Trajectories = "1",
+    workers: Workers = 2,
+    address: Address = None,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Every setting's player 0 against every other setting's player 1, seed by seed."""
+    _run(
+        "cross-setting",
+        sweep,
+        root,
+        db,
+        games=games,
+        trajectories=trajectories,
+        workers=workers,
+        address=address,
+    )
+
+
+@tournament_app.command("list")
+def list_tournaments(
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Tournaments with their kind, settings, games expected and stored, space used."""
+    from stackarena.platform.cli import UsageError
+    from stackarena.tournaments.run import tournament_table
+
+    try:
+        rows = tournament_table(_existing_store(root, db))
+    except (GridError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    for r in rows:
+        typer.echo(
+            f"{r['id']:4d}  {r['kind']:13s} {r['sweep']:16s} games {r['games_stored']}/"
+            f"{r['games_expected']}  trajectories {r['trajectory_bytes'] / 1e6:.2f} MB  "
+            f"settings {', '.join(r['settings'])}"
+        )
+
+
+def replay(
+    game: Annotated[int, typer.Argument(help="Game id (see `platform tournament list`).")],
+    out: Annotated[Path, typer.Option(help="Picture to write (.png, .pdf, .svg).")],
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Draw one stored game: its state over time and player 0's running score."""
+    from stackarena.platform.cli import UsageError
+    from stackarena.tournaments.replay import draw_game
+
+    try:
+        path = draw_game(_existing_store(root, db), root, game, out)
+    except (GridError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    typer.echo(f"wrote {path}")

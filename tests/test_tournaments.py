@@ -1,0 +1,216 @@
+"""Tournaments: schedules, the batched runner, the store, resume after SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stackarena.platform.grid import Grid
+from stackarena.platform.store import default_url
+from stackarena.platform.sweep import SweepRequest, run_sweep
+from stackarena.tournaments import schedule as sched
+from stackarena.tournaments.play import checkpoint_loader, play_chunk
+from stackarena.tournaments.run import TournamentRequest, run_tournament
+
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """A finished sweep: MADDPG and ST-MADDPG (leader 0), 2 seeds each, tiny runs."""
+    root = tmp_path_factory.mktemp("arena")
+    grid = Grid(
+        "CompetitiveCartpoles-v0",
+        ("maddpg", "st-maddpg"),
+        (0,),
+        (1.0,),
+        2,
+        300,
+        {
+            "warmup_steps": 100,
+            "update_after": 50,
+            "hidden": (16, 16),
+            "batch_size": 16,
+            "log_every": 100,
+            "checkpoint_every": 300,
+            "buffer_size": 5000,
+        },
+        {},
+    )
+    outcome = run_sweep(SweepRequest(grid, "tiny", root, default_url(root)), use_ray=False)
+    assert outcome.done == 4
+    return root
+
+
+def copy_root(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def agents(n_settings: int = 2, seeds: int = 4) -> list[sched.TrainedAgent]:
+    return [
+        sched.TrainedAgent(10 * s + i, f"s{s}", i) for s in range(n_settings) for i in range(seeds)
+    ]
+
+
+def test_schedule_counts_seeds_and_order() -> None:
+    rr = sched.cross_seed_round_robin("t", agents(), games=20)
+    assert len(rr) == 2 * 4 * 4 * 20  # the paper's 320 games per setting
+    assert rr == sched.cross_seed_round_robin("t", list(reversed(agents())), games=20)
+    assert len({m.key for m in rr}) == len(rr)
+    assert len({m.seed for m in rr}) == len(rr)  # every game its own seed
+    assert rr[0].seed != sched.cross_seed_round_robin("u", agents(), 20)[0].seed
+    assert len(sched.cross_seed_round_robin("t", agents(), 20, settings=["s1"])) == 320
+    h = sched.heuristic_opponent("t", agents(), "balancer", role=1, games=100)
+    assert len(h) == 8 * 100 and all(m.p0.label == "scripted:balancer" for m in h)
+    cross = sched.cross_setting_matrix("t", agents(), games=5)
+    assert len(cross) == 2 * 4 * 5  # s0 vs s1 and s1 vs s0, seed by seed
+
+
+def test_round_robin_stores_settings_x_seeds_x_seeds_x_games(trained: Path, tmp_path) -> None:
+    root = copy_root(trained, tmp_path / "a")
+    request = TournamentRequest(
+        "tiny", "round-robin", root, default_url(root), games=3, trajectories="1"
+    )
+    first = run_tournament(request, use_ray=False)
+    assert (first.expected, first.played) == (2 * 2 * 2 * 3, 24)
+    again = run_tournament(request, use_ray=False)
+    assert (again.played, again.skipped) == (0, 24)
+    with sqlite3.connect(root / "arena.db") as c:
+        assert c.execute("select count(*) from games").fetchone()[0] == 24
+        rows = c.execute(
+            "select game_index, trajectory, length, score, env_id from games"
+        ).fetchall()
+    for game_index, trajectory, length, score, env_id in rows:
+        assert env_id == "CompetitiveCartpoles-v0" and abs(score) <= length
+        assert (trajectory is not None) == (game_index < 1)
+        if trajectory:
+            with np.load(root / trajectory) as t:
+                assert t["state"].shape == (length, 10) and t["reward"].sum() == score
+
+
+def test_sigkill_mid_tournament_then_rerun_gives_the_uninterrupted_scores(trained, tmp_path):
+    straight = copy_root(trained, tmp_path / "straight")
+    killed = copy_root(trained, tmp_path / "killed")
+    args = [
+        "tournament",
+        "round-robin",
+        "tiny",
+        "--games",
+        "150",
+        "--workers",
+        "1",
+        "--trajectories",
+        "none",
+    ]
+    proc = subprocess.Popen(
+        [*PLATFORM, *args, "--root", str(killed)],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 240
+    stored = 0
+    while time.monotonic() < deadline and stored < 150:
+        time.sleep(0.3)
+        with sqlite3.connect(killed / "arena.db") as c:
+            tables = {r[0] for r in c.execute("select name from sqlite_master")}
+            if "games" in tables:
+                stored = c.execute("select count(*) from games").fetchone()[0]
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 150 <= stored < 1200, stored
+    for root in (killed, straight):
+        done = subprocess.run(
+            [*PLATFORM, *args, "--root", str(root)], capture_output=True, text=True, timeout=600
+        )
+        assert done.returncode == 0, done.stderr
+    scores = []
+    for root in (killed, straight):
+        with sqlite3.connect(root / "arena.db") as c:
+            rows = c.execute(
+                "select p0, p1, game_index, score, length from games order by p0, p1, game_index"
+            ).fetchall()
+            assert len(rows) == 2 * 2 * 2 * 150 == len(set(r[:3] for r in rows))
+            scores.append(rows)
+    assert scores[0] == scores[1]
+    listed = subprocess.run(
+        [*PLATFORM, "tournament", "list", "--json", "--root", str(killed)],
+        capture_output=True,
+        text=True,
+    )
+    (row,) = json.loads(listed.stdout)
+    assert row["games_expected"] == row["games_stored"] == 1200
+
+
+def test_trained_and_scripted_players_are_interchangeable(trained: Path) -> None:
+    with sqlite3.connect(trained / "arena.db") as c:
+        cid, path, sha = c.execute("select id, path, sha256 from checkpoints limit 1").fetchone()
+    trained_ref = sched.AgentRef("checkpoint", str(cid))
+    loader = checkpoint_loader({trained_ref.label: (str(trained / path), sha)})
+    players = [trained_ref] + [
+        sched.AgentRef("scripted", n) for n in ("random", "zero", "balancer")
+    ]
+    for p0 in players:
+        for p1 in players:
+            matches = [sched.Match(p0, p1, g, 100 + g, "x") for g in range(2)]
+            results = play_chunk(
+                "CompetitiveCartpoles-v0", {}, matches, loader, [False, False], None, None
+            )
+            for r in results:
+                assert r.returns["player_0"] == -r.returns["player_1"] == r.score
+                assert r.outcome in ("player_0", "player_1", "draw")
+    # a batch of games gives each game the result it has alone
+    many = [sched.Match(trained_ref, players[1], g, 7 + g, "x") for g in range(4)]
+    together = play_chunk("CompetitiveCartpoles-v0", {}, many, loader, [False] * 4, None, None)
+    alone = [
+        play_chunk("CompetitiveCartpoles-v0", {}, [m], loader, [False], None, None)[0] for m in many
+    ]
+    assert [r.score for r in together] == [r.score for r in alone]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["tournament", "round-robin", "nosuch"], "no sweep named 'nosuch'"),
+        (["tournament", "heuristic", "tiny", "--opponent", "ghost"], "unknown opponent 'ghost'"),
+        (["tournament", "round-robin", "tiny", "--trajectories", "x"], "--trajectories"),
+        (["tournament", "round-robin", "tiny", "--games", "0"], "--games must be ≥ 1"),
+        (["tournament", "round-robin", "tiny", "--setting", "bogus"], "not a finished setting"),
+        (["replay", "999", "--out", "x.png"], "no game 999"),
+    ],
+)
+def test_bad_input_one_line_exit_2_nothing_written(trained, tmp_path, args, message) -> None:
+    root = copy_root(trained, tmp_path / "r")
+    with sqlite3.connect(root / "arena.db") as c:
+        before = (
+            c.execute("select count(*) from tournaments").fetchone()[0]
+            if c.execute("select count(*) from sqlite_master where name='tournaments'").fetchone()[
+                0
+            ]
+            else 0
+        )
+    done = subprocess.run(
+        [*PLATFORM, *args, "--root", str(root)], capture_output=True, text=True, cwd=tmp_path
+    )
+    assert done.returncode == 2 and message in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    with sqlite3.connect(root / "arena.db") as c:
+        assert c.execute("select count(*) from tournaments").fetchone()[0] == before
+    assert not (tmp_path / "x.png").exists()
+    missing = subprocess.run(
+        [*PLATFORM, "tournament", "list", "--root", str(tmp_path / "none")],
+        capture_output=True,
+        text=True,
+    )
+    assert missing.returncode == 2 and "no store" in missing.stderr
+    assert not (tmp_path / "none").exists()

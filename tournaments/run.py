@@ -1,0 +1,330 @@
+"""Running a tournament into the store: schedule → chunks (Ray tasks) → games rows.
+
+The driver is the only writer. A chunk (the games of one pairing) is stored in one
+transaction, whole or not at all; a rerun plays only the chunks still missing, so a
+finished tournament plays none and an interrupted one ends with the same scores as an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+from stackarena.agents.scripted import scripted_names
+from stackarena.platform.grid import GridError
+from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
+from stackarena.tournaments import schedule as sched
+from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
+
+KINDS = ("round-robin", "heuristic", "cross-setting")
+
+
+@dataclass(frozen=True)
+class TournamentRequest:
+    sweep: str
+    kind: str
+    root: Path
+    db_url: str
+    games: int = 20
+    settings: tuple[str, ...] = ()
+    opponent: str | None = None
+    role: int = 0
+    trajectories: str = "1"  # "all", "none" or N: the first N games of each pairing
+    workers: int = 2
+    address: str | None = None
+    device: str = "cpu"
+    command: str = ""
+
+    def identity(self) -> dict[str, Any]:
+        """What makes two requests the same tournament (storage choices excluded)."""
+        return {
+            "sweep": self.sweep,
+            "kind": self.kind,
+            "games": self.games,
+            "settings": sorted(self.settings),
+            "opponent": self.opponent,
+            "role": self.role,
+        }
+
+
+@dataclass
+class TournamentOutcome:
+    tournament_id: int
+    name: str
+    expected: int
+    played: int
+    skipped: int
+    seconds: float
+
+
+def parse_trajectories(text: str) -> str:
+    if text in ("all", "none") or (text.isascii() and text.isdigit()):
+        return text
+    raise GridError(f"--trajectories: use all, none or a number of games, got {text!r}")
+
+
+def _record_flags(matches: list[sched.Match], trajectories: str) -> list[bool]:
+    if trajectories == "all":
+        return [True] * len(matches)
+    if trajectories == "none":
+        return [False] * len(matches)
+    return [m.game_index < int(trajectories) for m in matches]
+
+
+def trained_agents(session: Session, sweep: Sweep) -> tuple[list[sched.TrainedAgent], dict]:
+    """The final checkpoint of every finished run, and {label: (path, sha256)}."""
+    agents, files = [], {}
+    for run in session.scalars(select(Run).where(Run.sweep_id == sweep.id, Run.status == "done")):
+        last = session.scalar(
+            select(Checkpoint)
+            .where(Checkpoint.run_id == run.id)
+            .order_by(Checkpoint.step.desc())
+            .limit(1)
+        )
+        if last is None:
+            continue
+        agent = sched.TrainedAgent(last.id, run.setting, run.seed_index)
+        agents.append(agent)
+        files[agent.ref().label] = (last.path, last.sha256)
+    return agents, files
+
+
+def plan(request: TournamentRequest, session: Session) -> tuple[Sweep, list[sched.Match], dict]:
+    """Check the request against the store and return the sweep, matches and files."""
+    if request.kind not in KINDS:
+        raise GridError(f"unknown tournament kind {request.kind!r}; known: {', '.join(KINDS)}")
+    if request.games < 1:
+        raise GridError(f"--games must be ≥ 1, got {request.games}")
+    sweep = session.scalar(select(Sweep).where(Sweep.name == request.sweep))
+    if sweep is None:
+        known = ", ".join(session.scalars(select(Sweep.name))) or "none"
+        raise GridError(f"no sweep named {request.sweep!r} (sweeps: {known})")
+    agents, files = trained_agents(session, sweep)
+    if not agents:
+        raise GridError(f"sweep {request.sweep!r} has no finished runs yet")
+    known_settings = sorted({a.setting for a in agents})
+    for s in request.settings:
+        if s not in known_settings:
+            raise GridError(
+                f"--setting: {s!r} is not a finished setting of the sweep; "
+                f"known: {', '.join(known_settings)}"
+            )
+    name = tournament_name(request)
+    if request.kind == "round-robin":
+        matches = sched.cross_seed_round_robin(name, agents, request.games, request.settings)
+    elif request.kind == "heuristic":
+        names = scripted_names(sweep.env_id)
+        if request.opponent not in names:
+            raise GridError(
+                f"--opponent: unknown opponent {request.opponent!r} for "
+                f"{sweep.env_id}; known: {', '.join(names)}"
+            )
+        if request.role not in (0, 1):
+            raise GridError(f"--role must be 0 or 1, got {request.role}")
+        chosen = [a for a in agents if not request.settings or a.setting in request.settings]
+        matches = sched.heuristic_opponent(
+            name, chosen, request.opponent, request.role, request.games
+        )
+    else:
+        matches = sched.cross_setting_matrix(name, agents, request.games)
+    return sweep, matches, files
+
+
+def stored_keys(session: Session, tournament_id: int) -> set[tuple[str, str, int]]:
+    query = select(Game.p0, Game.p1, Game.game_index).where(Game.tournament_id == tournament_id)
+    return {(p0, p1, g) for p0, p1, g in session.execute(query)}
+
+
+def tournament_name(request: TournamentRequest) -> str:
+    text = json.dumps(request.identity(), sort_keys=True)
+    return f"{request.sweep}/{request.kind}/{hashlib.sha256(text.encode()).hexdigest()[:10]}"
+
+
+def chunks(matches: list[sched.Match]) -> list[list[sched.Match]]:
+    out: dict[tuple[str, str], list[sched.Match]] = {}
+    for m in matches:
+        out.setdefault((m.p0.label, m.p1.label), []).append(m)
+    return list(out.values())
+
+
+def play_job(job: dict[str, Any]) -> list[dict[str, Any]]:
+    """Play one chunk (on a worker or in-process); return its games as plain dicts."""
+    import torch
+
+    torch.set_num_threads(1)
+    root = Path(job["root"])
+    files = {k: (str(root / path), sha) for k, (path, sha) in job["files"].items()}
+    results = play_chunk(
+        job["env_id"],
+        job["env_options"],
+        job["matches"],
+        checkpoint_loader(files, job["device"]),
+        job["record"],
+        root / job["trajectory_dir"],
+        root,
+    )
+    return [_result_dict(r) for r in results]
+
+
+def _result_dict(r: GameResult) -> dict[str, Any]:
+    m = r.match
+    return {
+        "p0": m.p0.label,
+        "p1": m.p1.label,
+        "setting": m.setting,
+        "game_index": m.game_index,
+        "seed": m.seed,
+        "score": r.score,
+        "length": r.length,
+        "outcome": r.outcome,
+        "returns": r.returns,
+        "stats": r.stats,
+        "trajectory": r.trajectory,
+        "sha256": r.sha256,
+    }
+
+
+def run_tournament(
+    request: TournamentRequest, progress: Any = None, use_ray: bool = True
+) -> TournamentOutcome:
+    engine = open_store(request.db_url)
+    start = time.perf_counter()
+    with Session(engine) as session, session.begin():
+        sweep, matches, files = plan(request, session)
+        name = tournament_name(request)
+        tournament = session.scalar(select(Tournament).where(Tournament.name == name))
+        if tournament is None:
+            tournament = Tournament(
+                sweep_id=sweep.id,
+                name=name,
+                kind=request.kind,
+                config=request.identity(),
+                env_id=sweep.env_id,
+                games_expected=len(matches),
+                command=request.command,
+            )
+            session.add(tournament)
+            session.flush()
+        tournament_id, env_id = tournament.id, sweep.env_id
+        env_options = dict(sweep.grid.get("env_options", {}))
+        stored = stored_keys(session, tournament_id)
+    todo = [c for c in chunks(matches) if any(m.key not in stored for m in c)]
+    skipped = len(matches) - sum(len(c) for c in todo)
+    jobs = []
+    for chunk in todo:
+        labels = {m.p0.label for m in chunk} | {m.p1.label for m in chunk}
+        jobs.append(
+            {
+                "env_id": env_id,
+                "env_options": env_options,
+                "matches": chunk,
+                "record": _record_flags(chunk, request.trajectories),
+                "root": str(request.root),
+                "trajectory_dir": f"tournaments/{tournament_id}",
+                "device": request.device,
+                "files": {k: v for k, v in files.items() if k in labels},
+            }
+        )
+    if progress is not None:
+        progress.begin(total=len(matches), done=skipped)
+
+    def store(rows: list[dict[str, Any]]) -> None:
+        with Session(engine) as session, session.begin():
+            have = stored_keys(session, tournament_id)
+            for row in rows:
+                if (row["p0"], row["p1"], row["game_index"]) in have:
+                    continue
+                size = (request.root / row["trajectory"]).stat().st_size if row["trajectory"] else 0
+                session.add(Game(tournament_id=tournament_id, env_id=env_id, bytes=size, **row))
+        if progress is not None:
+            progress.advance(len(rows))
+
+    if use_ray and jobs:
+        _play_on_ray(jobs, store, request)
+    else:
+        for job in jobs:
+            store(play_job(job))
+    if progress is not None:
+        progress.end()
+    engine.dispose()
+    return TournamentOutcome(
+        tournament_id,
+        name,
+        len(matches),
+        len(matches) - skipped,
+        skipped,
+        time.perf_counter() - start,
+    )
+
+
+def _play_on_ray(jobs: list[dict], store: Any, request: TournamentRequest) -> None:
+    import ray
+    from stackarena.tournaments.ray_tasks import play_task
+
+    owns_ray = not ray.is_initialized()
+    if owns_ray:
+        ray.init(
+            address=request.address,
+            num_cpus=None if request.address else request.workers,
+            include_dashboard=False,
+            logging_level=logging.ERROR,
+            log_to_driver=False,
+        )
+    try:
+        waiting: list[dict] = list(jobs)
+        running: list[Any] = []
+        while waiting or running:
+            while waiting and len(running) < request.workers:
+                running.append(play_task.remote(waiting.pop(0)))
+            ready, running = ray.wait(running, num_returns=1)
+            for ref in ready:
+                store(ray.get(ref))
+    finally:
+        if owns_ray:
+            ray.shutdown()
+
+
+def tournament_table(url: str) -> list[dict[str, Any]]:
+    """Each tournament: kind, settings, games expected and stored, trajectory bytes."""
+    engine = open_store(url)
+    rows = []
+    with Session(engine) as session:
+        for t in session.scalars(select(Tournament).order_by(Tournament.id)):
+            stored, size = session.execute(
+                select(func.count(Game.id), func.coalesce(func.sum(Game.bytes), 0)).where(
+                    Game.tournament_id == t.id
+                )
+            ).one()
+            settings = list(
+                session.scalars(
+                    select(Game.setting)
+                    .where(Game.tournament_id == t.id)
+                    .distinct()
+                    .order_by(Game.setting)
+                )
+            )
+            rows.append(
+                {
+                    "id": t.id,
+                    "name": t.name,
+                    "sweep": t.sweep.name,
+                    "kind": t.kind,
+                    "env_id": t.env_id,
+                    "config": t.config,
+                    "settings": settings,
+                    "games_expected": t.games_expected,
+                    "games_stored": stored,
+                    "trajectory_bytes": int(size),
+                    "created": t.created.isoformat(),
+                }
+            )
+    engine.dispose()
+    return rows

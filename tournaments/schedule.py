@@ -1,0 +1,102 @@
+"""Tournament schedules: pure, deterministic enumerations of matches (no I/O).
+
+A match is one game between a player-0 agent and a player-1 agent, with its own seed
+derived from the tournament, the pairing and the game index. Agents are named by
+`AgentRef`s: a stored checkpoint's actor, or a scripted opponent by name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, order=True)
+class AgentRef:
+    """A player: `checkpoint:<id>` (a stored actor) or `scripted:<name>`."""
+
+    kind: str  # "checkpoint" or "scripted"
+    name: str  # checkpoint id, or the scripted opponent's name
+    setting: str = ""  # the sweep setting a checkpoint comes from
+    seed_index: int = -1
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind}:{self.name}"
+
+
+@dataclass(frozen=True)
+class TrainedAgent:
+    """The final actor pair of one finished run."""
+
+    checkpoint_id: int
+    setting: str
+    seed_index: int
+
+    def ref(self) -> AgentRef:
+        return AgentRef("checkpoint", str(self.checkpoint_id), self.setting, self.seed_index)
+
+
+@dataclass(frozen=True)
+class Match:
+    p0: AgentRef
+    p1: AgentRef
+    game_index: int
+    seed: int
+    setting: str  # the setting the match belongs to (for reports)
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        return (self.p0.label, self.p1.label, self.game_index)
+
+
+def match_seed(tournament: str, p0: AgentRef, p1: AgentRef, game_index: int) -> int:
+    text = f"{tournament}/{p0.label}/{p1.label}/{game_index}"
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little") & 0x7FFFFFFF
+
+
+def _games(tournament: str, p0: AgentRef, p1: AgentRef, games: int, setting: str) -> list[Match]:
+    return [Match(p0, p1, g, match_seed(tournament, p0, p1, g), setting) for g in range(games)]
+
+
+def cross_seed_round_robin(
+    tournament: str, agents: Sequence[TrainedAgent], games: int, settings: Sequence[str] = ()
+) -> list[Match]:
+    """Within each setting, every seed's player 0 against every seed's player 1."""
+    by_setting: dict[str, list[TrainedAgent]] = {}
+    for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
+        if not settings or agent.setting in settings:
+            by_setting.setdefault(agent.setting, []).append(agent)
+    out: list[Match] = []
+    for setting, members in by_setting.items():
+        for a in members:
+            for b in members:
+                out += _games(tournament, a.ref(), b.ref(), games, setting)
+    return out
+
+
+def heuristic_opponent(
+    tournament: str, agents: Sequence[TrainedAgent], opponent: str, role: int, games: int
+) -> list[Match]:
+    """Every trained agent, playing `role`, against the scripted `opponent`."""
+    scripted = AgentRef("scripted", opponent)
+    out: list[Match] = []
+    for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
+        ref = agent.ref()
+        p0, p1 = (ref, scripted) if role == 0 else (scripted, ref)
+        out += _games(tournament, p0, p1, games, agent.setting)
+    return out
+
+
+def cross_setting_matrix(
+    tournament: str, agents: Sequence[TrainedAgent], games: int
+) -> list[Match]:
+    """Every setting's player 0 against every other setting's player 1, seed by seed."""
+    ordered = sorted(agents, key=lambda a: (a.setting, a.seed_index))
+    out: list[Match] = []
+    for a in ordered:
+        for b in ordered:
+            if a.setting != b.setting and a.seed_index == b.seed_index:
+                out += _games(tournament, a.ref(), b.ref(), games, f"{a.setting} vs {b.setting}")
+    return out
