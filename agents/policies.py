@@ -33,7 +33,7 @@ class ActorPolicy:
         self.name = name
         self.device = torch.device(device)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         return self.actor(x).cpu().numpy()

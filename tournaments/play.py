@@ -75,69 +75,75 @@ def play_chunk(
     trajectory_dir: Path | None,
     root: Path | None,
 ) -> list[GameResult]:
-    """Play the games of one pairing together; `record[i]` keeps game i's trajectory."""
-    p0, p1 = matches[0].p0, matches[0].p1
-    assert all(m.p0 == p0 and m.p1 == p1 for m in matches), "one pairing per chunk"
+    """Play a chunk of games together; `record[i]` keeps game i's trajectory.
+
+    Per step, each trained agent acts once, on the rows of the running games it plays
+    in that role; each scripted player (one per game) acts on its own game's row.
+    """
     envs = [make(env_id, **env_options) for _ in matches]
     agents = envs[0].possible_agents
-    refs = (p0, p1)
-    per_game: list[list[Policy] | None] = [None, None]
-    shared: list[Policy | None] = [None, None]
-    for i, ref in enumerate(refs):
-        if ref.kind == "scripted":
-            space = envs[0].action_space(agents[i])
-            per_game[i] = [make_scripted(ref.name, env_id, space, m.seed * 2 + i) for m in matches]
-        else:
-            shared[i] = load(ref, i)
+    # For each role: {trained agent label: (policy, game indices)}, and scripted players.
+    trained: list[dict[str, tuple[Policy, list[int]]]] = [{}, {}]
+    scripted: list[dict[int, Policy]] = [{}, {}]
+    for g, m in enumerate(matches):
+        for i, ref in enumerate((m.p0, m.p1)):
+            if ref.kind == "scripted":
+                space = envs[0].action_space(agents[i])
+                scripted[i][g] = make_scripted(ref.name, env_id, space, m.seed * 2 + i)
+            elif ref.label in trained[i]:
+                trained[i][ref.label][1].append(g)
+            else:
+                trained[i][ref.label] = (load(ref, i), [g])
 
     n = len(matches)
-    obs = []
-    for env, m in zip(envs, matches, strict=True):
+    obs = [np.zeros((n, *envs[0].observation_space(a).shape), np.float32) for a in agents]
+    for g, (env, m) in enumerate(zip(envs, matches, strict=True)):
         o, _ = env.reset(seed=m.seed)
-        obs.append(o)
-    returns = np.zeros((n, 2))
-    lengths = np.zeros(n, dtype=int)
+        obs[0][g], obs[1][g] = o[agents[0]], o[agents[1]]
+    acts = [np.zeros((n, *envs[0].action_space(a).shape), np.float32) for a in agents]
+    returns = [[0.0, 0.0] for _ in range(n)]
+    lengths = [0] * n
     outcomes = ["ongoing"] * n
     traj: list[dict[str, list] | None] = [
         {"obs0": [], "obs1": [], "act0": [], "act1": [], "reward": [], "state": []} if r else None
         for r in record
     ]
+    a0, a1 = agents
     active = list(range(n))
+    running = np.ones(n, dtype=bool)
     while active:
-        actions = np.empty((2, n), dtype=object)
         for i in range(2):
-            batch = np.stack([obs[g][agents[i]] for g in active])
-            policy = shared[i]
-            if policy is not None:
-                acts = policy.act(batch)
-                for row, g in enumerate(active):
-                    actions[i, g] = acts[row]
-            else:
-                scripted = per_game[i]
-                assert scripted is not None
-                for row, g in enumerate(active):
-                    actions[i, g] = scripted[g].act(batch[row : row + 1])[0]
+            for policy, games in trained[i].values():
+                rows = [g for g in games if running[g]]
+                if rows:
+                    acts[i][rows] = policy.act(obs[i][rows])
+            for g, player in scripted[i].items():
+                if running[g]:
+                    acts[i][g] = player.act(obs[i][g : g + 1])[0]
         still = []
         for g in active:
             env = envs[g]
             t = traj[g]
+            act0, act1 = acts[0][g], acts[1][g]
             if t is not None:
                 t["state"].append(env.state())
-                t["obs0"].append(obs[g][agents[0]])
-                t["obs1"].append(obs[g][agents[1]])
-                t["act0"].append(actions[0, g])
-                t["act1"].append(actions[1, g])
-            o, rewards, terms, truncs, infos = env.step(
-                {agents[0]: actions[0, g], agents[1]: actions[1, g]}
-            )
-            returns[g] += (rewards[agents[0]], rewards[agents[1]])
+                t["obs0"].append(obs[0][g].copy())
+                t["obs1"].append(obs[1][g].copy())
+                t["act0"].append(act0.copy())
+                t["act1"].append(act1.copy())
+            o, rewards, terms, truncs, infos = env.step({a0: act0, a1: act1})
+            total = returns[g]
+            total[0] += rewards[a0]
+            total[1] += rewards[a1]
             lengths[g] += 1
             if t is not None:
-                t["reward"].append(rewards[agents[0]])
-            obs[g] = o
-            if terms[agents[0]] or truncs[agents[0]]:
-                outcomes[g] = infos[agents[0]].get("outcome", "draw")
+                t["reward"].append(rewards[a0])
+            if terms[a0] or truncs[a0]:
+                outcomes[g] = infos[a0].get("outcome", "draw")
+                running[g] = False
             else:
+                obs[0][g] = o[a0]
+                obs[1][g] = o[a1]
                 still.append(g)
         active = still
 
@@ -145,15 +151,15 @@ def play_chunk(
     for g, m in enumerate(matches):
         result = GameResult(
             m,
-            float(returns[g, 0]),
-            int(lengths[g]),
+            returns[g][0],
+            lengths[g],
             outcomes[g],
-            {agents[0]: float(returns[g, 0]), agents[1]: float(returns[g, 1])},
+            {a0: returns[g][0], a1: returns[g][1]},
         )
         t = traj[g]
         if t is not None and trajectory_dir is not None and root is not None:
             arrays = {k: np.asarray(np.stack(v), dtype=np.float32) for k, v in t.items()}
-            name = f"{_safe(p0.label)}__{_safe(p1.label)}__{m.game_index:05d}.npz"
+            name = f"{_safe(m.p0.label)}__{_safe(m.p1.label)}__{m.game_index:05d}.npz"
             path = trajectory_dir / name
             result.sha256 = write_trajectory(path, arrays)
             result.trajectory = str(path.relative_to(root))

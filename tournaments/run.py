@@ -148,11 +148,23 @@ def tournament_name(request: TournamentRequest) -> str:
     return f"{request.sweep}/{request.kind}/{hashlib.sha256(text.encode()).hexdigest()[:10]}"
 
 
-def chunks(matches: list[sched.Match]) -> list[list[sched.Match]]:
-    out: dict[tuple[str, str], list[sched.Match]] = {}
+def chunks(matches: list[sched.Match], max_games: int = 320) -> list[list[sched.Match]]:
+    """Whole pairings of one setting, in schedule order, up to `max_games` a chunk.
+
+    Chunks depend on the schedule alone, so a rerun replays exactly the same batches.
+    """
+    pairings: dict[tuple[str, str, str], list[sched.Match]] = {}
     for m in matches:
-        out.setdefault((m.p0.label, m.p1.label), []).append(m)
-    return list(out.values())
+        pairings.setdefault((m.setting, m.p0.label, m.p1.label), []).append(m)
+    out: list[list[sched.Match]] = []
+    last_setting = None
+    for (setting, _, _), games in pairings.items():
+        if out and setting == last_setting and len(out[-1]) + len(games) <= max_games:
+            out[-1] += games
+        else:
+            out.append(list(games))
+        last_setting = setting
+    return out
 
 
 def play_job(job: dict[str, Any]) -> list[dict[str, Any]]:
