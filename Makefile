@@ -16,14 +16,19 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job on the embedded defaults (local Ray, SQLite under $(ROOT)/): a small real
-# sweep of MADDPG and ST-MADDPG (both leaders) on cartpoles, then the table of its runs.
-# Rerunning it resumes: finished runs are skipped.
+# sweep of MADDPG and ST-MADDPG (both leaders) on cartpoles, a cross-seed round-robin
+# and a match against the scripted balancer, then the report (HTML and PDF).
+# Rerunning it resumes: finished runs and stored games are skipped.
 demo: $(STAMP)
 	$(BIN)/platform demo cartpoles --games 3
-	$(BIN)/platform sweep cartpoles --lambda 1 --seeds 2 --steps 3000 \
+	$(BIN)/platform sweep cartpoles --lambda 1 --seeds 3 --steps 5000 \
 	  --set warmup_steps=1000 --set checkpoint_every=1000 --set hidden=64,64 \
 	  --workers 2 --root $(ROOT) --name demo
 	$(BIN)/platform runs demo --root $(ROOT)
+	$(BIN)/platform tournament round-robin demo --games 20 --root $(ROOT)
+	$(BIN)/platform tournament heuristic demo --opponent balancer --role 0 --games 20 --root $(ROOT)
+	$(BIN)/platform tournament list --root $(ROOT)
+	$(BIN)/platform report demo --root $(ROOT) --out $(ROOT)/reports
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

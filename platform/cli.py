@@ -44,9 +44,10 @@ def root(
 
 
 def _register() -> None:
-    from stackarena.platform import cli_demo, cli_sweep, cli_tournament
+    from stackarena.platform import cli_demo, cli_report, cli_sweep, cli_tournament
 
     cli_demo.register(app)
+    cli_report.register(app)
     cli_sweep.register(app)
     cli_tournament.register(app)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import sqlite3
 import subprocess
@@ -14,46 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from stackarena.platform.grid import Grid
 from stackarena.platform.store import default_url
-from stackarena.platform.sweep import SweepRequest, run_sweep
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.play import checkpoint_loader, play_chunk
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> Path:
-    """A finished sweep: MADDPG and ST-MADDPG (leader 0), 2 seeds each, tiny runs."""
-    root = tmp_path_factory.mktemp("arena")
-    grid = Grid(
-        "CompetitiveCartpoles-v0",
-        ("maddpg", "st-maddpg"),
-        (0,),
-        (1.0,),
-        2,
-        300,
-        {
-            "warmup_steps": 100,
-            "update_after": 50,
-            "hidden": (16, 16),
-            "batch_size": 16,
-            "log_every": 100,
-            "checkpoint_every": 300,
-            "buffer_size": 5000,
-        },
-        {},
-    )
-    outcome = run_sweep(SweepRequest(grid, "tiny", root, default_url(root)), use_ray=False)
-    assert outcome.done == 4
-    return root
-
-
-def copy_root(src: Path, dst: Path) -> Path:
-    shutil.copytree(src, dst)
-    return dst
 
 
 def agents(n_settings: int = 2, seeds: int = 4) -> list[sched.TrainedAgent]:
@@ -76,8 +41,8 @@ def test_schedule_counts_seeds_and_order() -> None:
     assert len(cross) == 2 * 4 * 5  # s0 vs s1 and s1 vs s0, seed by seed
 
 
-def test_round_robin_stores_settings_x_seeds_x_seeds_x_games(trained: Path, tmp_path) -> None:
-    root = copy_root(trained, tmp_path / "a")
+def test_round_robin_stores_settings_x_seeds_x_seeds_x_games(copy_trained) -> None:
+    root = copy_trained("a")
     request = TournamentRequest(
         "tiny", "round-robin", root, default_url(root), games=3, trajectories="1"
     )
@@ -98,9 +63,9 @@ def test_round_robin_stores_settings_x_seeds_x_seeds_x_games(trained: Path, tmp_
                 assert t["state"].shape == (length, 10) and t["reward"].sum() == score
 
 
-def test_sigkill_mid_tournament_then_rerun_gives_the_uninterrupted_scores(trained, tmp_path):
-    straight = copy_root(trained, tmp_path / "straight")
-    killed = copy_root(trained, tmp_path / "killed")
+def test_sigkill_mid_tournament_then_rerun_gives_the_uninterrupted_scores(copy_trained):
+    straight = copy_trained("straight")
+    killed = copy_trained("killed")
     args = [
         "tournament",
         "round-robin",
@@ -189,8 +154,8 @@ def test_trained_and_scripted_players_are_interchangeable(trained: Path) -> None
         (["replay", "999", "--out", "x.png"], "no game 999"),
     ],
 )
-def test_bad_input_one_line_exit_2_nothing_written(trained, tmp_path, args, message) -> None:
-    root = copy_root(trained, tmp_path / "r")
+def test_bad_input_one_line_exit_2_nothing_written(copy_trained, tmp_path, args, message) -> None:
+    root = copy_trained("r")
     with sqlite3.connect(root / "arena.db") as c:
         before = (
             c.execute("select count(*) from tournaments").fetchone()[0]

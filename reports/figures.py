@@ -1,0 +1,65 @@
+"""The report's figures (matplotlib, Agg): each takes frames, returns a Figure."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+
+
+def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> Figure:
+    """Player scores per setting, as the paper's cartpoles figure: every game as a dot,
+    the box of the middle half, the mean (diamond) and the extremes labelled."""
+    settings = sorted(games["setting"].unique())
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(settings)), 4.2))
+    rng = np.random.default_rng(0)
+    for i, setting in enumerate(settings):
+        scores = sign * games.loc[games["setting"] == setting, "score"].to_numpy()
+        ax.boxplot(scores, positions=[i], widths=0.5, showfliers=False)
+        ax.scatter(i + rng.uniform(-0.18, 0.18, len(scores)), scores, s=6, alpha=0.35)
+        ax.scatter([i], [scores.mean()], marker="D", color="black", zorder=3)
+        ax.annotate(
+            f"mean {scores.mean():.1f}\n[{scores.min():.0f}, {scores.max():.0f}]",
+            (i, scores.max()),
+            textcoords="offset points",
+            xytext=(0, 6),
+            ha="center",
+            fontsize=7,
+        )
+    ax.axhline(0, color="grey", lw=0.6)
+    ax.set_xticks(range(len(settings)), settings, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("score of the trained player")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figure | None:
+    """Mean over a setting's runs of each metric against env steps (band: min–max)."""
+    rows = metrics[metrics["name"].isin(names)]
+    if rows.empty:
+        return None
+    names = [n for n in names if n in set(rows["name"])]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        part = rows[rows["name"] == name].copy()
+        if name == "episode/score":  # bin episode ends so runs align on a common grid
+            edges = np.linspace(0, part["step"].max(), 21)
+            part["step"] = edges[np.clip(np.digitize(part["step"], edges), 1, 20)].astype(int)
+        per_run = part.groupby(["setting", "run_id", "step"], as_index=False)["value"].mean()
+        for setting, frame in per_run.groupby("setting"):
+            stats = frame.groupby("step")["value"].agg(["mean", "min", "max"])
+            ax.plot(stats.index, stats["mean"], label=setting, lw=1.2)
+            ax.fill_between(stats.index, stats["min"], stats["max"], alpha=0.15)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("env steps")
+        if name in ("update/cg_residual", "update/critic_loss") and (part["value"] > 0).all():
+            ax.set_yscale("log")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig

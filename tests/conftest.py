@@ -1,0 +1,48 @@
+"""Shared fixtures: a small finished sweep to play tournaments and reports on."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from stackarena.platform.grid import Grid
+from stackarena.platform.store import default_url
+from stackarena.platform.sweep import SweepRequest, run_sweep
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory) -> Path:
+    """A finished sweep: MADDPG and ST-MADDPG (leader 0), 2 seeds each, tiny runs."""
+    root = tmp_path_factory.mktemp("arena")
+    grid = Grid(
+        "CompetitiveCartpoles-v0",
+        ("maddpg", "st-maddpg"),
+        (0,),
+        (1.0,),
+        2,
+        300,
+        {
+            "warmup_steps": 100,
+            "update_after": 50,
+            "hidden": (16, 16),
+            "batch_size": 16,
+            "log_every": 100,
+            "checkpoint_every": 300,
+            "buffer_size": 5000,
+        },
+        {},
+    )
+    outcome = run_sweep(SweepRequest(grid, "tiny", root, default_url(root)), use_ray=False)
+    assert outcome.done == 4
+    return root
+
+
+@pytest.fixture
+def copy_trained(trained: Path, tmp_path: Path):
+    """Make private copies of the trained run root (store and checkpoints) by name."""
+
+    def copy(name: str) -> Path:
+        return Path(shutil.copytree(trained, tmp_path / name))
+
+    return copy
