@@ -3,8 +3,9 @@
     python benchmarks/env_throughput.py [--steps 20000]
 
 CompetitiveCartpoles-v0 through the ParallelEnv API against Gymnasium's
-InvertedPendulum-v5 (one MuJoCo cartpole), random actions, one thread, measured in the
-same run. The last line is the ratio (goal ≥ 2.0: two players at twice Gymnasium's rate).
+InvertedPendulum-v5 (one MuJoCo cartpole; goal ≥ 2.0: two players at twice Gymnasium's
+rate), and HopperAdversary-v0 against Gymnasium's Hopper-v5 (goal ≥ 0.8), random
+actions, one thread, each pair measured in the same run. Ratios are printed last.
 """
 
 from __future__ import annotations
@@ -61,11 +62,18 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
 
-    ours = best_of(parallel_env_rate, args.repeats, "CompetitiveCartpoles-v0", args.steps)
-    ref = best_of(gymnasium_rate, args.repeats, "InvertedPendulum-v5", args.steps)
-    print(f"CompetitiveCartpoles-v0 (ParallelEnv): {ours:10.0f} steps/s")
-    print(f"InvertedPendulum-v5 (Gymnasium):       {ref:10.0f} steps/s")
-    print(f"ratio cartpoles/inverted-pendulum: {ours / ref:.2f}")
+    pairs = [
+        ("CompetitiveCartpoles-v0", "InvertedPendulum-v5"),
+        ("HopperAdversary-v0", "Hopper-v5"),
+    ]
+    ratios = []
+    for ours_id, ref_id in pairs:
+        ours = best_of(parallel_env_rate, args.repeats, ours_id, args.steps)
+        ref = best_of(gymnasium_rate, args.repeats, ref_id, args.steps)
+        print(f"{ours_id + ' (ParallelEnv):':38s} {ours:10.0f} steps/s")
+        print(f"{ref_id + ' (Gymnasium):':38s} {ref:10.0f} steps/s")
+        ratios.append(f"{ours_id}/{ref_id}: {ours / ref:.2f}")
+    print("ratios " + "  ".join(ratios))
 
 
 if __name__ == "__main__":

@@ -35,6 +35,12 @@ REGISTRY: dict[str, EnvSpec] = {
             "stackarena.envs.cartpoles:CompetitiveCartpolesEnv",
             "two cartpoles joined by a spring",
         ),
+        EnvSpec(
+            "HopperAdversary-v0",
+            "hopper",
+            "stackarena.envs.hopper:HopperAdversaryEnv",
+            "Gymnasium's hopper against an adversarial force on its foot",
+        ),
     ]
 }
 
