@@ -93,6 +93,7 @@ CONFIG_FIELDS = {f.name for f in fields(MADDPGConfig)}
 # The paper's settings per game (SPEC §1); everything else is the dataclass default.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "CompetitiveCartpoles-v0": {"lr": 1e-3, "lam": 1.0},
+    "HopperAdversary-v0": {"lr": 8e-5, "lam": 5000.0},
 }
 
 

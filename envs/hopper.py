@@ -129,7 +129,7 @@ class HopperAdversaryEnv(MujocoParallelEnv):
         done = not healthy or self.steps >= self.max_steps
         if done:
             outcome = "adversary" if not healthy else "draw"
-        infos = {
+        infos: dict[str, dict[str, Any]] = {
             "hopper": {"outcome": outcome, "reward_terms": terms, "x_velocity": x_velocity},
             "adversary": {"outcome": outcome, "reward_terms": {k: -v for k, v in terms.items()}},
         }

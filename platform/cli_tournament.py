@@ -122,6 +122,33 @@ def heuristic(
     )
 
 
+@tournament_app.command("disturbance")
+def disturbance(
+    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
+    forces: Annotated[str, typer.Option(help="Disturbance strengths in N, comma-separated.")],
+    trials: Annotated[int, typer.Option(help="Trials per agent and strength.")] = 100,
+    max_steps: Annotated[int, typer.Option(help="Steps per trial (the paper: 3000).")] = 3000,
+    setting: Settings = None,
+    trajectories: Trajectories = "none",
+    workers: Workers = 2,
+    address: Address = None,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Every trained player 0 against i.i.d. uniform random forces in [−F, F]² per step,
+    for each strength F (the hopper's robustness evaluation)."""
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.grid import parse_number_list
+
+    try:
+        strengths = tuple(parse_number_list(forces, "--forces"))
+    except GridError as error:
+        raise UsageError(str(error)) from None
+    _run("disturbance", sweep, root, db, games=trials, forces=strengths, max_steps=max_steps,
+         settings=tuple(setting or ()), trajectories=trajectories, workers=workers,
+         address=address)  # fmt: skip
+
+
 @tournament_app.command("cross-setting")
 def cross_setting(
     sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],

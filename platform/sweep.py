@@ -84,8 +84,14 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
             report("progress", {"key": job["key"], "step": step})
 
     def on_checkpoint(step: int, path: Path, sha256: str) -> int:
-        record = {"key": job["key"], "step": step, "path": str(path.relative_to(root)),
-                  "sha256": sha256, "metrics": list(pending)}  # fmt: skip
+        record = {
+            "key": job["key"],
+            "step": step,
+            "path": str(path.relative_to(root)),
+            "sha256": sha256,
+            "metrics": list(pending),
+            "roles": list(env.possible_agents),
+        }
         pending.clear()
         confirmed = report("checkpoint", record)
         return (job["resume_step"] or 0) if confirmed is None else confirmed
@@ -152,7 +158,7 @@ class Driver:
             run = session.get_one(Run, run_id)
             session.add(
                 Checkpoint(run_id=run_id, step=record["step"], path=record["path"],
-                           sha256=record["sha256"], roles=["player_0", "player_1"])
+                           sha256=record["sha256"], roles=record["roles"])
             )  # fmt: skip
             session.add_all(
                 Metric(run_id=run_id, step=s, name=n, value=v) for s, n, v in record["metrics"]

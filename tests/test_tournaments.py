@@ -179,3 +179,48 @@ def test_bad_input_one_line_exit_2_nothing_written(copy_trained, tmp_path, args,
     )
     assert missing.returncode == 2 and "no store" in missing.stderr
     assert not (tmp_path / "none").exists()
+
+
+def test_disturbance_evaluation_on_the_hopper(tmp_path: Path) -> None:
+    from stackarena.platform.grid import Grid
+    from stackarena.platform.sweep import SweepRequest, run_sweep
+
+    root = tmp_path / "arena"
+    grid = Grid(
+        "HopperAdversary-v0",
+        ("maddpg",),
+        (0,),
+        (1.0,),
+        2,
+        200,
+        {
+            "warmup_steps": 100,
+            "update_after": 50,
+            "hidden": (16, 16),
+            "batch_size": 16,
+            "log_every": 100,
+            "checkpoint_every": 200,
+            "buffer_size": 5000,
+        },
+        {},
+    )
+    assert run_sweep(SweepRequest(grid, "hop", root, default_url(root)), use_ray=False).done == 2
+    request = TournamentRequest(
+        "hop",
+        "disturbance",
+        root,
+        default_url(root),
+        games=3,
+        forces=(0.0, 10.0),
+        max_steps=50,
+        trajectories="none",
+    )
+    outcome = run_tournament(request, use_ray=False)
+    assert (outcome.expected, outcome.played) == (2 * 2 * 3, 12)
+    with sqlite3.connect(root / "arena.db") as c:
+        rows = c.execute("select p1, stats, length from games").fetchall()
+    assert {p1 for p1, _, _ in rows} == {"scripted:random@0N", "scripted:random@10N"}
+    assert all(0 < length <= 50 for _, _, length in rows)
+    assert {json.loads(s)["max_force"] for _, s, _ in rows} == {0.0, 10.0}
+    again = run_tournament(request, use_ray=False)
+    assert again.played == 0

@@ -80,7 +80,7 @@ def play_chunk(
     Per step, each trained agent acts once, on the rows of the running games it plays
     in that role; each scripted player (one per game) acts on its own game's row.
     """
-    envs = [make(env_id, **env_options) for _ in matches]
+    envs = [make(env_id, **{**env_options, **dict(m.env_options)}) for m in matches]
     agents = envs[0].possible_agents
     # For each role: {trained agent label: (policy, game indices)}, and scripted players.
     trained: list[dict[str, tuple[Policy, list[int]]]] = [{}, {}]
@@ -155,11 +155,12 @@ def play_chunk(
             lengths[g],
             outcomes[g],
             {a0: returns[g][0], a1: returns[g][1]},
+            dict(m.env_options),
         )
         t = traj[g]
         if t is not None and trajectory_dir is not None and root is not None:
             arrays = {k: np.asarray(np.stack(v), dtype=np.float32) for k, v in t.items()}
-            name = f"{_safe(m.p0.label)}__{_safe(m.p1.label)}__{m.game_index:05d}.npz"
+            name = f"{_safe(m.p0.label)}__{_safe(m.p1_label)}__{m.game_index:05d}.npz"
             path = trajectory_dir / name
             result.sha256 = write_trajectory(path, arrays)
             result.trajectory = str(path.relative_to(root))

@@ -24,7 +24,7 @@ from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, 
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
 
-KINDS = ("round-robin", "heuristic", "cross-setting")
+KINDS = ("round-robin", "heuristic", "disturbance", "cross-setting")
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,8 @@ class TournamentRequest:
     opponent: str | None = None
     role: int = 0
     trajectories: str = "1"  # "all", "none" or N: the first N games of each pairing
+    forces: tuple[float, ...] = ()  # disturbance strengths (N)
+    max_steps: int = 3000  # episode length of a disturbance trial
     workers: int = 2
     address: str | None = None
     device: str = "cpu"
@@ -52,6 +54,8 @@ class TournamentRequest:
             "settings": sorted(self.settings),
             "opponent": self.opponent,
             "role": self.role,
+            "forces": list(self.forces),
+            "max_steps": self.max_steps,
         }
 
 
@@ -133,6 +137,19 @@ def plan(request: TournamentRequest, session: Session) -> tuple[Sweep, list[sche
         matches = sched.heuristic_opponent(
             name, chosen, request.opponent, request.role, request.games
         )
+    elif request.kind == "disturbance":
+        if not request.forces:
+            raise GridError("--forces: give at least one strength, e.g. --forces 0,0.1,10")
+        if request.max_steps < 1:
+            raise GridError(f"--max-steps must be ≥ 1, got {request.max_steps}")
+        try:
+            from stackarena.envs import make
+
+            make(sweep.env_id, max_force=max(request.forces), max_steps=request.max_steps)
+        except TypeError:
+            raise GridError(f"{sweep.env_id} has no disturbance force (try the hopper)") from None
+        chosen = [a for a in agents if not request.settings or a.setting in request.settings]
+        matches = sched.disturbance(name, chosen, request.forces, request.games, request.max_steps)
     else:
         matches = sched.cross_setting_matrix(name, agents, request.games)
     return sweep, matches, files
@@ -153,17 +170,18 @@ def chunks(matches: list[sched.Match], max_games: int = 320) -> list[list[sched.
 
     Chunks depend on the schedule alone, so a rerun replays exactly the same batches.
     """
-    pairings: dict[tuple[str, str, str], list[sched.Match]] = {}
+    pairings: dict[tuple, list[sched.Match]] = {}
     for m in matches:
-        pairings.setdefault((m.setting, m.p0.label, m.p1.label), []).append(m)
+        pairings.setdefault((m.setting, m.env_options, m.p0.label, m.p1_label), []).append(m)
     out: list[list[sched.Match]] = []
-    last_setting = None
-    for (setting, _, _), games in pairings.items():
-        if out and setting == last_setting and len(out[-1]) + len(games) <= max_games:
+    last_group = None
+    for (setting, options, _, _), games in pairings.items():
+        group = (setting, options)
+        if out and group == last_group and len(out[-1]) + len(games) <= max_games:
             out[-1] += games
         else:
             out.append(list(games))
-        last_setting = setting
+        last_group = group
     return out
 
 
@@ -190,7 +208,7 @@ def _result_dict(r: GameResult) -> dict[str, Any]:
     m = r.match
     return {
         "p0": m.p0.label,
-        "p1": m.p1.label,
+        "p1": m.p1_label,
         "setting": m.setting,
         "game_index": m.game_index,
         "seed": m.seed,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True, order=True)
@@ -45,10 +46,17 @@ class Match:
     game_index: int
     seed: int
     setting: str  # the setting the match belongs to (for reports)
+    env_options: tuple[tuple[str, Any], ...] = ()  # game arguments of this match alone
 
     @property
     def key(self) -> tuple[str, str, int]:
-        return (self.p0.label, self.p1.label, self.game_index)
+        """Unique within a tournament (a disturbance level names its opponent)."""
+        return (self.p0.label, self.p1_label, self.game_index)
+
+    @property
+    def p1_label(self) -> str:
+        force = dict(self.env_options).get("max_force")
+        return self.p1.label if force is None else f"{self.p1.label}@{force:g}N"
 
 
 def match_seed(tournament: str, p0: AgentRef, p1: AgentRef, game_index: int) -> int:
@@ -86,6 +94,26 @@ def heuristic_opponent(
         ref = agent.ref()
         p0, p1 = (ref, scripted) if role == 0 else (scripted, ref)
         out += _games(tournament, p0, p1, games, agent.setting)
+    return out
+
+
+def disturbance(
+    tournament: str,
+    agents: Sequence[TrainedAgent],
+    forces: Sequence[float],
+    trials: int,
+    max_steps: int,
+) -> list[Match]:
+    """Every trained player 0 against i.i.d. uniform random forces of each strength."""
+    scripted = AgentRef("scripted", "random")
+    out: list[Match] = []
+    for force in forces:
+        options = (("max_force", float(force)), ("max_steps", int(max_steps)))
+        for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
+            ref = agent.ref()
+            for g in range(trials):
+                seed = match_seed(f"{tournament}/{force:g}", ref, scripted, g)
+                out.append(Match(ref, scripted, g, seed, agent.setting, options))
     return out
 
 
