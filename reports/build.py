@@ -90,6 +90,13 @@ def tournament_section(t: TournamentData, unit: str) -> Section:
     games = t.games.assign(score=sign * t.games["score"])
     who = "player 1's" if role == 1 else "player 0's"
     section.notes.append(f"Scores are the trained agents' ({who} return; zero-sum).")
+    levels: dict[str, float] = {}
+    if t.kind == "disturbance":  # one group per setting and strength, as the paper's table
+        force = games["stats"].map(lambda s: float(_json_dict(s).get("max_force", 0.0)))
+        games["setting"] = games["setting"] + force.map(lambda f: f" @ {f:g} N")
+        levels = dict(zip(games["setting"], force, strict=True))
+        section.tables.append(("Score per strength, mean ± std (the paper's layout)",
+                               disturbance_layout(games, force), t.query))  # fmt: skip
     summary = pd.DataFrame(
         [{"setting": s, **summarize(g["score"].to_numpy())} for s, g in games.groupby("setting")]
     )
@@ -102,7 +109,13 @@ def tournament_section(t: TournamentData, unit: str) -> Section:
         units = games
         unit_note = "per game, as the paper (games of one agent are not independent)"
     groups = {s: g["score"].to_numpy() for s, g in units.groupby("setting")}
-    tests = u_table(groups, comparisons(sorted(groups)))
+    if levels:  # compare settings at the same strength only
+        pairs = [p for f in sorted(set(levels.values()))
+                 for p in comparisons(sorted(s for s in groups if levels[s] == f),
+                                      baseline=f"maddpg @ {f:g} N")]  # fmt: skip
+    else:
+        pairs = comparisons(sorted(groups))
+    tests = u_table(groups, pairs)
     if tests:
         frame = pd.DataFrame(
             [
@@ -148,6 +161,24 @@ def tournament_section(t: TournamentData, unit: str) -> Section:
         )
     )
     return section
+
+
+def _json_dict(value: object) -> dict:
+    import json
+
+    return json.loads(value) if isinstance(value, str) else dict(value or {})  # type: ignore[call-overload]
+
+
+def disturbance_layout(games: pd.DataFrame, force: pd.Series) -> pd.DataFrame:
+    """Rows: settings; columns: strengths; cells: mean ± std of the trained player's score."""
+    base = games["setting"].str.replace(r" @ .* N$", "", regex=True)
+    frame = pd.DataFrame({"setting": base, "force": force, "score": games["score"]})
+    cells = frame.groupby(["setting", "force"])["score"].agg(["mean", "std"]).reset_index()
+    cells["cell"] = [f"{m:.1f} ± {0.0 if np.isnan(s) else s:.1f}" for m, s in
+                     zip(cells["mean"], cells["std"], strict=True)]  # fmt: skip
+    table = cells.pivot(index="setting", columns="force", values="cell")
+    table.columns = [f"{f:g} N" for f in table.columns]
+    return table.reset_index()
 
 
 def build(data: ReportData, unit: str = "game") -> list[Section]:

@@ -27,7 +27,7 @@ TOURNAMENTS_SQL = (
     "WHERE sweep_id = :sweep_id ORDER BY id"
 )
 GAMES_SQL = (
-    "SELECT id, p0, p1, setting, game_index, score, length, outcome FROM games "
+    "SELECT id, p0, p1, setting, game_index, score, length, outcome, stats FROM games "
     "WHERE tournament_id = :tournament_id ORDER BY id"
 )
 

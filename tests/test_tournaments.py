@@ -224,3 +224,14 @@ def test_disturbance_evaluation_on_the_hopper(tmp_path: Path) -> None:
     assert {json.loads(s)["max_force"] for _, s, _ in rows} == {0.0, 10.0}
     again = run_tournament(request, use_ray=False)
     assert again.played == 0
+    from stackarena.platform.store import open_store
+    from stackarena.reports.build import build
+    from stackarena.reports.data import load
+
+    engine = open_store(default_url(root))
+    sections = build(load(engine, "hop"))
+    engine.dispose()
+    (section,) = [s for s in sections if s.title.startswith("Tournament")]
+    caption, layout, _ = section.tables[0]
+    assert "paper's layout" in caption and list(layout.columns) == ["setting", "0 N", "10 N"]
+    assert list(layout["setting"]) == ["maddpg"]
