@@ -202,3 +202,26 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
         ckpt_n = c.execute(ckpt_query, {"s": sweep_id})
         assert (runs_n.scalar(), ckpt_n.scalar()) == (2, 4)
     engine.dispose()
+
+
+def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
+    ray_cli = Path(sys.executable).with_name("ray")
+    port = "6388"
+    started = subprocess.run([str(ray_cli), "start", "--head", "--node-ip-address=127.0.0.1",
+                              f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                              "--disable-usage-stats"], capture_output=True, text=True,
+                             timeout=120)  # fmt: skip
+    assert started.returncode == 0, started.stderr
+    try:
+        root = tmp_path / "arena"
+        done = cli("sweep", "cartpoles", "--algo", "maddpg", "--seeds", "2", "--steps", "200",
+                   "--set", "checkpoint_every=200", *TINY, "--root", str(root),
+                   "--address", f"127.0.0.1:{port}")  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert "2 runs trained" in done.stdout
+        status = subprocess.run([str(ray_cli), "status", f"--address=127.0.0.1:{port}"],
+                                capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert status.returncode == 0  # the cluster outlives the sweep that joined it
+        assert counts(root / "arena.db")["checkpoints"] == 2
+    finally:
+        subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=120)
