@@ -94,6 +94,7 @@ CONFIG_FIELDS = {f.name for f in fields(MADDPGConfig)}
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     "CompetitiveCartpoles-v0": {"lr": 1e-3, "lam": 1.0},
     "HopperAdversary-v0": {"lr": 8e-5, "lam": 5000.0},
+    "Fencing-v0": {"lr": 8e-5, "batch_size": 1024, "lam": 500.0},  # co-evolution settings
 }
 
 

@@ -33,7 +33,21 @@ SCRIPTED: dict[str, tuple[Factory, tuple[str, ...]]] = {
     "random": (lambda space, seed: RandomPolicy(space, seed), ()),
     "zero": (lambda space, seed: ZeroPolicy(space), ()),
     "balancer": (lambda space, seed: CartpoleBalancer(space), ("CompetitiveCartpoles-v0",)),
+    "heuristic-protector": (
+        lambda space, seed: _fencing().HeuristicProtector(seed),
+        ("Fencing-v0",),
+    ),
+    "straight-in-attacker": (
+        lambda space, seed: _fencing().StraightInAttacker(seed),
+        ("Fencing-v0",),
+    ),
 }
+
+
+def _fencing():  # imported when first asked for: it loads a MuJoCo model per player
+    from stackarena.agents import fencing_players
+
+    return fencing_players
 
 
 def scripted_names(env_id: str) -> list[str]:

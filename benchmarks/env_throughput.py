@@ -5,7 +5,9 @@
 CompetitiveCartpoles-v0 through the ParallelEnv API against Gymnasium's
 InvertedPendulum-v5 (one MuJoCo cartpole; goal ≥ 2.0: two players at twice Gymnasium's
 rate), and HopperAdversary-v0 against Gymnasium's Hopper-v5 (goal ≥ 0.8), random
-actions, one thread, each pair measured in the same run. Ratios are printed last.
+actions, one thread, each pair measured in the same run. Fencing-v0 is timed beside
+raw `mujoco.mj_step` on its own model: the API's share of the step time (goal ≤ 30%).
+Ratios are printed last.
 """
 
 from __future__ import annotations
@@ -52,6 +54,23 @@ def gymnasium_rate(env_id: str, steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def raw_mujoco_rate(name: str, steps: int, seed: int = 0) -> float:
+    """The game's own physics alone: random controls, `frame_skip` mj_steps per step."""
+    import mujoco
+
+    env = make(name)
+    env.reset(seed=seed)
+    model, data = env.model, env.data
+    rng = np.random.default_rng(seed)
+    low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    controls = rng.uniform(low, high, (steps, model.nu))
+    start = time.perf_counter()
+    for t in range(steps):
+        data.ctrl[:] = controls[t]
+        mujoco.mj_step(model, data, nstep=env.frame_skip)
+    return steps / (time.perf_counter() - start)
+
+
 def best_of(fn, repeats: int, *args) -> float:
     return max(fn(*args) for _ in range(repeats))
 
@@ -73,7 +92,12 @@ def main() -> None:
         print(f"{ours_id + ' (ParallelEnv):':38s} {ours:10.0f} steps/s")
         print(f"{ref_id + ' (Gymnasium):':38s} {ref:10.0f} steps/s")
         ratios.append(f"{ours_id}/{ref_id}: {ours / ref:.2f}")
-    print("ratios " + "  ".join(ratios))
+    fencing = best_of(parallel_env_rate, args.repeats, "Fencing-v0", args.steps // 4)
+    raw = best_of(raw_mujoco_rate, args.repeats, "Fencing-v0", args.steps // 4)
+    print(f"{'Fencing-v0 (ParallelEnv):':38s} {fencing:10.0f} steps/s")
+    print(f"{'Fencing-v0 (raw mj_step):':38s} {raw:10.0f} steps/s")
+    overhead = 1.0 - fencing / raw
+    print("ratios " + "  ".join(ratios) + f"  Fencing-v0 API share of step time: {overhead:.0%}")
 
 
 if __name__ == "__main__":

@@ -41,6 +41,12 @@ REGISTRY: dict[str, EnvSpec] = {
             "stackarena.envs.hopper:HopperAdversaryEnv",
             "Gymnasium's hopper against an adversarial force on its foot",
         ),
+        EnvSpec(
+            "Fencing-v0",
+            "fencing",
+            "stackarena.envs.fencing:FencingEnv",
+            "two 7-DoF arms with bats around a target sphere",
+        ),
     ]
 }
 

@@ -1,0 +1,214 @@
+"""Fencing-v0: an attacker's bat against a protector's, around a target sphere."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from stackarena.envs._mujoco import MujocoParallelEnv, load_model, name_id
+
+AGENTS = ["protector", "attacker"]
+JOINTS = ("shoulder_pan", "shoulder_lift", "upper_arm_roll", "elbow_flex", "forearm_roll",
+          "wrist_flex", "wrist_roll")  # fmt: skip
+TARGET = "target"
+REST_POSE = np.array([0.6, -0.4, 0.0, -1.5, 0.0, 0.4, 0.0])  # bat raised, aside, out of the target
+OBS_DIM = 7 * 4 + 6 * 2 + 1
+
+
+def segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from `point` to the segment from a to b."""
+    ab = b - a
+    t = float(np.clip(np.dot(point - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+    return float(np.linalg.norm(a + t * ab - point))
+
+
+class FencingEnv(MujocoParallelEnv):
+    """
+    ## Description
+    The paper's fencing game (after Yang et al. 2021): two 7-DoF arms with PR2-like
+    kinematics, each holding a 0.7 m bat, face each other across a spherical target
+    area. The attacker scores by holding its bat in the target without touching the
+    protector's bat; the protector scores by touching it there.
+
+    ## Agents
+    `protector` (player index 0) and `attacker` (index 1). LA0 = protector leads,
+    LA1 = attacker leads. The game's score is the attacker's; the stored score of a
+    game is player 0's return, the protector's, which is its negative.
+
+    ## Action Space
+    `Box(-1, 1, (7,), float32)` per arm: joint position deltas as a fraction of
+    `max_delta` rad per step, added to the targets of the arm's PD servos.
+
+    ## Observation Space
+    `Box(-inf, inf, (41,), float32)`: own joint angles and velocities (7 + 7), the
+    opponent's (7 + 7), own bat base and tip (3 + 3), the opponent's (3 + 3), positions
+    relative to the target's centre, and how long the protector's bat has stayed in the
+    target (consecutive steps / camp_limit). `state()` is the protector's observation.
+
+    ## Rewards
+    Each step (Algorithm 2 of the paper): if the attacker's bat is in the target, the
+    attacker scores −10 when it touches the protector's bat, else +1; if the protector's
+    bat has been in the target for more than `camp_limit` (200) consecutive steps, the
+    attacker scores +10. The protector's reward is the negative. `infos` carry the terms
+    and `attacks`, the number of entries of the attacker's bat into the target (the
+    paper's aggressiveness).
+
+    ## Starting State
+    Both arms in the rest pose (bat raised, outside the target) with joint angles
+    perturbed by U(−`reset_noise`, `reset_noise`), at rest.
+
+    ## Episode End
+    Truncated after `max_steps` (1000 steps of 0.01 s); never terminated.
+
+    ## Arguments
+    `max_delta` (0.05 rad), `target_radius` (0.25 m), `camp_limit` (200),
+    `reset_noise` (0.05), `max_steps` (1000), `frame_skip` (5 physics steps of 2 ms).
+
+    ## Version History
+    v0: initial version.
+    """
+
+    env_id = "Fencing-v0"
+    possible_agents = AGENTS
+
+    def __init__(
+        self,
+        max_delta: float = 0.05,
+        target_radius: float = 0.25,
+        camp_limit: int = 200,
+        reset_noise: float = 0.05,
+        max_steps: int = 1000,
+        frame_skip: int = 5,
+    ) -> None:
+        for name, value in [("max_delta", max_delta), ("target_radius", target_radius)]:
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if camp_limit < 0:
+            raise ValueError(f"camp_limit must be ≥ 0, got {camp_limit}")
+        super().__init__(load_model("fencing.xml"), frame_skip=frame_skip, max_steps=max_steps)
+        m = self.model
+        self.max_delta, self.target_radius = max_delta, target_radius
+        self.camp_limit, self.reset_noise = camp_limit, reset_noise
+        self.qpos_index = {
+            r: np.array([m.jnt_qposadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")]
+                         for j in JOINTS]) for r in AGENTS
+        }  # fmt: skip
+        self.dof_index = {
+            r: np.array([m.jnt_dofadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")]
+                         for j in JOINTS]) for r in AGENTS
+        }  # fmt: skip
+        self.servo_index = {
+            r: np.array(
+                [name_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{r}_{j}_servo") for j in JOINTS]
+            )
+            for r in AGENTS
+        }
+        site = lambda n: name_id(m, mujoco.mjtObj.mjOBJ_SITE, n)  # noqa: E731
+        self.bat_sites = {r: (site(f"{r}_bat_base"), site(f"{r}_bat_tip")) for r in AGENTS}
+        self.bat_geoms = {r: name_id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{r}_bat") for r in AGENTS}
+        self.target = m.site_pos[site(TARGET)].copy()
+        self.bat_length = float(np.linalg.norm(
+            m.site_pos[self.bat_sites["protector"][1]] - m.site_pos[self.bat_sites["protector"][0]]
+        ))  # fmt: skip
+        self.ranges = {r: m.jnt_range[[m.dof_jntid[d] for d in self.dof_index[r]]] for r in AGENTS}
+        obs_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self._observation_spaces = {a: obs_space for a in AGENTS}
+        self._action_spaces = {a: spaces.Box(-1.0, 1.0, (7,), np.float32) for a in AGENTS}
+        self.state_space = obs_space
+        self._camp = 0
+        self._attacks = 0
+        self._attacker_in = False
+
+    # Geometry -------------------------------------------------------------------------
+    def bat(self, role: str) -> tuple[np.ndarray, np.ndarray]:
+        base, tip = self.bat_sites[role]
+        return self.data.site_xpos[base].copy(), self.data.site_xpos[tip].copy()
+
+    def bat_in_target(self, role: str) -> bool:
+        return segment_distance(self.target, *self.bat(role)) < self.target_radius
+
+    def bats_touch(self) -> bool:
+        p, a = self.bat_geoms["protector"], self.bat_geoms["attacker"]
+        for i in range(self.data.ncon):
+            c = self.data.contact[i]
+            if {c.geom1, c.geom2} == {p, a}:
+                return True
+        return False
+
+    def set_arm(self, role: str, angles: np.ndarray) -> None:
+        """Put an arm at `angles`, at rest, its servos holding there (for scripted scenes).
+
+        The game sees the move at the next step: a bat put into the target is an entry."""
+        self.data.qpos[self.qpos_index[role]] = angles
+        self.data.qvel[self.dof_index[role]] = 0.0
+        self.data.ctrl[self.servo_index[role]] = angles
+        mujoco.mj_forward(self.model, self.data)
+
+    # Hooks ----------------------------------------------------------------------------
+    def reset_model(self) -> None:
+        rng = self.np_random
+        for role in AGENTS:
+            angles = REST_POSE + rng.uniform(-self.reset_noise, self.reset_noise, 7)
+            self.data.qpos[self.qpos_index[role]] = angles
+            self.data.ctrl[self.servo_index[role]] = angles
+        self._camp, self._attacks = 0, 0
+        mujoco.mj_forward(self.model, self.data)
+        self._attacker_in = self.bat_in_target("attacker")
+
+    def _apply_actions(self, actions: list[np.ndarray]) -> None:
+        ctrl = self.data.ctrl
+        for role, action in zip(AGENTS, actions, strict=True):
+            servos = self.servo_index[role]
+            low, high = self.ranges[role][:, 0], self.ranges[role][:, 1]
+            step = np.clip(action, -1.0, 1.0) * self.max_delta
+            ctrl[servos] = np.clip(ctrl[servos] + step, low, high)
+
+    def _obs_of(self, role: str) -> np.ndarray:
+        other = AGENTS[1 - AGENTS.index(role)]
+        q, d = self.data.qpos, self.data.qvel
+        own_bat, opp_bat = self.bat(role), self.bat(other)
+        return np.concatenate((
+            q[self.qpos_index[role]], d[self.dof_index[role]],
+            q[self.qpos_index[other]], d[self.dof_index[other]],
+            own_bat[0] - self.target, own_bat[1] - self.target,
+            opp_bat[0] - self.target, opp_bat[1] - self.target,
+            [self._camp / max(self.camp_limit, 1)],
+        )).astype(np.float32)  # fmt: skip
+
+    def state(self) -> np.ndarray:
+        return self._obs_of("protector")
+
+    def _get_obs(self) -> dict[str, np.ndarray]:
+        return {role: self._obs_of(role) for role in AGENTS}
+
+    def _after_step(self) -> tuple[dict[str, float], bool, dict[str, dict[str, Any]]]:
+        attacker_in = self.bat_in_target("attacker")
+        if attacker_in and not self._attacker_in:
+            self._attacks += 1
+        self._attacker_in = attacker_in
+        touch = self.bats_touch()
+        hit = 1.0 if attacker_in and not touch else 0.0
+        parried = -10.0 if attacker_in and touch else 0.0
+        self._camp = self._camp + 1 if self.bat_in_target("protector") else 0
+        camping = 10.0 if self._camp > self.camp_limit else 0.0
+        score = hit + parried + camping
+        terms = {"attack": hit, "parried": parried, "camping": camping}
+        info = {"reward_terms": terms, "attacks": self._attacks, "touch": touch,
+                "outcome": "ongoing"}  # fmt: skip
+        if self.steps >= self.max_steps:
+            info["outcome"] = "draw"
+        infos = {
+            "protector": {**info, "reward_terms": {k: -v for k, v in terms.items()}},
+            "attacker": dict(info),
+        }
+        return {"protector": -score, "attacker": score}, False, infos
+
+    def _game_state(self) -> dict[str, Any]:
+        return {"camp": self._camp, "attacks": self._attacks, "attacker_in": self._attacker_in}
+
+    def _set_game_state(self, state: dict[str, Any]) -> None:
+        self._camp = int(state["camp"])
+        self._attacks = int(state["attacks"])
+        self._attacker_in = bool(state["attacker_in"])
