@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import mujoco
@@ -19,9 +20,16 @@ OBS_DIM = 7 * 4 + 6 * 2 + 1
 
 def segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     """Distance from `point` to the segment from a to b."""
-    ab = b - a
-    t = float(np.clip(np.dot(point - a, ab) / np.dot(ab, ab), 0.0, 1.0))
-    return float(np.linalg.norm(a + t * ab - point))
+    return _distance_to_origin(*(np.asarray(a) - point).tolist(), *(np.asarray(b) - point).tolist())
+
+
+def _distance_to_origin(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> float:
+    """Distance from the origin to the segment a–b, in plain floats (a per-step hot path)."""
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    length2 = dx * dx + dy * dy + dz * dz
+    t = 0.0 if length2 == 0 else min(1.0, max(0.0, -(ax * dx + ay * dy + az * dz) / length2))
+    px, py, pz = ax + t * dx, ay + t * dy, az + t * dz
+    return math.sqrt(px * px + py * py + pz * pz)
 
 
 class FencingEnv(MujocoParallelEnv):
@@ -113,6 +121,16 @@ class FencingEnv(MujocoParallelEnv):
             m.site_pos[self.bat_sites["protector"][1]] - m.site_pos[self.bat_sites["protector"][0]]
         ))  # fmt: skip
         self.ranges = {r: m.jnt_range[[m.dof_jntid[d] for d in self.dof_index[r]]] for r in AGENTS}
+        # Hot-path gathers: both arms' joints, the four bat ends, the servo bounds.
+        self._q_all = np.concatenate([self.qpos_index[r] for r in AGENTS])
+        self._d_all = np.concatenate([self.dof_index[r] for r in AGENTS])
+        self._servos_all = np.concatenate([self.servo_index[r] for r in AGENTS])
+        self._sites_all = np.array([i for r in AGENTS for i in self.bat_sites[r]])
+        self._low = np.concatenate([self.ranges[r][:, 0] for r in AGENTS])
+        self._high = np.concatenate([self.ranges[r][:, 1] for r in AGENTS])
+        # The attacker's observation is the protector's with the two arms' parts swapped.
+        own, opp = list(range(0, 14)), list(range(14, 28))
+        self._swap = np.array(opp + own + list(range(34, 40)) + list(range(28, 34)) + [40])
         obs_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self._observation_spaces = {a: obs_space for a in AGENTS}
         self._action_spaces = {a: spaces.Box(-1.0, 1.0, (7,), np.float32) for a in AGENTS}
@@ -129,13 +147,18 @@ class FencingEnv(MujocoParallelEnv):
     def bat_in_target(self, role: str) -> bool:
         return segment_distance(self.target, *self.bat(role)) < self.target_radius
 
+    def _bats_in_target(self) -> tuple[bool, bool]:
+        ends = (self.data.site_xpos[self._sites_all] - self.target).tolist()
+        r = self.target_radius
+        protector = _distance_to_origin(*ends[0], *ends[1]) < r
+        return protector, _distance_to_origin(*ends[2], *ends[3]) < r
+
     def bats_touch(self) -> bool:
-        p, a = self.bat_geoms["protector"], self.bat_geoms["attacker"]
-        for i in range(self.data.ncon):
-            c = self.data.contact[i]
-            if {c.geom1, c.geom2} == {p, a}:
-                return True
-        return False
+        """Whether the two bats are in contact (the only geoms that collide)."""
+        if self.data.ncon == 0:
+            return False
+        pair = {self.bat_geoms["protector"], self.bat_geoms["attacker"]}
+        return any(set(g) == pair for g in self.data.contact.geom.tolist())
 
     def set_arm(self, role: str, angles: np.ndarray) -> None:
         """Put an arm at `angles`, at rest, its servos holding there (for scripted scenes).
@@ -158,40 +181,37 @@ class FencingEnv(MujocoParallelEnv):
         self._attacker_in = self.bat_in_target("attacker")
 
     def _apply_actions(self, actions: list[np.ndarray]) -> None:
-        ctrl = self.data.ctrl
-        for role, action in zip(AGENTS, actions, strict=True):
-            servos = self.servo_index[role]
-            low, high = self.ranges[role][:, 0], self.ranges[role][:, 1]
-            step = np.clip(action, -1.0, 1.0) * self.max_delta
-            ctrl[servos] = np.clip(ctrl[servos] + step, low, high)
-
-    def _obs_of(self, role: str) -> np.ndarray:
-        other = AGENTS[1 - AGENTS.index(role)]
-        q, d = self.data.qpos, self.data.qvel
-        own_bat, opp_bat = self.bat(role), self.bat(other)
-        return np.concatenate((
-            q[self.qpos_index[role]], d[self.dof_index[role]],
-            q[self.qpos_index[other]], d[self.dof_index[other]],
-            own_bat[0] - self.target, own_bat[1] - self.target,
-            opp_bat[0] - self.target, opp_bat[1] - self.target,
-            [self._camp / max(self.camp_limit, 1)],
-        )).astype(np.float32)  # fmt: skip
+        step = np.concatenate(actions)
+        np.clip(step, -1.0, 1.0, out=step)
+        ctrl, servos = self.data.ctrl, self._servos_all
+        ctrl[servos] = np.minimum(np.maximum(ctrl[servos] + step * self.max_delta, self._low),
+                                  self._high)  # fmt: skip
 
     def state(self) -> np.ndarray:
-        return self._obs_of("protector")
+        """The protector's observation: own arm, the attacker's, both bats, the camp clock."""
+        q = self.data.qpos[self._q_all]
+        d = self.data.qvel[self._d_all]
+        ends = (self.data.site_xpos[self._sites_all] - self.target).ravel()
+        camp = self._camp / max(self.camp_limit, 1)
+        return np.concatenate((q[:7], d[:7], q[7:], d[7:], ends, (camp,))).astype(np.float32)
+
+    def _obs_of(self, role: str) -> np.ndarray:
+        s = self.state()
+        return s if role == "protector" else s[self._swap]
 
     def _get_obs(self) -> dict[str, np.ndarray]:
-        return {role: self._obs_of(role) for role in AGENTS}
+        s = self.state()
+        return {"protector": s, "attacker": s[self._swap]}
 
     def _after_step(self) -> tuple[dict[str, float], bool, dict[str, dict[str, Any]]]:
-        attacker_in = self.bat_in_target("attacker")
+        protector_in, attacker_in = self._bats_in_target()
         if attacker_in and not self._attacker_in:
             self._attacks += 1
         self._attacker_in = attacker_in
         touch = self.bats_touch()
         hit = 1.0 if attacker_in and not touch else 0.0
         parried = -10.0 if attacker_in and touch else 0.0
-        self._camp = self._camp + 1 if self.bat_in_target("protector") else 0
+        self._camp = self._camp + 1 if protector_in else 0
         camping = 10.0 if self._camp > self.camp_limit else 0.0
         score = hit + parried + camping
         terms = {"attack": hit, "parried": parried, "camping": camping}
