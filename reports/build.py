@@ -72,7 +72,7 @@ def package_versions() -> str:
     return ", ".join(out)
 
 
-def tournament_section(t: TournamentData, unit: str) -> Section:
+def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> Section:
     role = t.trained_role
     sign = -1.0 if role == 1 else 1.0  # scores of the trained player
     opponent = f" against {t.config.get('opponent')}" if t.kind == "heuristic" else ""
@@ -154,6 +154,25 @@ def tournament_section(t: TournamentData, unit: str) -> Section:
                 )
     else:
         section.notes.append("One setting only: no comparison to test.")
+    attacks = games["stats"].map(lambda s: _json_dict(s).get("attacks"))
+    if t.kind == "heuristic" and attacks.notna().all():
+        per_agent = (
+            games.assign(attacks=attacks.astype(float), agent=games[agent])
+            .groupby(["setting", "agent"], as_index=False)[["score", "attacks"]]
+            .mean()
+        )
+        per_agent["seed_index"] = per_agent["agent"].map(agents).fillna(-1).astype(int)
+        top = per_agent.nlargest(5, "score")[["setting", "seed_index", "score", "attacks"]]
+        section.tables.append(
+            ("The five best agents: average score and attacks per game", top, t.query)
+        )
+        title = f"{t.kind}{opponent}: each agent's average over its games"
+        section.figures.append(
+            (
+                f"Score against aggressiveness, tournament {t.id}",
+                figures.aggressiveness(per_agent, title),
+            )
+        )
     section.figures.append(
         (
             f"Score distributions, tournament {t.id} ({stored} games)",
@@ -229,7 +248,7 @@ def build(data: ReportData, unit: str = "game") -> list[Section]:
                 ],
             )
         )
-    sections += [tournament_section(t, unit) for t in data.tournaments]
+    sections += [tournament_section(t, unit, data.agents) for t in data.tournaments]
     return sections
 
 

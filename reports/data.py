@@ -22,6 +22,10 @@ METRICS_SQL = (
     "('episode/score', 'update/critic_loss', 'update/cg_residual', "
     "'update/implicit_ratio')"
 )
+AGENTS_SQL = (
+    "SELECT c.id, r.setting, r.seed_index FROM checkpoints c JOIN runs r ON r.id = c.run_id "
+    "WHERE r.sweep_id = :sweep_id"
+)
 TOURNAMENTS_SQL = (
     "SELECT id, name, kind, config, env_id, games_expected, command FROM tournaments "
     "WHERE sweep_id = :sweep_id ORDER BY id"
@@ -55,6 +59,7 @@ class ReportData:
     metrics: pd.DataFrame
     tournaments: list[TournamentData] = field(default_factory=list)
     queries: dict[str, str] = field(default_factory=dict)
+    agents: dict[str, int] = field(default_factory=dict)  # checkpoint label → seed index
 
 
 def _json(value):
@@ -72,6 +77,7 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         params = {"sweep_id": sweep_row["id"]}
         runs = pd.read_sql(text(RUNS_SQL), c, params=params)
         metrics = pd.read_sql(text(METRICS_SQL), c, params=params)
+        agents = {f"checkpoint:{cid}": seed for cid, _, seed in c.execute(text(AGENTS_SQL), params)}
         tournaments = []
         for t in c.execute(text(TOURNAMENTS_SQL), params).mappings():
             if tournament_ids and t["id"] not in tournament_ids:
@@ -97,5 +103,6 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         "metrics": METRICS_SQL,
         "tournaments": TOURNAMENTS_SQL,
         "games": GAMES_SQL,
+        "agents": AGENTS_SQL,
     }
-    return ReportData(sweep_row, runs, metrics, tournaments, queries)
+    return ReportData(sweep_row, runs, metrics, tournaments, queries, agents)

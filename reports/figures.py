@@ -38,6 +38,29 @@ def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> F
     return fig
 
 
+def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
+    """Each trained agent's average score against its average attacks per game, per
+    setting, agent ids printed and the `top` best highlighted (the paper's fencing figure)."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    best = set(per_agent.nlargest(top, "score")["agent"])
+    for setting, frame in per_agent.groupby("setting"):
+        ax.scatter(frame["attacks"], frame["score"], label=setting, s=28)
+        for row in frame.itertuples():
+            ax.annotate(f"#{row.seed_index}", (row.attacks, row.score), fontsize=7,
+                        xytext=(3, 3), textcoords="offset points",
+                        weight="bold" if row.agent in best else "normal")  # fmt: skip
+    tops = per_agent[per_agent["agent"].isin(best)]
+    ax.scatter(tops["attacks"], tops["score"], s=140, facecolors="none", edgecolors="black",
+               label=f"top {top}")  # fmt: skip
+    ax.axhline(0, color="grey", lw=0.6)
+    ax.set_xlabel("aggressiveness: attacks per game")
+    ax.set_ylabel("average score against the opponent")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figure | None:
     """Mean over a setting's runs of each metric against env steps (band: min–max)."""
     rows = metrics[metrics["name"].isin(names)]

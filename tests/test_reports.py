@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import sqlite3
@@ -134,3 +135,30 @@ def test_pdf_report_turns_into_png_pages(reported: Path, tmp_path: Path) -> None
     subprocess.run([PDFTOPPM, "-r", "30", "-png", str(pdf), str(tmp_path / "page")], check=True)
     pages = sorted(tmp_path.glob("page-*.png"))
     assert len(pages) >= 5  # provenance, runs, 2 figure pages, tournament tables, distribution
+
+
+def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) -> None:
+    from stackarena.platform.grid import Grid
+    from stackarena.platform.sweep import SweepRequest, run_sweep
+
+    root = tmp_path / "arena"
+    grid = Grid("Fencing-v0", ("maddpg", "st-maddpg"), (1,), (50.0,), 2, 200,
+                {"warmup_steps": 100, "update_after": 50, "hidden": (16, 16), "batch_size": 16,
+                 "log_every": 100, "checkpoint_every": 200, "buffer_size": 5000},
+                {"max_steps": 200})  # fmt: skip
+    assert run_sweep(SweepRequest(grid, "fence", root, default_url(root)), use_ray=False).done == 4
+    request = TournamentRequest("fence", "heuristic", root, default_url(root), games=2, role=1,
+                                opponent="heuristic-protector", trajectories="none")  # fmt: skip
+    assert run_tournament(request, use_ray=False).played == 8
+    with sqlite3.connect(root / "arena.db") as c:
+        stats = [json.loads(s) for (s,) in c.execute("select stats from games")]
+    assert all(isinstance(s["attacks"], int) for s in stats)
+    engine = open_store(default_url(root))
+    sections = build(load(engine, "fence"))
+    engine.dispose()
+    (section,) = [s for s in sections if s.title.startswith("Tournament")]
+    assert section.title == "Tournament 1: heuristic against heuristic-protector"
+    captions = [c for c, _ in section.figures]
+    assert any(c.startswith("Score against aggressiveness") for c in captions)
+    top = [t for c, t, _ in section.tables if c.startswith("The five best")][0]
+    assert len(top) == 4 and set(top["seed_index"]) == {0, 1}

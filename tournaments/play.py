@@ -50,6 +50,8 @@ def write_trajectory(path: Path, arrays: dict[str, np.ndarray]) -> str:
 
 
 PolicyLoader = Callable[[AgentRef, int], Policy]
+# Per-game statistics a game reports in its last infos (fencing: the attack count).
+EPISODE_STATS = ("attacks",)
 
 
 def checkpoint_loader(checkpoints: dict[str, tuple[str, str]], device: str = "cpu") -> PolicyLoader:
@@ -104,6 +106,7 @@ def play_chunk(
     returns = [[0.0, 0.0] for _ in range(n)]
     lengths = [0] * n
     outcomes = ["ongoing"] * n
+    final_stats: list[dict[str, Any]] = [{} for _ in range(n)]
     traj: list[dict[str, list] | None] = [
         {"obs0": [], "obs1": [], "act0": [], "act1": [], "reward": [], "state": []} if r else None
         for r in record
@@ -140,6 +143,7 @@ def play_chunk(
                 t["reward"].append(rewards[a0])
             if terms[a0] or truncs[a0]:
                 outcomes[g] = infos[a0].get("outcome", "draw")
+                final_stats[g] = {k: infos[a1][k] for k in EPISODE_STATS if k in infos[a1]}
                 running[g] = False
             else:
                 obs[0][g] = o[a0]
@@ -155,7 +159,7 @@ def play_chunk(
             lengths[g],
             outcomes[g],
             {a0: returns[g][0], a1: returns[g][1]},
-            dict(m.env_options),
+            {**dict(m.env_options), **final_stats[g]},
         )
         t = traj[g]
         if t is not None and trajectory_dir is not None and root is not None:
