@@ -7,7 +7,9 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-ALGORITHMS = ("maddpg", "st-maddpg")
+from stackarena.agents.ppo import PPO_ALGORITHMS, PPOConfig
+
+MADDPG_ALGORITHMS = ("maddpg", "st-maddpg")
 
 
 @dataclass(frozen=True)
@@ -63,8 +65,8 @@ class MADDPGConfig:
 
 def check_config(c: MADDPGConfig) -> None:
     """Raise ValueError with one clear sentence for the first bad field."""
-    if c.algo not in ALGORITHMS:
-        raise ValueError(f"unknown algo {c.algo!r}; known: {', '.join(ALGORITHMS)}")
+    if c.algo not in MADDPG_ALGORITHMS:
+        raise ValueError(f"unknown algo {c.algo!r}; known: {', '.join(MADDPG_ALGORITHMS)}")
     if c.stackelberg and c.leader not in (0, 1):
         raise ValueError(f"st-maddpg needs leader 0 or 1, got {c.leader!r}")
     if not c.stackelberg and c.leader is not None:
@@ -88,7 +90,15 @@ def check_config(c: MADDPGConfig) -> None:
         raise ValueError(f"hidden must be positive layer sizes, got {c.hidden!r}")
 
 
-CONFIG_FIELDS = {f.name for f in fields(MADDPGConfig)}
+ALGORITHMS = MADDPG_ALGORITHMS + PPO_ALGORITHMS
+Config = MADDPGConfig | PPOConfig
+
+
+def config_class(algo: str) -> type[MADDPGConfig] | type[PPOConfig]:
+    return PPOConfig if algo in PPO_ALGORITHMS else MADDPGConfig
+
+
+CONFIG_FIELDS = {f.name for f in fields(MADDPGConfig)} | {f.name for f in fields(PPOConfig)}
 
 # The paper's settings per game (SPEC §1); everything else is the dataclass default.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -106,10 +116,24 @@ SWEEP_LAMBDAS: dict[str, tuple[float, ...]] = {
 }
 
 
-def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> MADDPGConfig:
-    """The paper's config of `algo` on `env_id`, with `overrides` applied."""
-    values: dict[str, Any] = {"algo": algo, **ENV_DEFAULTS.get(env_id, {})}
-    if algo == "st-maddpg":
+def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:
+    """The paper's config of `algo` on `env_id`, with `overrides` applied.
+
+    `overrides` may name fields of either config class; each config takes its own.
+    """
+    cls = config_class(algo)
+    own = {f.name for f in fields(cls)}
+    defaults = ENV_DEFAULTS.get(env_id, {}) if cls is MADDPGConfig else {}
+    values: dict[str, Any] = {"algo": algo, **defaults}
+    if algo in ("st-maddpg", "st-ppo"):
         values["leader"] = 0
-    values.update(overrides)
-    return MADDPGConfig(**values)
+    values.update({k: v for k, v in overrides.items() if k in own})
+    return cls(**values)
+
+
+def config_from_dict(values: dict[str, Any]) -> Any:
+    """A stored config (`to_dict`) back as its dataclass."""
+    if values.get("algo") in PPO_ALGORITHMS:
+        values = {**values, "hidden": tuple(values["hidden"])}
+        return PPOConfig(**values)
+    return MADDPGConfig.from_dict(values)

@@ -28,6 +28,7 @@ import torch
 from stackarena.agents.checkpoint import load_checkpoint, save_checkpoint
 from stackarena.agents.config import MADDPGConfig
 from stackarena.agents.maddpg import MADDPG, GameSpec
+from stackarena.agents.ppo import PPO, PPOConfig, gae
 from stackarena.agents.replay import ReplayBuffer
 
 MetricsCallback = Callable[[int, dict[str, float]], None]
@@ -59,7 +60,7 @@ def seed_everything(seed: int) -> tuple[np.random.Generator, np.random.Generator
     return np.random.default_rng(explore), np.random.default_rng(replay), env_seed
 
 
-def actor_arch(config: MADDPGConfig, spec: GameSpec) -> list[dict[str, Any]]:
+def actor_arch(config: MADDPGConfig | PPOConfig, spec: GameSpec) -> list[dict[str, Any]]:
     return [
         {"obs_dim": spec.obs_dims[i], "act_dim": spec.act_dims[i], "hidden": list(config.hidden),
          "act_limit": spec.act_limits[i], "activation": config.activation}
@@ -67,8 +68,31 @@ def actor_arch(config: MADDPGConfig, spec: GameSpec) -> list[dict[str, Any]]:
     ]  # fmt: skip
 
 
+def _state_to_resume(run_dir: Path | None, resume: int | str | None) -> Path | None:
+    if run_dir is None or resume is None:
+        return None
+    if resume == "latest":
+        states = state_files(run_dir)
+        return states[-1] if states else None
+    path = run_dir / f"state-{int(resume):09d}.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"no state to resume from at step {resume} in {run_dir}")
+    return path
+
+
+def _prune_states(run_dir: Path, keep: int | None) -> None:
+    """Delete states before step `keep` (None: all but the last KEEP_STATES)."""
+    states = state_files(run_dir)
+    if keep is None:
+        old = states[:-KEEP_STATES]
+    else:
+        old = [p for p in states if int(p.stem.split("-")[1]) < keep]
+    for path in old:
+        path.unlink()
+
+
 def train(
-    config: MADDPGConfig,
+    config: MADDPGConfig | PPOConfig,
     env: Any,
     *,
     run_dir: str | Path | None = None,
@@ -77,6 +101,9 @@ def train(
     resume: int | str | None = "latest",
 ) -> TrainResult:
     """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps."""
+    if isinstance(config, PPOConfig):
+        return train_ppo(config, env, run_dir=run_dir, on_metrics=on_metrics,
+                         on_checkpoint=on_checkpoint, resume=resume)  # fmt: skip
     c = config
     spec = GameSpec.from_env(env)
     explore_rng, replay_rng, env_seed = seed_everything(c.seed)
@@ -90,14 +117,7 @@ def train(
     step, episodes = 0, 0
     episode_return, episode_length = 0.0, 0
     last_checkpoint: Path | None = None
-    state_path: Path | None = None
-    if run_dir is not None and resume == "latest":
-        states = state_files(run_dir)
-        state_path = states[-1] if states else None
-    elif run_dir is not None and isinstance(resume, int):
-        state_path = run_dir / f"state-{resume:09d}.pt"
-        if not state_path.exists():
-            raise FileNotFoundError(f"no state to resume from at step {resume} in {run_dir}")
+    state_path = _state_to_resume(run_dir, resume)
     if state_path is not None:
         saved = load_checkpoint(state_path)
         learner.load_state_dict(saved["learner"])
@@ -147,14 +167,7 @@ def train(
         )
         last_checkpoint = run_dir / actors_file
         keep = on_checkpoint(step, last_checkpoint, sha) if on_checkpoint is not None else None
-        states = state_files(run_dir)
-        old = (
-            states[:-KEEP_STATES]
-            if keep is None
-            else [p for p in states if int(p.stem.split("-")[1]) < keep]
-        )
-        for path in old:
-            path.unlink()
+        _prune_states(run_dir, keep)
 
     sums: dict[str, float] = defaultdict(float)
     count = 0
@@ -207,4 +220,117 @@ def train(
             count = 0
         if (c.checkpoint_every and step % c.checkpoint_every == 0) or step == c.steps:
             checkpoint()
+    return TrainResult(step, episodes, time.perf_counter() - start, last_checkpoint, final)
+
+
+def train_ppo(
+    config: PPOConfig,
+    env: Any,
+    *,
+    run_dir: str | Path | None = None,
+    on_metrics: MetricsCallback | None = None,
+    on_checkpoint: CheckpointCallback | None = None,
+    resume: int | str | None = "latest",
+) -> TrainResult:
+    """PPO / ST-PPO on a two-player game: checkpoints (same files as MADDPG's) at epoch ends."""
+    c = config
+    spec = GameSpec.from_env(env)
+    _, _, env_seed = seed_everything(c.seed)
+    sampler = torch.Generator().manual_seed(c.seed)
+    learner = PPO(c, spec.obs_dims, spec.act_dims, spec.act_limits)
+    a0, a1 = spec.agents
+    spaces = [env.action_space(a0), env.action_space(a1)]
+    run_dir = Path(run_dir) if run_dir is not None else None
+    emit = on_metrics or (lambda step, metrics: None)
+    step, episodes, episode_return, episode_length = 0, 0, 0.0, 0
+    last_checkpoint: Path | None = None
+    state_path = _state_to_resume(run_dir, resume)
+    if state_path is not None:
+        saved = load_checkpoint(state_path)
+        learner.load_state_dict(saved["learner"])
+        sampler.set_state(saved["rng"]["sampler"])
+        torch.set_rng_state(saved["rng"]["torch"])
+        env.restore(saved["env"])
+        step, episodes = int(saved["step"]), int(saved["episodes"])
+        episode_return, episode_length = (
+            float(saved["episode_return"]),
+            int(saved["episode_length"]),
+        )
+        obs = env.observe()
+        last_checkpoint = run_dir / saved["actors_file"] if run_dir else None
+    else:
+        obs, _ = env.reset(seed=env_seed)
+    arch = actor_arch(c, spec)
+    start, start_step, final = time.perf_counter(), step, {}
+    next_checkpoint = (
+        (step // c.checkpoint_every + 1) * c.checkpoint_every if c.checkpoint_every else None
+    )
+    device = learner.device
+    while step < c.steps:
+        n = min(c.rollout_steps, c.steps - step)
+        rows: list[list[tuple]] = [[], []]  # per player: (obs, act, logp, value, reward)
+        # Episode pieces of the batch: (start, end, terminated, observation after the end).
+        segments: list[tuple[int, int, bool, dict[str, np.ndarray]]] = []
+        seg_start = 0
+        for t in range(n):
+            acts = []
+            for i, agent in enumerate(spec.agents):
+                a, logp_a, value = learner.sample(i, obs[agent], sampler)
+                rows[i].append((obs[agent], a, logp_a, value))
+                acts.append(np.clip(a, spaces[i].low, spaces[i].high).astype(np.float32))
+            obs, rewards, terms, truncs, _ = env.step({a0: acts[0], a1: acts[1]})
+            r = rewards[a0]
+            rows[0][-1] += (r,)
+            rows[1][-1] += (-r,)
+            step += 1
+            episode_return += r
+            episode_length += 1
+            ended = terms[a0] or truncs[a0]
+            if ended or t == n - 1:
+                segments.append((seg_start, t + 1, bool(terms[a0]), obs))
+                seg_start = t + 1
+            if ended:
+                episodes += 1
+                emit(step, {"episode/score": episode_return, "episode/length": episode_length})
+                final["episode/score"] = episode_return
+                obs, _ = env.reset()
+                episode_return, episode_length = 0.0, 0
+        batches = []
+        for i, agent in enumerate(spec.agents):
+            o, a, logp, v, rew = (np.array(x, dtype=np.float64) for x in zip(*rows[i], strict=True))
+            adv, ret = np.zeros(n), np.zeros(n)
+            for s, e, terminated, after in segments:
+                with torch.no_grad():
+                    x = torch.as_tensor(after[agent], dtype=torch.float32, device=device)
+                    bootstrap = 0.0 if terminated else float(learner.players[i].v(x))
+                dones = np.zeros(e - s)
+                dones[-1] = float(terminated)
+                adv[s:e], ret[s:e] = gae(rew[s:e], v[s:e], bootstrap, dones, c.gamma, c.lam_gae)
+            batches.append({k: torch.as_tensor(val, dtype=torch.float32, device=device)
+                            for k, val in [("obs", o), ("act", a), ("logp", logp), ("adv", adv),
+                                           ("ret", ret)]})  # fmt: skip
+        logged = {f"update/{k}": val for k, val in learner.update(batches).items()}
+        logged["perf/steps_per_s"] = (step - start_step) / max(time.perf_counter() - start, 1e-9)
+        emit(step, logged)
+        final.update(logged)
+        if run_dir is not None and (
+            step >= c.steps or (next_checkpoint and step >= next_checkpoint)
+        ):
+            actors_file = f"actors-{step:09d}.pt"
+            sha = save_checkpoint(run_dir / actors_file, {
+                "step": step, "config": c.to_dict(), "actor_arch": arch,
+                "learner": {"actors": [a.state_dict() for a in learner.actors]},
+            })  # fmt: skip
+            save_checkpoint(run_dir / f"state-{step:09d}.pt", {
+                "step": step, "episodes": episodes, "episode_return": episode_return,
+                "episode_length": episode_length, "actors_file": actors_file,
+                "config": c.to_dict(), "learner": learner.state_dict(),
+                "rng": {"sampler": sampler.get_state(), "torch": torch.get_rng_state()},
+                "env": env.snapshot(),
+            })  # fmt: skip
+            last_checkpoint = run_dir / actors_file
+            keep = on_checkpoint(step, last_checkpoint, sha) if on_checkpoint else None
+            _prune_states(run_dir, keep)
+            while next_checkpoint and next_checkpoint <= step:
+                next_checkpoint += c.checkpoint_every
     return TrainResult(step, episodes, time.perf_counter() - start, last_checkpoint, final)

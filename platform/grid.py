@@ -16,7 +16,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-from stackarena.agents.config import CONFIG_FIELDS, MADDPGConfig, default_config
+from stackarena.agents.config import CONFIG_FIELDS, MADDPGConfig, PPOConfig, default_config
 
 # Fields the grid itself sets; `--set` may change every other config field.
 MANAGED = {"algo", "leader", "lam", "seed", "device", "env_options", "steps"}
@@ -59,7 +59,7 @@ def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
 
 
 def _field_types() -> dict[str, Any]:
-    return typing.get_type_hints(MADDPGConfig)
+    return {**typing.get_type_hints(PPOConfig), **typing.get_type_hints(MADDPGConfig)}
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
@@ -118,8 +118,10 @@ class Setting:
 
     @property
     def name(self) -> str:
-        if self.algo == "maddpg":
-            return "maddpg"
+        if self.leader is None:
+            return self.algo
+        if self.lam is None:
+            return f"{self.algo}-leader{self.leader}"
         return f"{self.algo}-leader{self.leader}-lam{self.lam:g}"
 
 
@@ -129,7 +131,7 @@ class RunSpec:
 
     setting: Setting
     seed_index: int
-    config: MADDPGConfig
+    config: MADDPGConfig | PPOConfig
     env_id: str
 
     @property
@@ -155,8 +157,10 @@ class Grid:
     def settings(self) -> list[Setting]:
         out = []
         for algo in self.algos:
-            if algo == "maddpg":
-                out.append(Setting("maddpg"))
+            if algo in ("maddpg", "ppo"):
+                out.append(Setting(algo))
+            elif algo == "st-ppo":  # no λ: the follower's k× steps approximate the leader's
+                out += [Setting(algo, leader) for leader in self.leaders]
             else:
                 out += [
                     Setting(algo, leader, lam) for leader in self.leaders for lam in self.lambdas
@@ -190,6 +194,7 @@ def runs(grid: Grid, sweep_name: str, device: str = "cpu") -> list[RunSpec]:
             }
             if setting.leader is not None:
                 values["leader"] = setting.leader
+            if setting.lam is not None:
                 values["lam"] = setting.lam
             try:
                 config = default_config(grid.env_id, setting.algo, **values)

@@ -64,12 +64,12 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
     last checkpoint even if the driver dies between receiving and writing a record.
     """
     import torch
-    from stackarena.agents.config import MADDPGConfig
+    from stackarena.agents.config import config_from_dict
     from stackarena.agents.train import train
     from stackarena.envs import make
 
     torch.set_num_threads(1)
-    config = MADDPGConfig.from_dict(job["config"])
+    config = config_from_dict(job["config"])
     env = make(job["env_id"], **config.env_options)
     run_dir = Path(job["run_dir"])
     root = Path(job["root"])

@@ -160,5 +160,5 @@ def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) 
     assert section.title == "Tournament 1: heuristic against heuristic-protector"
     captions = [c for c, _ in section.figures]
     assert any(c.startswith("Score against aggressiveness") for c in captions)
-    top = [t for c, t, _ in section.tables if c.startswith("The five best")][0]
+    (top,) = [t for c, t, _ in section.tables if c.startswith("The five best")]
     assert len(top) == 4 and set(top["seed_index"]) == {0, 1}
