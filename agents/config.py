@@ -38,6 +38,9 @@ class MADDPGConfig:
     checkpoint_every: int = 10_000  # env steps between checkpoints (0: only at the end)
     log_every: int = 1_000  # env steps between averaged update metrics
     device: str = "cpu"  # torch device: cpu or cuda
+    train_only: int | None = None  # best response: update this player's actor, freeze the other
+    init: str = ""  # actors file (relative to the run root) both players start from
+    init_sha256: str = ""  # its sha256, checked on load
     env_options: dict[str, Any] = field(default_factory=dict)  # arguments of the game
 
     def __post_init__(self) -> None:
@@ -82,6 +85,8 @@ def check_config(c: MADDPGConfig) -> None:
         value = getattr(c, name)
         if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+    if c.train_only not in (None, 0, 1):
+        raise ValueError(f"train_only must be 0, 1 or None, got {c.train_only!r}")
     if c.critic_lr is not None and (not math.isfinite(c.critic_lr) or c.critic_lr < 0):
         raise ValueError(f"critic_lr must be a finite number ≥ 0, got {c.critic_lr!r}")
     if not 0 < c.tau <= 1 or not 0 <= c.gamma <= 1:

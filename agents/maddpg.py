@@ -102,9 +102,11 @@ class MADDPG:
             metrics.update(diag)
         else:
             g0, g1 = self.plain_gradients(state, obs)
-        for params, grads, optim in zip(
-            self._actor_params, (g0, g1), self.actor_optims, strict=True
+        for player, (params, grads, optim) in enumerate(
+            zip(self._actor_params, (g0, g1), self.actor_optims, strict=True)
         ):
+            if c.train_only is not None and player != c.train_only:
+                continue  # frozen: the other player best-responds to it
             for p, g in zip(params, grads, strict=True):
                 p.grad = g
             optim.step()
@@ -147,6 +149,12 @@ class MADDPG:
             "critic_optim": self.critic_optim.state_dict(),
             "updates": self.updates,
         }
+
+    def load_actors(self, actors: list[dict]) -> None:
+        """Start both actors (and their targets) from stored parameters."""
+        for i in range(2):
+            self.actors[i].load_state_dict(actors[i])
+            self.target_actors[i].load_state_dict(actors[i])
 
     def load_state_dict(self, state: dict) -> None:
         for i in range(2):

@@ -99,8 +99,12 @@ def train(
     on_metrics: MetricsCallback | None = None,
     on_checkpoint: CheckpointCallback | None = None,
     resume: int | str | None = "latest",
+    init_root: Path | None = None,
 ) -> TrainResult:
-    """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps."""
+    """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps.
+
+    A fresh MADDPG run with `config.init` starts both actors from that stored file
+    (a path under `init_root`, the run root)."""
     if isinstance(config, PPOConfig):
         return train_ppo(config, env, run_dir=run_dir, on_metrics=on_metrics,
                          on_checkpoint=on_checkpoint, resume=resume)  # fmt: skip
@@ -108,6 +112,8 @@ def train(
     spec = GameSpec.from_env(env)
     explore_rng, replay_rng, env_seed = seed_everything(c.seed)
     learner = MADDPG(c, spec)
+    if c.init and init_root is not None:
+        learner.load_actors(load_checkpoint(init_root / c.init, c.init_sha256)["learner"]["actors"])
     buffer = ReplayBuffer(c.buffer_size, spec.state_dim, spec.obs_dims, spec.act_dims)
     a0, a1 = spec.agents
     spaces = [env.action_space(a0), env.action_space(a1)]

@@ -30,7 +30,7 @@ def report(
 ) -> None:
     """Score distributions, U-test tables and training curves of a sweep, as HTML and PDF."""
     from stackarena.platform.cli import UsageError
-    from stackarena.platform.cli_tournament import _existing_store
+    from stackarena.platform.cli_sweep import _existing_store
     from stackarena.reports.build import make_report
 
     try:

@@ -19,6 +19,7 @@ from stackarena.platform.grid import (
     parse_overrides,
     runs,
 )
+from stackarena.platform.progress import Progress
 from stackarena.platform.store import StoreError, can_create_in, check_url, default_url
 
 RootOption = Annotated[
@@ -33,6 +34,7 @@ DbOption = Annotated[
 def register(app: typer.Typer) -> None:
     app.command("sweep")(sweep)
     app.command("runs")(list_runs)
+    app.command("pretrain")(pretrain)
 
 
 def check_root(root: Path) -> None:
@@ -41,6 +43,13 @@ def check_root(root: Path) -> None:
         raise GridError(f"--root {root} is not a directory")
     if not can_create_in(root):
         raise GridError(f"--root {root} is not writable")
+
+
+def _existing_store(root: Path, db: str | None) -> str:
+    """The URL of a store that must exist already (for commands that only read it)."""
+    if db is None and not (root / "arena.db").exists():
+        raise StoreError(f"no store under {root} (run a sweep first, or pass --root/--db)")
+    return resolve_store(root, db)
 
 
 def resolve_store(root: Path, db: str | None) -> str:
@@ -79,6 +88,9 @@ def sweep(
     dry_run: Annotated[
         bool, typer.Option("--dry-run", help="Print the grid; write nothing.")
     ] = False,
+    init: Annotated[
+        str | None, typer.Option(help="Start every run from this pre-training's final pair.")
+    ] = None,
 ) -> None:
     """Train seeded agent pairs for MADDPG and each ST-MADDPG leader × λ on Ray.
 
@@ -86,7 +98,6 @@ def sweep(
     continue from their last checkpoint, failed runs are retried.
     """
     from stackarena.platform.cli import UsageError
-    from stackarena.platform.progress import Progress
     from stackarena.platform.sweep import SweepRequest, run_sweep
 
     try:
@@ -114,13 +125,20 @@ def sweep(
             make(env_spec.id, **options)
         except (TypeError, ValueError) as error:
             raise GridError(f"--env-option: {error}") from None
+        url = None
+        if init is not None:  # the pair every run starts from, with no random warm-up
+            from stackarena.platform.pretrain import pretrained_pair
+
+            url = _existing_store(root, db)
+            path, sha = pretrained_pair(url, init, env_spec.id)
+            overrides = {"warmup_steps": 0, **overrides, "init": path, "init_sha256": sha}
         grid = Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options)
         sweep_name = name or env_spec.short_name
         specs = runs(grid, sweep_name, device)
         if dry_run:
             print_grid(sweep_name, grid, specs)
             return
-        url = resolve_store(root, db)
+        url = url or resolve_store(root, db)
     except (GridError, StoreError, UnknownEnvError) as error:
         raise UsageError(str(error)) from None
 
@@ -142,6 +160,8 @@ def sweep(
 
 def print_grid(name: str, grid: Grid, specs: list) -> None:
     typer.echo(f"sweep {name} on {grid.env_id}: {len(specs)} runs, {grid.steps} steps each")
+    if grid.overrides.get("init"):
+        typer.echo(f"  every run starts from {grid.overrides['init']}")
     for s in specs:
         c = s.config
         typer.echo(f"  {s.setting.name:32s} seed[{s.seed_index}]={c.seed:<11d} lr={c.lr:g} "
@@ -162,10 +182,7 @@ def list_runs(
     from stackarena.platform.queries import run_table
 
     try:
-        if db is None and not (root / "arena.db").exists():
-            raise StoreError(f"no store under {root} (run a sweep first, or pass --root/--db)")
-        url = resolve_store(root, db)
-        rows = run_table(url, sweep_name)
+        rows = run_table(_existing_store(root, db), sweep_name)
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
     if export is not None:
@@ -213,3 +230,52 @@ def _print_runs(rows: list[dict[str, Any]]) -> None:
 
 def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.4g}"
+
+
+def pretrain(
+    env: Annotated[str, typer.Argument(help="Game: a short name (fencing) or a versioned id.")],
+    rounds: Annotated[int, typer.Option(help="Best-response rounds per player.")] = 2,
+    steps: Annotated[int, typer.Option(help="Env steps per best-response stage.")] = 20_000,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Config override KEY=VALUE (repeatable).")
+    ] = None,
+    device: Annotated[str, typer.Option(help="Torch device: cpu or cuda.")] = "cpu",
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+    name: Annotated[str | None, typer.Option(help="Name (default: pretrain-<game>).")] = None,
+) -> None:
+    """Make one starting pair by alternating best responses with MADDPG (each stage trains
+    one player against the other, frozen; 10⁴ random steps, lr 8e-4, batch 100).
+    Resumable; feed it to a sweep with `platform sweep ENV --init NAME`."""
+    from dataclasses import replace
+
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.pretrain import PretrainRequest, run_pretrain, stage_specs
+
+    try:
+        env_spec = spec(env)
+        if rounds < 1:
+            raise GridError(f"--rounds must be ≥ 1, got {rounds}")
+        if steps < 1:
+            raise GridError(f"--steps must be ≥ 1, got {steps}")
+        overrides = parse_overrides(set_ or [])
+        command = shlex.join(["platform", *sys.argv[1:]])
+        request = PretrainRequest(
+            env_spec.id,
+            name or f"pretrain-{env_spec.short_name}",
+            root,
+            "",
+            rounds,
+            steps,
+            tuple(overrides.items()),
+            device,
+            command,
+        )
+        stage_specs(request)  # checks the configs before anything is written
+        request = replace(request, db_url=resolve_store(root, db))
+        path, sha = run_pretrain(request, Progress())
+    except (GridError, StoreError, UnknownEnvError) as error:
+        raise UsageError(str(error)) from None
+    typer.echo(f"pretrain {request.name}: {2 * rounds} stages done; final pair {path} "
+               f"(sha256 {sha[:12]}); use it with: platform sweep {env_spec.short_name} "
+               f"--init {request.name}")  # fmt: skip

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from stackarena.platform.cli_sweep import DbOption, RootOption, resolve_store
+from stackarena.platform.cli_sweep import DbOption, RootOption, _existing_store
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import StoreError
 
@@ -31,12 +31,6 @@ Settings = Annotated[
 def register(app: typer.Typer) -> None:
     app.add_typer(tournament_app, name="tournament")
     app.command("replay")(replay)
-
-
-def _existing_store(root: Path, db: str | None) -> str:
-    if db is None and not (root / "arena.db").exists():
-        raise StoreError(f"no store under {root} (run a sweep first, or pass --root/--db)")
-    return resolve_store(root, db)
 
 
 def _run(kind: str, sweep: str, root: Path, db: str | None, **options) -> None:

@@ -98,8 +98,15 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
 
     if job["resume_step"] is None and run_dir.exists():
         shutil.rmtree(run_dir)  # nothing of it was stored: start afresh
-    result = train(config, env, run_dir=run_dir, on_metrics=on_metrics,
-                   on_checkpoint=on_checkpoint, resume=job["resume_step"])  # fmt: skip
+    result = train(
+        config,
+        env,
+        run_dir=run_dir,
+        on_metrics=on_metrics,
+        on_checkpoint=on_checkpoint,
+        resume=job["resume_step"],
+        init_root=root,
+    )
     return {"key": job["key"], "steps": result.steps, "seconds": result.seconds}
 
 
