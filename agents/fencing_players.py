@@ -19,8 +19,9 @@ OWN_Q, OWN_BAT, OPP_BAT = slice(0, 7), slice(28, 34), slice(34, 40)
 class BatIK:
     """Joint deltas that move one arm's bat centre to a point and its axis to a direction."""
 
-    def __init__(self, role: str, max_delta: float = 0.05, damping: float = 0.05,
-                 gain: float = 0.5) -> None:  # fmt: skip
+    def __init__(
+        self, role: str, max_delta: float = 0.05, damping: float = 0.05, gain: float = 0.5
+    ) -> None:
         self.model = load_model("fencing.xml")
         self.data = mujoco.MjData(self.model)
         m = self.model

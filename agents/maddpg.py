@@ -60,9 +60,12 @@ class MADDPG:
             for i in range(2)
         ]
         self.critic = Critic(
-            spec.state_dim, spec.act_dims, c.hidden, c.critic_activation,
+            spec.state_dim,
+            spec.act_dims,
+            c.hidden,
+            c.critic_activation,
             warn_piecewise_linear=c.stackelberg,
-        )  # fmt: skip
+        )
         for net in [*self.actors, self.critic]:
             net.to(self.device)
         self.target_actors = [copy.deepcopy(a).requires_grad_(False) for a in self.actors]
@@ -96,9 +99,15 @@ class MADDPG:
         if c.stackelberg:
             assert c.leader is not None
             (g0, g1), diag = critic_game_gradients(
-                self.critic, (self.actors[0], self.actors[1]), state, obs,
-                leader=c.leader, lam=c.lam, cg_iters=c.cg_iters, cg_tol=c.cg_tol,
-            )  # fmt: skip
+                self.critic,
+                (self.actors[0], self.actors[1]),
+                state,
+                obs,
+                leader=c.leader,
+                lam=c.lam,
+                cg_iters=c.cg_iters,
+                cg_tol=c.cg_tol,
+            )
             metrics.update(diag)
         else:
             g0, g1 = self.plain_gradients(state, obs)

@@ -44,8 +44,13 @@ class ActorPolicy:
     ) -> ActorPolicy:
         payload = load_checkpoint(path, sha256)
         arch = payload["actor_arch"][player]
-        actor = Actor(arch["obs_dim"], arch["act_dim"], tuple(arch["hidden"]),
-                      arch["act_limit"], arch["activation"])  # fmt: skip
+        actor = Actor(
+            arch["obs_dim"],
+            arch["act_dim"],
+            tuple(arch["hidden"]),
+            arch["act_limit"],
+            arch["activation"],
+        )
         actor.load_state_dict(payload["learner"]["actors"][player])
         return cls(actor, name=f"{Path(path).name}:player_{player}", device=device)
 

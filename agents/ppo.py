@@ -84,8 +84,14 @@ class PPOConfig:
         return out
 
 
-def gae(rewards: np.ndarray, values: np.ndarray, last_value: float, dones: np.ndarray,
-        gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    last_value: float,
+    dones: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """GAE(λ) advantages and discounted returns of one trajectory segment.
 
     `values[t]` is V(o_t); `dones[t]` is 1 when step t ended the game by termination
@@ -104,8 +110,9 @@ def gae(rewards: np.ndarray, values: np.ndarray, last_value: float, dones: np.nd
     return advantages, advantages + values
 
 
-def clipped_objective(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor,
-                      clip: float) -> torch.Tensor:  # fmt: skip
+def clipped_objective(
+    logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor, clip: float
+) -> torch.Tensor:
     """PPO's clipped surrogate (to maximize): mean min(ρ A, clip(ρ, 1±ε) A)."""
     ratio = torch.exp(logp - logp_old)
     return torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv).mean()
@@ -137,8 +144,9 @@ class PPO:
             GaussianPlayer(obs_dims[i], act_dims[i], act_limits[i], config).to(self.device)
             for i in range(2)
         ]
-        self.pi_optims = [torch.optim.Adam([*p.actor.parameters(), p.log_std], lr=config.lr)
-                          for p in self.players]  # fmt: skip
+        self.pi_optims = [
+            torch.optim.Adam([*p.actor.parameters(), p.log_std], lr=config.lr) for p in self.players
+        ]
         self.v_optims = [
             torch.optim.Adam(p.value.parameters(), lr=config.v_lr) for p in self.players
         ]
@@ -185,10 +193,12 @@ class PPO:
         return metrics
 
     def state_dict(self) -> dict:
-        return {"players": [p.state_dict() for p in self.players],
-                "pi_optims": [o.state_dict() for o in self.pi_optims],
-                "v_optims": [o.state_dict() for o in self.v_optims],
-                "policy_steps": list(self.policy_steps)}  # fmt: skip
+        return {
+            "players": [p.state_dict() for p in self.players],
+            "pi_optims": [o.state_dict() for o in self.pi_optims],
+            "v_optims": [o.state_dict() for o in self.v_optims],
+            "policy_steps": list(self.policy_steps),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for i in range(2):

@@ -5,8 +5,18 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-FIELDS = ("state", "obs0", "obs1", "act0", "act1", "reward", "next_state", "next_obs0",
-          "next_obs1", "done")  # fmt: skip
+FIELDS = (
+    "state",
+    "obs0",
+    "obs1",
+    "act0",
+    "act1",
+    "reward",
+    "next_state",
+    "next_obs0",
+    "next_obs1",
+    "done",
+)
 
 
 class ReplayBuffer:
@@ -22,11 +32,17 @@ class ReplayBuffer:
             raise ValueError(f"buffer_size must be ≥ 1, got {capacity}")
         self.capacity = capacity
         shapes = {
-            "state": state_dim, "obs0": obs_dims[0], "obs1": obs_dims[1],
-            "act0": act_dims[0], "act1": act_dims[1], "reward": 0,
-            "next_state": state_dim, "next_obs0": obs_dims[0], "next_obs1": obs_dims[1],
+            "state": state_dim,
+            "obs0": obs_dims[0],
+            "obs1": obs_dims[1],
+            "act0": act_dims[0],
+            "act1": act_dims[1],
+            "reward": 0,
+            "next_state": state_dim,
+            "next_obs0": obs_dims[0],
+            "next_obs1": obs_dims[1],
             "done": 0,
-        }  # fmt: skip
+        }
         self.arrays = {
             k: np.zeros((capacity, n) if n else (capacity,), np.float32) for k, n in shapes.items()
         }

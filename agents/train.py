@@ -62,10 +62,15 @@ def seed_everything(seed: int) -> tuple[np.random.Generator, np.random.Generator
 
 def actor_arch(config: MADDPGConfig | PPOConfig, spec: GameSpec) -> list[dict[str, Any]]:
     return [
-        {"obs_dim": spec.obs_dims[i], "act_dim": spec.act_dims[i], "hidden": list(config.hidden),
-         "act_limit": spec.act_limits[i], "activation": config.activation}
+        {
+            "obs_dim": spec.obs_dims[i],
+            "act_dim": spec.act_dims[i],
+            "hidden": list(config.hidden),
+            "act_limit": spec.act_limits[i],
+            "activation": config.activation,
+        }
         for i in range(2)
-    ]  # fmt: skip
+    ]
 
 
 def _state_to_resume(run_dir: Path | None, resume: int | str | None) -> Path | None:
@@ -106,8 +111,14 @@ def train(
     A fresh MADDPG run with `config.init` starts both actors from that stored file
     (a path under `init_root`, the run root)."""
     if isinstance(config, PPOConfig):
-        return train_ppo(config, env, run_dir=run_dir, on_metrics=on_metrics,
-                         on_checkpoint=on_checkpoint, resume=resume)  # fmt: skip
+        return train_ppo(
+            config,
+            env,
+            run_dir=run_dir,
+            on_metrics=on_metrics,
+            on_checkpoint=on_checkpoint,
+            resume=resume,
+        )
     c = config
     spec = GameSpec.from_env(env)
     explore_rng, replay_rng, env_seed = seed_everything(c.seed)
@@ -195,10 +206,17 @@ def train(
         reward = rewards[a0]
         terminated, truncated = terms[a0], truncs[a0]
         buffer.add(
-            state=state, obs0=obs[a0], obs1=obs[a1], act0=actions[0], act1=actions[1],
-            reward=reward, next_state=env.state(), next_obs0=next_obs[a0],
-            next_obs1=next_obs[a1], done=float(terminated),
-        )  # fmt: skip
+            state=state,
+            obs0=obs[a0],
+            obs1=obs[a1],
+            act0=actions[0],
+            act1=actions[1],
+            reward=reward,
+            next_state=env.state(),
+            next_obs0=next_obs[a0],
+            next_obs1=next_obs[a1],
+            done=float(terminated),
+        )
         step += 1
         episode_return += reward
         episode_length += 1
@@ -312,9 +330,18 @@ def train_ppo(
                 dones = np.zeros(e - s)
                 dones[-1] = float(terminated)
                 adv[s:e], ret[s:e] = gae(rew[s:e], v[s:e], bootstrap, dones, c.gamma, c.lam_gae)
-            batches.append({k: torch.as_tensor(val, dtype=torch.float32, device=device)
-                            for k, val in [("obs", o), ("act", a), ("logp", logp), ("adv", adv),
-                                           ("ret", ret)]})  # fmt: skip
+            batches.append(
+                {
+                    k: torch.as_tensor(val, dtype=torch.float32, device=device)
+                    for k, val in [
+                        ("obs", o),
+                        ("act", a),
+                        ("logp", logp),
+                        ("adv", adv),
+                        ("ret", ret),
+                    ]
+                }
+            )
         logged = {f"update/{k}": val for k, val in learner.update(batches).items()}
         logged["perf/steps_per_s"] = (step - start_step) / max(time.perf_counter() - start, 1e-9)
         emit(step, logged)
@@ -323,17 +350,29 @@ def train_ppo(
             step >= c.steps or (next_checkpoint and step >= next_checkpoint)
         ):
             actors_file = f"actors-{step:09d}.pt"
-            sha = save_checkpoint(run_dir / actors_file, {
-                "step": step, "config": c.to_dict(), "actor_arch": arch,
-                "learner": {"actors": [a.state_dict() for a in learner.actors]},
-            })  # fmt: skip
-            save_checkpoint(run_dir / f"state-{step:09d}.pt", {
-                "step": step, "episodes": episodes, "episode_return": episode_return,
-                "episode_length": episode_length, "actors_file": actors_file,
-                "config": c.to_dict(), "learner": learner.state_dict(),
-                "rng": {"sampler": sampler.get_state(), "torch": torch.get_rng_state()},
-                "env": env.snapshot(),
-            })  # fmt: skip
+            sha = save_checkpoint(
+                run_dir / actors_file,
+                {
+                    "step": step,
+                    "config": c.to_dict(),
+                    "actor_arch": arch,
+                    "learner": {"actors": [a.state_dict() for a in learner.actors]},
+                },
+            )
+            save_checkpoint(
+                run_dir / f"state-{step:09d}.pt",
+                {
+                    "step": step,
+                    "episodes": episodes,
+                    "episode_return": episode_return,
+                    "episode_length": episode_length,
+                    "actors_file": actors_file,
+                    "config": c.to_dict(),
+                    "learner": learner.state_dict(),
+                    "rng": {"sampler": sampler.get_state(), "torch": torch.get_rng_state()},
+                    "env": env.snapshot(),
+                },
+            )
             last_checkpoint = run_dir / actors_file
             keep = on_checkpoint(step, last_checkpoint, sha) if on_checkpoint else None
             _prune_states(run_dir, keep)

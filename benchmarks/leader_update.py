@@ -59,9 +59,15 @@ def main() -> None:
 
     def leader() -> None:
         grads, _ = critic_game_gradients(
-            learner.critic, (learner.actors[0], learner.actors[1]), state, obs,  # type: ignore[arg-type]
-            leader=0, lam=1.0, cg_iters=5, cg_tol=0.0,
-        )  # fmt: skip
+            learner.critic,
+            (learner.actors[0], learner.actors[1]),
+            state,
+            obs,  # type: ignore[arg-type]
+            leader=0,
+            lam=1.0,
+            cg_iters=5,
+            cg_tol=0.0,
+        )
         for p, grad in zip(params, grads[0], strict=True):
             p.grad = grad
         optim.step()

@@ -21,10 +21,29 @@ PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; mai
 
 
 def sweep_seconds(root: Path, workers: int, steps: int) -> float:
-    args = [*PLATFORM, "sweep", "cartpoles", "--algo", "maddpg", "--seeds", "4", "--steps",
-            str(steps), "--set", "hidden=64,64", "--set", f"warmup_steps={steps // 4}",
-            "--set", "update_after=100", "--set", f"checkpoint_every={steps}",
-            "--workers", str(workers), "--root", str(root)]  # fmt: skip
+    args = [
+        *PLATFORM,
+        "sweep",
+        "cartpoles",
+        "--algo",
+        "maddpg",
+        "--seeds",
+        "4",
+        "--steps",
+        str(steps),
+        "--set",
+        "hidden=64,64",
+        "--set",
+        f"warmup_steps={steps // 4}",
+        "--set",
+        "update_after=100",
+        "--set",
+        f"checkpoint_every={steps}",
+        "--workers",
+        str(workers),
+        "--root",
+        str(root),
+    ]
     start = time.perf_counter()
     subprocess.run(args, check=True, capture_output=True)
     return time.perf_counter() - start

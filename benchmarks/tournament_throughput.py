@@ -35,8 +35,13 @@ def make_agents(folder: Path, seeds: int) -> dict[str, tuple[str, str]]:
     files = {}
     for i in range(seeds):
         torch.manual_seed(i)
-        arch = {"obs_dim": 10, "act_dim": 1, "hidden": [256, 256], "act_limit": 1.0,
-                "activation": "relu"}  # fmt: skip
+        arch = {
+            "obs_dim": 10,
+            "act_dim": 1,
+            "hidden": [256, 256],
+            "act_limit": 1.0,
+            "activation": "relu",
+        }
         actors = [Actor(10, 1, (256, 256), 1.0, "relu").state_dict() for _ in range(2)]
         path = folder / f"agent-{i}.pt"
         sha = save_checkpoint(path, {"actor_arch": [arch, arch], "learner": {"actors": actors}})
@@ -57,8 +62,10 @@ def sequential(matches: list[sched.Match], files: dict[str, tuple[str, str]]) ->
         a0, a1 = policies[(m.p0.label, 0)], policies[(m.p1.label, 1)]
         score = 0.0
         while env.agents:
-            actions = {"player_0": a0.act(obs["player_0"][None])[0],
-                       "player_1": a1.act(obs["player_1"][None])[0]}  # fmt: skip
+            actions = {
+                "player_0": a0.act(obs["player_0"][None])[0],
+                "player_1": a1.act(obs["player_1"][None])[0],
+            }
             obs, rewards, _, _, _ = env.step(actions)
             score += rewards["player_0"]
         scores.append(score)

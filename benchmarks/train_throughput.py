@@ -22,10 +22,18 @@ from stackarena.envs import make
 
 def ours(algo: str, steps: int, warmup: int, device: str) -> float:
     cfg = default_config(
-        "CompetitiveCartpoles-v0", algo, steps=warmup + steps, warmup_steps=warmup,
-        update_after=warmup, batch_size=100, hidden=(256, 256), log_every=steps,
-        checkpoint_every=0, device=device, buffer_size=100_000,
-    )  # fmt: skip
+        "CompetitiveCartpoles-v0",
+        algo,
+        steps=warmup + steps,
+        warmup_steps=warmup,
+        update_after=warmup,
+        batch_size=100,
+        hidden=(256, 256),
+        log_every=steps,
+        checkpoint_every=0,
+        device=device,
+        buffer_size=100_000,
+    )
     rates: list[float] = []
 
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
@@ -46,9 +54,16 @@ def sb3_ddpg(steps: int, warmup: int, device: str) -> float:
 
     env = gym.make("InvertedPendulum-v5")
     model = DDPG(
-        "MlpPolicy", env, learning_starts=warmup, batch_size=100, train_freq=1,
-        gradient_steps=1, policy_kwargs={"net_arch": [256, 256]}, device=device, seed=0,
-    )  # fmt: skip
+        "MlpPolicy",
+        env,
+        learning_starts=warmup,
+        batch_size=100,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs={"net_arch": [256, 256]},
+        device=device,
+        seed=0,
+    )
     model.learn(warmup)
     start = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)

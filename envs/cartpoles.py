@@ -67,9 +67,18 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
 
     env_id = "CompetitiveCartpoles-v0"
     possible_agents = AGENTS
-    state_labels = ("cart 0 x", "cart 0 v", "pole 0 angle", "pole 0 ang. vel.", "cart 1 x",
-                    "cart 1 v", "pole 1 angle", "pole 1 ang. vel.", "player 0 fallen",
-                    "player 1 fallen")  # fmt: skip
+    state_labels = (
+        "cart 0 x",
+        "cart 0 v",
+        "pole 0 angle",
+        "pole 0 ang. vel.",
+        "cart 1 x",
+        "cart 1 v",
+        "pole 1 angle",
+        "pole 1 ang. vel.",
+        "player 0 fallen",
+        "player 1 fallen",
+    )
 
     def __init__(
         self,
@@ -115,10 +124,12 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
         model.tendon_stiffness[spring] = spring_stiffness
         model.tendon_lengthspring[spring] = spring_rest_length
         self._motors = motors
-        self._carts = [model.jnt_qposadr[name_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]
-                       for j in CART_JOINTS]  # fmt: skip
-        self._poles = [model.jnt_qposadr[name_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]
-                       for j in POLE_JOINTS]  # fmt: skip
+        self._carts = [
+            model.jnt_qposadr[name_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in CART_JOINTS
+        ]
+        self._poles = [
+            model.jnt_qposadr[name_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in POLE_JOINTS
+        ]
         assert self._carts == [0, 2] and self._poles == [1, 3], "joint order in the MJCF"
 
         obs_space = spaces.Box(-np.inf, np.inf, (10,), np.float32)
@@ -161,8 +172,10 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
     def _get_obs(self) -> dict[str, np.ndarray]:
         s = self._state_list()
         mirrored = s[4:8] + s[0:4] + [s[9], s[8]]
-        return {"player_0": np.array(s, dtype=np.float32),
-                "player_1": np.array(mirrored, dtype=np.float32)}  # fmt: skip
+        return {
+            "player_0": np.array(s, dtype=np.float32),
+            "player_1": np.array(mirrored, dtype=np.float32),
+        }
 
     def _after_step(self) -> tuple[dict[str, float], bool, dict[str, dict[str, Any]]]:
         x0, t0, x1, t1 = self.data.qpos.tolist()

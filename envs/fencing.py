@@ -11,8 +11,15 @@ from gymnasium import spaces
 from stackarena.envs._mujoco import MujocoParallelEnv, load_model, name_id
 
 AGENTS = ["protector", "attacker"]
-JOINTS = ("shoulder_pan", "shoulder_lift", "upper_arm_roll", "elbow_flex", "forearm_roll",
-          "wrist_flex", "wrist_roll")  # fmt: skip
+JOINTS = (
+    "shoulder_pan",
+    "shoulder_lift",
+    "upper_arm_roll",
+    "elbow_flex",
+    "forearm_roll",
+    "wrist_flex",
+    "wrist_roll",
+)
 TARGET = "target"
 REST_POSE = np.array([0.6, -0.4, 0.0, -1.5, 0.0, 0.4, 0.0])  # bat raised, aside, out of the target
 OBS_DIM = 7 * 4 + 6 * 2 + 1
@@ -100,13 +107,17 @@ class FencingEnv(MujocoParallelEnv):
         self.max_delta, self.target_radius = max_delta, target_radius
         self.camp_limit, self.reset_noise = camp_limit, reset_noise
         self.qpos_index = {
-            r: np.array([m.jnt_qposadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")]
-                         for j in JOINTS]) for r in AGENTS
-        }  # fmt: skip
+            r: np.array(
+                [m.jnt_qposadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")] for j in JOINTS]
+            )
+            for r in AGENTS
+        }
         self.dof_index = {
-            r: np.array([m.jnt_dofadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")]
-                         for j in JOINTS]) for r in AGENTS
-        }  # fmt: skip
+            r: np.array(
+                [m.jnt_dofadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")] for j in JOINTS]
+            )
+            for r in AGENTS
+        }
         self.servo_index = {
             r: np.array(
                 [name_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{r}_{j}_servo") for j in JOINTS]
@@ -117,9 +128,12 @@ class FencingEnv(MujocoParallelEnv):
         self.bat_sites = {r: (site(f"{r}_bat_base"), site(f"{r}_bat_tip")) for r in AGENTS}
         self.bat_geoms = {r: name_id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{r}_bat") for r in AGENTS}
         self.target = m.site_pos[site(TARGET)].copy()
-        self.bat_length = float(np.linalg.norm(
-            m.site_pos[self.bat_sites["protector"][1]] - m.site_pos[self.bat_sites["protector"][0]]
-        ))  # fmt: skip
+        self.bat_length = float(
+            np.linalg.norm(
+                m.site_pos[self.bat_sites["protector"][1]]
+                - m.site_pos[self.bat_sites["protector"][0]]
+            )
+        )
         self.ranges = {r: m.jnt_range[[m.dof_jntid[d] for d in self.dof_index[r]]] for r in AGENTS}
         # Hot-path gathers: both arms' joints, the four bat ends, the servo bounds.
         self._q_all = np.concatenate([self.qpos_index[r] for r in AGENTS])
@@ -184,8 +198,9 @@ class FencingEnv(MujocoParallelEnv):
         step = np.concatenate(actions)
         np.clip(step, -1.0, 1.0, out=step)
         ctrl, servos = self.data.ctrl, self._servos_all
-        ctrl[servos] = np.minimum(np.maximum(ctrl[servos] + step * self.max_delta, self._low),
-                                  self._high)  # fmt: skip
+        ctrl[servos] = np.minimum(
+            np.maximum(ctrl[servos] + step * self.max_delta, self._low), self._high
+        )
 
     def state(self) -> np.ndarray:
         """The protector's observation: own arm, the attacker's, both bats, the camp clock."""
@@ -215,8 +230,12 @@ class FencingEnv(MujocoParallelEnv):
         camping = 10.0 if self._camp > self.camp_limit else 0.0
         score = hit + parried + camping
         terms = {"attack": hit, "parried": parried, "camping": camping}
-        info = {"reward_terms": terms, "attacks": self._attacks, "touch": touch,
-                "outcome": "ongoing"}  # fmt: skip
+        info = {
+            "reward_terms": terms,
+            "attacks": self._attacks,
+            "touch": touch,
+            "outcome": "ongoing",
+        }
         if self.steps >= self.max_steps:
             info["outcome"] = "draw"
         infos = {

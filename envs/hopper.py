@@ -62,9 +62,19 @@ class HopperAdversaryEnv(MujocoParallelEnv):
 
     env_id = "HopperAdversary-v0"
     possible_agents = AGENTS
-    state_labels = ("torso z", "torso angle", "thigh angle", "leg angle", "foot angle",
-                    "x velocity", "z velocity", "torso ang. vel.", "thigh ang. vel.",
-                    "leg ang. vel.", "foot ang. vel.")  # fmt: skip
+    state_labels = (
+        "torso z",
+        "torso angle",
+        "thigh angle",
+        "leg angle",
+        "foot angle",
+        "x velocity",
+        "z velocity",
+        "torso ang. vel.",
+        "thigh ang. vel.",
+        "leg ang. vel.",
+        "foot ang. vel.",
+    )
 
     def __init__(
         self,

@@ -144,14 +144,19 @@ def sweep(
 
     command = shlex.join(["platform", *sys.argv[1:]])
     request = SweepRequest(grid, sweep_name, root, url, workers, address, device, command)
-    typer.echo(f"sweep {sweep_name}: {len(specs)} runs ({len(grid.settings())} settings × "
-               f"{seeds} seeds) on {env_spec.id}, store {url}", err=True)  # fmt: skip
+    typer.echo(
+        f"sweep {sweep_name}: {len(specs)} runs ({len(grid.settings())} settings × "
+        f"{seeds} seeds) on {env_spec.id}, store {url}",
+        err=True,
+    )
     try:
         outcome = run_sweep(request, Progress())
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
-    typer.echo(f"sweep {sweep_name}: {outcome.done} runs trained, {outcome.skipped} already done, "
-               f"{outcome.failed} failed in {outcome.seconds:.1f}s")  # fmt: skip
+    typer.echo(
+        f"sweep {sweep_name}: {outcome.done} runs trained, {outcome.skipped} already done, "
+        f"{outcome.failed} failed in {outcome.seconds:.1f}s"
+    )
     for key, reason in outcome.failures.items():
         typer.echo(f"  run {key[:12]} failed: {reason}", err=True)
     if outcome.failed:
@@ -164,8 +169,10 @@ def print_grid(name: str, grid: Grid, specs: list) -> None:
         typer.echo(f"  every run starts from {grid.overrides['init']}")
     for s in specs:
         c = s.config
-        typer.echo(f"  {s.setting.name:32s} seed[{s.seed_index}]={c.seed:<11d} lr={c.lr:g} "
-                   f"batch={c.batch_size} key={s.key[:12]}")  # fmt: skip
+        typer.echo(
+            f"  {s.setting.name:32s} seed[{s.seed_index}]={c.seed:<11d} lr={c.lr:g} "
+            f"batch={c.batch_size} key={s.key[:12]}"
+        )
 
 
 def list_runs(
@@ -220,11 +227,16 @@ def _print_runs(rows: list[dict[str, Any]]) -> None:
         table.add_column(col)
     for r in rows:
         table.add_row(
-            r["sweep"], r["setting"], "-" if r["leader"] is None else str(r["leader"]),
-            "-" if r["lam"] is None else f"{r['lam']:g}", str(r["seed_index"]), r["status"],
-            f"{r['steps_done']}/{r['steps']}", _fmt(r["last_metrics"].get("episode/score")),
+            r["sweep"],
+            r["setting"],
+            "-" if r["leader"] is None else str(r["leader"]),
+            "-" if r["lam"] is None else f"{r['lam']:g}",
+            str(r["seed_index"]),
+            r["status"],
+            f"{r['steps_done']}/{r['steps']}",
+            _fmt(r["last_metrics"].get("episode/score")),
             _fmt(r["last_metrics"].get("update/critic_loss")),
-        )  # fmt: skip
+        )
     Console(width=None if sys.stdout.isatty() else 160).print(table)
 
 
@@ -276,6 +288,8 @@ def pretrain(
         path, sha = run_pretrain(request, Progress())
     except (GridError, StoreError, UnknownEnvError) as error:
         raise UsageError(str(error)) from None
-    typer.echo(f"pretrain {request.name}: {2 * rounds} stages done; final pair {path} "
-               f"(sha256 {sha[:12]}); use it with: platform sweep {env_spec.short_name} "
-               f"--init {request.name}")  # fmt: skip
+    typer.echo(
+        f"pretrain {request.name}: {2 * rounds} stages done; final pair {path} "
+        f"(sha256 {sha[:12]}); use it with: platform sweep {env_spec.short_name} "
+        f"--init {request.name}"
+    )

@@ -138,9 +138,19 @@ def disturbance(
         strengths = tuple(parse_number_list(forces, "--forces"))
     except GridError as error:
         raise UsageError(str(error)) from None
-    _run("disturbance", sweep, root, db, games=trials, forces=strengths, max_steps=max_steps,
-         settings=tuple(setting or ()), trajectories=trajectories, workers=workers,
-         address=address)  # fmt: skip
+    _run(
+        "disturbance",
+        sweep,
+        root,
+        db,
+        games=trials,
+        forces=strengths,
+        max_steps=max_steps,
+        settings=tuple(setting or ()),
+        trajectories=trajectories,
+        workers=workers,
+        address=address,
+    )
 
 
 @tournament_app.command("cross-setting")

@@ -52,9 +52,18 @@ class _PretrainGrid:
 
     def to_json(self) -> dict[str, Any]:
         overrides = {k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()}
-        return {"pretrain": True, "env_id": self.env_id, "rounds": self.rounds,
-                "steps": self.steps, "overrides": overrides, "algos": ["maddpg"], "leaders": [],
-                "lambdas": [], "seeds": 1, "env_options": {}}  # fmt: skip
+        return {
+            "pretrain": True,
+            "env_id": self.env_id,
+            "rounds": self.rounds,
+            "steps": self.steps,
+            "overrides": overrides,
+            "algos": ["maddpg"],
+            "leaders": [],
+            "lambdas": [],
+            "seeds": 1,
+            "env_options": {},
+        }
 
 
 def stage_specs(request: PretrainRequest) -> list[RunSpec]:
@@ -68,9 +77,15 @@ def stage_specs(request: PretrainRequest) -> list[RunSpec]:
         if previous is not None:
             folder = run_dir_of(Path("."), request.name, previous.key)
             init = str(folder / f"actors-{request.steps:09d}.pt")
-        values = {**BEST_RESPONSE, **dict(request.overrides), "steps": request.steps,
-                  "train_only": player, "init": init, "device": request.device,
-                  "seed": derive_seed(request.name, "pretrain", stage)}  # fmt: skip
+        values = {
+            **BEST_RESPONSE,
+            **dict(request.overrides),
+            "steps": request.steps,
+            "train_only": player,
+            "init": init,
+            "device": request.device,
+            "seed": derive_seed(request.name, "pretrain", stage),
+        }
         try:
             config = default_config(request.env_id, "maddpg", **values)
         except (TypeError, ValueError) as error:
@@ -89,8 +104,14 @@ def run_pretrain(request: PretrainRequest, progress: Progress | None = None) -> 
     engine = open_store(request.db_url)
     from stackarena.platform.sweep import SweepRequest
 
-    as_sweep = SweepRequest(request.grid(), request.name, request.root, request.db_url,
-                            command=request.command, device=request.device)  # fmt: skip
+    as_sweep = SweepRequest(
+        request.grid(),
+        request.name,
+        request.root,
+        request.db_url,
+        command=request.command,
+        device=request.device,
+    )
     with Session(engine) as session, session.begin():
         sweep_id = register_sweep(session, as_sweep, specs).id
     progress = progress or Progress(quiet=True)
@@ -132,8 +153,12 @@ def run_pretrain(request: PretrainRequest, progress: Progress | None = None) -> 
 
 
 def _last_checkpoint(session: Session, run_id: int) -> tuple[str, str]:
-    row = session.scalar(select(Checkpoint).where(Checkpoint.run_id == run_id)
-                         .order_by(Checkpoint.step.desc()).limit(1))  # fmt: skip
+    row = session.scalar(
+        select(Checkpoint)
+        .where(Checkpoint.run_id == run_id)
+        .order_by(Checkpoint.step.desc())
+        .limit(1)
+    )
     if row is None:
         raise GridError("a finished pre-training stage has no checkpoint")
     return row.path, row.sha256

@@ -79,9 +79,11 @@ class Progress:
         rate = new_steps / elapsed if elapsed > 0 else 0.0
         left = sum(self.steps_per_run - s for s in self.steps.values())
         eta = _duration(left / rate) if rate > 0 and left > 0 else "-"
-        return (f"runs {self.done}/{self.total} done, {len(self.active)} running, "
-                f"{self.failed} failed | {rate:,.0f} env steps/s | elapsed "
-                f"{_duration(elapsed)} | ETA {eta}")  # fmt: skip
+        return (
+            f"runs {self.done}/{self.total} done, {len(self.active)} running, "
+            f"{self.failed} failed | {rate:,.0f} env steps/s | elapsed "
+            f"{_duration(elapsed)} | ETA {eta}"
+        )
 
     def _render(self) -> Any:
         from rich.table import Table
@@ -133,8 +135,10 @@ class CountProgress:
         rate = (self.done - self.start_done) / elapsed if elapsed > 0 else 0.0
         left = self.total - self.done
         eta = _duration(left / rate) if rate > 0 and left > 0 else "-"
-        return (f"{self.what} {self.done}/{self.total} stored | {rate:,.1f} {self.what}/s | "
-                f"elapsed {_duration(elapsed)} | ETA {eta}")  # fmt: skip
+        return (
+            f"{self.what} {self.done}/{self.total} stored | {rate:,.1f} {self.what}/s | "
+            f"elapsed {_duration(elapsed)} | ETA {eta}"
+        )
 
     def _line(self, force: bool = False, final: bool = False) -> None:
         if self.quiet:

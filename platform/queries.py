@@ -38,14 +38,25 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
         rows = []
         for sweep in sweeps:
             for run in sweep.runs:
-                rows.append({
-                    "sweep": sweep.name, "env_id": sweep.env_id, "run_id": run.id,
-                    "key": run.key, "setting": run.setting, "algo": run.algo,
-                    "leader": run.leader, "lam": run.lam, "seed_index": run.seed_index,
-                    "seed": run.seed, "status": run.status, "steps_done": run.steps_done,
-                    "steps": run.config["steps"], "attempts": run.attempts,
-                    "error": (run.error or "").strip().splitlines()[-1] if run.error else None,
-                    "last_metrics": latest.get(run.id, {}),
-                })  # fmt: skip
+                rows.append(
+                    {
+                        "sweep": sweep.name,
+                        "env_id": sweep.env_id,
+                        "run_id": run.id,
+                        "key": run.key,
+                        "setting": run.setting,
+                        "algo": run.algo,
+                        "leader": run.leader,
+                        "lam": run.lam,
+                        "seed_index": run.seed_index,
+                        "seed": run.seed,
+                        "status": run.status,
+                        "steps_done": run.steps_done,
+                        "steps": run.config["steps"],
+                        "attempts": run.attempts,
+                        "error": (run.error or "").strip().splitlines()[-1] if run.error else None,
+                        "last_metrics": latest.get(run.id, {}),
+                    }
+                )
     engine.dispose()
     return rows

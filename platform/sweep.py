@@ -118,8 +118,13 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
     grid_json = request.grid.to_json()
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.name))
     if sweep is None:
-        sweep = Sweep(name=request.name, env_id=request.grid.env_id, grid=grid_json,
-                      command=request.command, code_version=version("stackarena"))  # fmt: skip
+        sweep = Sweep(
+            name=request.name,
+            env_id=request.grid.env_id,
+            grid=grid_json,
+            command=request.command,
+            code_version=version("stackarena"),
+        )
         session.add(sweep)
         session.flush()
     elif sweep.grid != grid_json:
@@ -132,18 +137,30 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
     for spec in specs:
         if spec.key not in known:
             s = spec.setting
-            session.add(Run(sweep_id=sweep.id, key=spec.key, setting=s.name, algo=s.algo,
-                            leader=s.leader, lam=s.lam, seed_index=spec.seed_index,
-                            seed=spec.config.seed, config=spec.config.to_dict()))  # fmt: skip
+            session.add(
+                Run(
+                    sweep_id=sweep.id,
+                    key=spec.key,
+                    setting=s.name,
+                    algo=s.algo,
+                    leader=s.leader,
+                    lam=s.lam,
+                    seed_index=spec.seed_index,
+                    seed=spec.config.seed,
+                    config=spec.config.to_dict(),
+                )
+            )
     session.flush()
     return sweep
 
 
 def describe(grid: dict[str, Any]) -> str:
-    return (f"{grid['env_id']}, algos {','.join(grid['algos'])}, leaders "
-            f"{','.join(map(str, grid['leaders']))}, lambdas "
-            f"{','.join(f'{x:g}' for x in grid['lambdas'])}, {grid['seeds']} seeds, "
-            f"{grid['steps']} steps")  # fmt: skip
+    return (
+        f"{grid['env_id']}, algos {','.join(grid['algos'])}, leaders "
+        f"{','.join(map(str, grid['leaders']))}, lambdas "
+        f"{','.join(f'{x:g}' for x in grid['lambdas'])}, {grid['seeds']} seeds, "
+        f"{grid['steps']} steps"
+    )
 
 
 class Driver:
@@ -164,9 +181,14 @@ class Driver:
         with Session(self.engine) as session, session.begin():
             run = session.get_one(Run, run_id)
             session.add(
-                Checkpoint(run_id=run_id, step=record["step"], path=record["path"],
-                           sha256=record["sha256"], roles=record["roles"])
-            )  # fmt: skip
+                Checkpoint(
+                    run_id=run_id,
+                    step=record["step"],
+                    path=record["path"],
+                    sha256=record["sha256"],
+                    roles=record["roles"],
+                )
+            )
             session.add_all(
                 Metric(run_id=run_id, step=s, name=n, value=v) for s, n, v in record["metrics"]
             )
@@ -179,16 +201,22 @@ class Driver:
         with Session(self.engine) as session, session.begin():
             run = session.get_one(Run, run.id)
             last = session.scalar(
-                select(Checkpoint.step).where(Checkpoint.run_id == run.id)
-                .order_by(Checkpoint.step.desc()).limit(1)
-            )  # fmt: skip
+                select(Checkpoint.step)
+                .where(Checkpoint.run_id == run.id)
+                .order_by(Checkpoint.step.desc())
+                .limit(1)
+            )
             cutoff = last if last is not None else -1
             session.execute(delete(Metric).where(Metric.run_id == run.id, Metric.step > cutoff))
             run.status, run.started, run.steps_done = "running", utcnow(), max(cutoff, 0)
             run.attempts += 1
             self.run_ids[run.key] = run.id
-            return {"key": run.key, "config": run.config, "resume_step": last,
-                    "env_id": run.sweep.env_id}  # fmt: skip
+            return {
+                "key": run.key,
+                "config": run.config,
+                "resume_step": last,
+                "env_id": run.sweep.env_id,
+            }
 
     def finish(self, key: str, result: dict | None, error: str | None) -> None:
         with Session(self.engine) as session, session.begin():
@@ -217,8 +245,12 @@ def run_sweep(
         todo = [(r.id, r.key) for r in grid_runs if r.status != "done"]
         skipped = len(grid_runs) - len(todo)
     progress = progress or Progress(quiet=True)
-    progress.begin(total=len(todo) + skipped, done=skipped, steps_per_run=request.grid.steps,
-                   keys=[key for _, key in todo])  # fmt: skip
+    progress.begin(
+        total=len(todo) + skipped,
+        done=skipped,
+        steps_per_run=request.grid.steps,
+        keys=[key for _, key in todo],
+    )
     driver = Driver(engine, sweep_id, progress)
     start = time.perf_counter()
 
@@ -244,8 +276,14 @@ def run_sweep(
                 driver.finish(job["key"], None, traceback.format_exc())
     progress.end()
     engine.dispose()
-    return SweepOutcome(sweep_id, len(ids) - len(failures), len(failures), skipped,
-                        time.perf_counter() - start, failures)  # fmt: skip
+    return SweepOutcome(
+        sweep_id,
+        len(ids) - len(failures),
+        len(failures),
+        skipped,
+        time.perf_counter() - start,
+        failures,
+    )
 
 
 def _one_line(error: BaseException) -> str:
@@ -267,9 +305,14 @@ def _run_on_ray(
         return
     owns_ray = not ray.is_initialized()
     if owns_ray:
-        ray.init(address=request.address, num_cpus=None if request.address else request.workers,
-                 include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False,
-                 configure_logging=True)  # fmt: skip
+        ray.init(
+            address=request.address,
+            num_cpus=None if request.address else request.workers,
+            include_dashboard=False,
+            logging_level=logging.ERROR,
+            log_to_driver=False,
+            configure_logging=True,
+        )
     try:
         board = Board.remote()  # type: ignore[attr-defined]
         waiting = list(ids)

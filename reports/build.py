@@ -95,8 +95,13 @@ def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> 
         force = games["stats"].map(lambda s: float(_json_dict(s).get("max_force", 0.0)))
         games["setting"] = games["setting"] + force.map(lambda f: f" @ {f:g} N")
         levels = dict(zip(games["setting"], force, strict=True))
-        section.tables.append(("Score per strength, mean ± std (the paper's layout)",
-                               disturbance_layout(games, force), t.query))  # fmt: skip
+        section.tables.append(
+            (
+                "Score per strength, mean ± std (the paper's layout)",
+                disturbance_layout(games, force),
+                t.query,
+            )
+        )
     summary = pd.DataFrame(
         [{"setting": s, **summarize(g["score"].to_numpy())} for s, g in games.groupby("setting")]
     )
@@ -110,9 +115,13 @@ def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> 
         unit_note = "per game, as the paper (games of one agent are not independent)"
     groups = {s: g["score"].to_numpy() for s, g in units.groupby("setting")}
     if levels:  # compare settings at the same strength only
-        pairs = [p for f in sorted(set(levels.values()))
-                 for p in comparisons(sorted(s for s in groups if levels[s] == f),
-                                      baseline=f"maddpg @ {f:g} N")]  # fmt: skip
+        pairs = [
+            p
+            for f in sorted(set(levels.values()))
+            for p in comparisons(
+                sorted(s for s in groups if levels[s] == f), baseline=f"maddpg @ {f:g} N"
+            )
+        ]
     else:
         pairs = comparisons(sorted(groups))
     tests = u_table(groups, pairs)
@@ -193,8 +202,10 @@ def disturbance_layout(games: pd.DataFrame, force: pd.Series) -> pd.DataFrame:
     base = games["setting"].str.replace(r" @ .* N$", "", regex=True)
     frame = pd.DataFrame({"setting": base, "force": force, "score": games["score"]})
     cells = frame.groupby(["setting", "force"])["score"].agg(["mean", "std"]).reset_index()
-    cells["cell"] = [f"{m:.1f} ± {0.0 if np.isnan(s) else s:.1f}" for m, s in
-                     zip(cells["mean"], cells["std"], strict=True)]  # fmt: skip
+    cells["cell"] = [
+        f"{m:.1f} ± {0.0 if np.isnan(s) else s:.1f}"
+        for m, s in zip(cells["mean"], cells["std"], strict=True)
+    ]
     table = cells.pivot(index="setting", columns="force", values="cell")
     table.columns = [f"{f:g} N" for f in table.columns]
     return table.reset_index()

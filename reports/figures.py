@@ -46,12 +46,23 @@ def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
     for setting, frame in per_agent.groupby("setting"):
         ax.scatter(frame["attacks"], frame["score"], label=setting, s=28)
         for row in frame.itertuples():
-            ax.annotate(f"#{row.seed_index}", (row.attacks, row.score), fontsize=7,
-                        xytext=(3, 3), textcoords="offset points",
-                        weight="bold" if row.agent in best else "normal")  # fmt: skip
+            ax.annotate(
+                f"#{row.seed_index}",
+                (row.attacks, row.score),
+                fontsize=7,
+                xytext=(3, 3),
+                textcoords="offset points",
+                weight="bold" if row.agent in best else "normal",
+            )
     tops = per_agent[per_agent["agent"].isin(best)]
-    ax.scatter(tops["attacks"], tops["score"], s=140, facecolors="none", edgecolors="black",
-               label=f"top {top}")  # fmt: skip
+    ax.scatter(
+        tops["attacks"],
+        tops["score"],
+        s=140,
+        facecolors="none",
+        edgecolors="black",
+        label=f"top {top}",
+    )
     ax.axhline(0, color="grey", lw=0.6)
     ax.set_xlabel("aggressiveness: attacks per game")
     ax.set_ylabel("average score against the opponent")

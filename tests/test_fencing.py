@@ -48,9 +48,13 @@ def test_pettingzoo_parallel_api_and_seed() -> None:
 
 def test_every_mjcf_component_is_named() -> None:
     m = make("fencing").model
-    for kind, count in [(mujoco.mjtObj.mjOBJ_BODY, m.nbody), (mujoco.mjtObj.mjOBJ_JOINT, m.njnt),
-                        (mujoco.mjtObj.mjOBJ_GEOM, m.ngeom), (mujoco.mjtObj.mjOBJ_SITE, m.nsite),
-                        (mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu)]:  # fmt: skip
+    for kind, count in [
+        (mujoco.mjtObj.mjOBJ_BODY, m.nbody),
+        (mujoco.mjtObj.mjOBJ_JOINT, m.njnt),
+        (mujoco.mjtObj.mjOBJ_GEOM, m.ngeom),
+        (mujoco.mjtObj.mjOBJ_SITE, m.nsite),
+        (mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu),
+    ]:
         names = [mujoco.mj_id2name(m, kind, i) for i in range(1 if kind == 1 else 0, count)]
         assert all(names), (kind, names)
     assert m.nu == 14 and m.njnt == 14  # two 7-DoF arms

@@ -58,8 +58,12 @@ def test_st_ppo_follower_takes_k_times_the_leaders_steps(leader: int) -> None:
 
 def test_short_ppo_run_finite_losses_and_checkpoint_round_trip(tmp_path: Path) -> None:
     logged = []
-    result = train(PPOConfig(steps=600, checkpoint_every=200, **SMALL), make("cartpoles"),
-                   run_dir=tmp_path, on_metrics=lambda s, m: logged.append(m))  # fmt: skip
+    result = train(
+        PPOConfig(steps=600, checkpoint_every=200, **SMALL),
+        make("cartpoles"),
+        run_dir=tmp_path,
+        on_metrics=lambda s, m: logged.append(m),
+    )
     losses = [v for m in logged for k, v in m.items() if "loss" in k]
     assert len(losses) == 3 * 4 and all(math.isfinite(x) for x in losses)
     assert sorted(p.name for p in tmp_path.glob("actors-*.pt"))[-1] == "actors-000000600.pt"

@@ -15,8 +15,14 @@ from stackarena.envs import make
 from stackarena.platform.pretrain import PretrainRequest, run_pretrain, stage_specs
 from stackarena.platform.store import default_url
 
-SMALL = (("warmup_steps", 100), ("update_after", 50), ("hidden", (16, 16)), ("batch_size", 16),
-         ("checkpoint_every", 200), ("buffer_size", 5000))  # fmt: skip
+SMALL = (
+    ("warmup_steps", 100),
+    ("update_after", 50),
+    ("hidden", (16, 16)),
+    ("batch_size", 16),
+    ("checkpoint_every", 200),
+    ("buffer_size", 5000),
+)
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
 
 
@@ -29,8 +35,15 @@ def same(a: dict, b: dict) -> bool:
 
 
 def test_each_stage_changes_only_the_player_it_trains(tmp_path: Path) -> None:
-    request = PretrainRequest("CompetitiveCartpoles-v0", "pre", tmp_path, default_url(tmp_path),
-                              rounds=1, steps=200, overrides=SMALL)  # fmt: skip
+    request = PretrainRequest(
+        "CompetitiveCartpoles-v0",
+        "pre",
+        tmp_path,
+        default_url(tmp_path),
+        rounds=1,
+        steps=200,
+        overrides=SMALL,
+    )
     path, _ = run_pretrain(request)
     specs = stage_specs(request)
     stage0 = actors(tmp_path / specs[1].config.init)
@@ -46,11 +59,26 @@ def test_each_stage_changes_only_the_player_it_trains(tmp_path: Path) -> None:
 
 
 def test_a_run_with_init_starts_from_the_stored_pair(tmp_path: Path) -> None:
-    request = PretrainRequest("CompetitiveCartpoles-v0", "pre", tmp_path, default_url(tmp_path),
-                              rounds=1, steps=200, overrides=SMALL)  # fmt: skip
+    request = PretrainRequest(
+        "CompetitiveCartpoles-v0",
+        "pre",
+        tmp_path,
+        default_url(tmp_path),
+        rounds=1,
+        steps=200,
+        overrides=SMALL,
+    )
     path, sha = run_pretrain(request)
-    config = default_config("CompetitiveCartpoles-v0", "st-maddpg", steps=50, update_after=1000,
-                            hidden=(16, 16), init=path, init_sha256=sha, warmup_steps=0)  # fmt: skip
+    config = default_config(
+        "CompetitiveCartpoles-v0",
+        "st-maddpg",
+        steps=50,
+        update_after=1000,
+        hidden=(16, 16),
+        init=path,
+        init_sha256=sha,
+        warmup_steps=0,
+    )
     result = train(config, make("cartpoles"), run_dir=tmp_path / "run", init_root=tmp_path)
     start = actors(result.last_checkpoint)  # no update in 50 steps: still the pair
     pair = actors(tmp_path / path)
@@ -64,17 +92,46 @@ def test_sweep_init_through_the_cli(tmp_path: Path) -> None:
         for k, v in SMALL
         for x in ("--set", f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}")
     ]
-    done = subprocess.run([*PLATFORM, "pretrain", "cartpoles", "--rounds", "1", "--steps", "200",
-                           *sets, "--root", str(root)], capture_output=True, text=True)  # fmt: skip
+    done = subprocess.run(
+        [
+            *PLATFORM,
+            "pretrain",
+            "cartpoles",
+            "--rounds",
+            "1",
+            "--steps",
+            "200",
+            *sets,
+            "--root",
+            str(root),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0, done.stderr
     assert "--init pretrain-cartpoles" in done.stdout
-    dry = subprocess.run([*PLATFORM, "sweep", "cartpoles", "--init", "pretrain-cartpoles",
-                          "--dry-run", "--root", str(root)], capture_output=True, text=True)  # fmt: skip
+    dry = subprocess.run(
+        [
+            *PLATFORM,
+            "sweep",
+            "cartpoles",
+            "--init",
+            "pretrain-cartpoles",
+            "--dry-run",
+            "--root",
+            str(root),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert (
         dry.returncode == 0
         and "9 runs" in dry.stdout
         and "from runs/pretrain-cartpoles/" in dry.stdout
     )
-    bad = subprocess.run([*PLATFORM, "sweep", "cartpoles", "--init", "ghost", "--root", str(root)],
-                         capture_output=True, text=True)  # fmt: skip
+    bad = subprocess.run(
+        [*PLATFORM, "sweep", "cartpoles", "--init", "ghost", "--root", str(root)],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "no pre-training named 'ghost'" in bad.stderr

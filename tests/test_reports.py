@@ -142,13 +142,35 @@ def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) 
     from stackarena.platform.sweep import SweepRequest, run_sweep
 
     root = tmp_path / "arena"
-    grid = Grid("Fencing-v0", ("maddpg", "st-maddpg"), (1,), (50.0,), 2, 200,
-                {"warmup_steps": 100, "update_after": 50, "hidden": (16, 16), "batch_size": 16,
-                 "log_every": 100, "checkpoint_every": 200, "buffer_size": 5000},
-                {"max_steps": 200})  # fmt: skip
+    grid = Grid(
+        "Fencing-v0",
+        ("maddpg", "st-maddpg"),
+        (1,),
+        (50.0,),
+        2,
+        200,
+        {
+            "warmup_steps": 100,
+            "update_after": 50,
+            "hidden": (16, 16),
+            "batch_size": 16,
+            "log_every": 100,
+            "checkpoint_every": 200,
+            "buffer_size": 5000,
+        },
+        {"max_steps": 200},
+    )
     assert run_sweep(SweepRequest(grid, "fence", root, default_url(root)), use_ray=False).done == 4
-    request = TournamentRequest("fence", "heuristic", root, default_url(root), games=2, role=1,
-                                opponent="heuristic-protector", trajectories="none")  # fmt: skip
+    request = TournamentRequest(
+        "fence",
+        "heuristic",
+        root,
+        default_url(root),
+        games=2,
+        role=1,
+        opponent="heuristic-protector",
+        trajectories="none",
+    )
     assert run_tournament(request, use_ray=False).played == 8
     with sqlite3.connect(root / "arena.db") as c:
         stats = [json.loads(s) for (s,) in c.execute("select stats from games")]

@@ -18,28 +18,60 @@ from stackarena.platform.store import default_url
 from stackarena.platform.sweep import SweepRequest, run_sweep
 from typer.testing import CliRunner
 
-TINY = ["--set", "warmup_steps=100", "--set", "update_after=50", "--set", "hidden=16,16",
-        "--set", "batch_size=16", "--set", "log_every=100",
-        "--set", "buffer_size=5000"]  # fmt: skip
+TINY = [
+    "--set",
+    "warmup_steps=100",
+    "--set",
+    "update_after=50",
+    "--set",
+    "hidden=16,16",
+    "--set",
+    "batch_size=16",
+    "--set",
+    "log_every=100",
+    "--set",
+    "buffer_size=5000",
+]
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
 
 
 def counts(db: Path) -> dict[str, int]:
     with sqlite3.connect(db) as c:
-        return {t: c.execute(f"select count(*) from {t}").fetchone()[0]
-                for t in ["sweeps", "runs", "checkpoints", "metrics"]}  # fmt: skip
+        return {
+            t: c.execute(f"select count(*) from {t}").fetchone()[0]
+            for t in ["sweeps", "runs", "checkpoints", "metrics"]
+        }
 
 
 def cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([*PLATFORM, *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=timeout)  # fmt: skip
+    return subprocess.run(
+        [*PLATFORM, *args], capture_output=True, text=True, cwd=cwd, timeout=timeout
+    )
 
 
 def test_tiny_sweep_through_the_cli_on_ray(tmp_path: Path) -> None:
     root = tmp_path / "arena"
-    args = ["sweep", "cartpoles", "--algo", "maddpg,st-maddpg", "--leader", "0", "--lambda", "1",
-            "--seeds", "2", "--steps", "300", "--set", "checkpoint_every=150", *TINY,
-            "--root", str(root), "--workers", "2"]  # fmt: skip
+    args = [
+        "sweep",
+        "cartpoles",
+        "--algo",
+        "maddpg,st-maddpg",
+        "--leader",
+        "0",
+        "--lambda",
+        "1",
+        "--seeds",
+        "2",
+        "--steps",
+        "300",
+        "--set",
+        "checkpoint_every=150",
+        *TINY,
+        "--root",
+        str(root),
+        "--workers",
+        "2",
+    ]
     done = cli(*args)
     assert done.returncode == 0, done.stderr
     assert "4 runs trained, 0 already done, 0 failed" in done.stdout
@@ -65,11 +97,27 @@ def test_tiny_sweep_through_the_cli_on_ray(tmp_path: Path) -> None:
 
 def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_path: Path) -> None:
     root = tmp_path / "arena"
-    args = [*PLATFORM, "sweep", "cartpoles", "--algo", "maddpg", "--seeds", "1", "--steps",
-            "3000", "--set", "checkpoint_every=500", *TINY, "--root", str(root),
-            "--workers", "1"]  # fmt: skip
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)  # fmt: skip
+    args = [
+        *PLATFORM,
+        "sweep",
+        "cartpoles",
+        "--algo",
+        "maddpg",
+        "--seeds",
+        "1",
+        "--steps",
+        "3000",
+        "--set",
+        "checkpoint_every=500",
+        *TINY,
+        "--root",
+        str(root),
+        "--workers",
+        "1",
+    ]
+    proc = subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
+    )
     db = root / "arena.db"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline:
@@ -92,8 +140,12 @@ def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_p
         assert runs == (1, 2), (runs, done.stderr)
         steps = [s for (s,) in c.execute("select step from checkpoints order by step")]
         assert steps == list(range(500, 3001, 500)), (steps, done.stderr)  # none twice, none lost
-        logged = [s for (s,) in c.execute(
-            "select step from metrics where name='update/critic_loss' order by step")]  # fmt: skip
+        logged = [
+            s
+            for (s,) in c.execute(
+                "select step from metrics where name='update/critic_loss' order by step"
+            )
+        ]
         assert logged == list(range(100, 3001, 100)), logged
         # states before the last checkpoint the store had confirmed are pruned (how far the
         # confirmation lags depends on timing, so only that some were)
@@ -102,16 +154,34 @@ def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_p
 
 
 def test_same_seed_same_final_metrics(tmp_path: Path) -> None:
-    grid = Grid("CompetitiveCartpoles-v0", ("st-maddpg",), (1,), (1.0,), 1, 300,
-                {"warmup_steps": 100, "update_after": 50, "hidden": (16, 16), "batch_size": 16,
-                 "log_every": 100, "buffer_size": 5000}, {})  # fmt: skip
+    grid = Grid(
+        "CompetitiveCartpoles-v0",
+        ("st-maddpg",),
+        (1,),
+        (1.0,),
+        1,
+        300,
+        {
+            "warmup_steps": 100,
+            "update_after": 50,
+            "hidden": (16, 16),
+            "batch_size": 16,
+            "log_every": 100,
+            "buffer_size": 5000,
+        },
+        {},
+    )
     finals = []
     for name in ["a", "b"]:
         root = tmp_path / name
         run_sweep(SweepRequest(grid, "same", root, default_url(root)), use_ray=False)
         with sqlite3.connect(root / "arena.db") as c:
-            finals.append(c.execute("select name, value from metrics where step=300 and "
-                                    "name not like 'perf/%' order by name").fetchall())  # fmt: skip
+            finals.append(
+                c.execute(
+                    "select name, value from metrics where step=300 and "
+                    "name not like 'perf/%' order by name"
+                ).fetchall()
+            )
     assert finals[0] == finals[1] and len(finals[0]) > 5
     assert runs(grid, "same")[0].config.seed == runs(grid, "same")[0].config.seed
 
@@ -165,8 +235,17 @@ def test_unwritable_root_is_refused(tmp_path: Path) -> None:
 
 
 def test_dry_run_prints_the_paper_grid_and_writes_nothing(tmp_path: Path) -> None:
-    done = cli("sweep", "cartpoles", "--lambda", "50,500,1000", "--seeds", "10", "--dry-run",
-               "--root", str(tmp_path / "a"))  # fmt: skip
+    done = cli(
+        "sweep",
+        "cartpoles",
+        "--lambda",
+        "50,500,1000",
+        "--seeds",
+        "10",
+        "--dry-run",
+        "--root",
+        str(tmp_path / "a"),
+    )
     assert done.returncode == 0
     assert "70 runs" in done.stdout  # MADDPG + 2 leaders × 3 λ = 7 settings × 10 seeds
     assert not (tmp_path / "a").exists()
@@ -181,9 +260,24 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
     import sqlalchemy as sa
 
     assert PG_URL is not None
-    grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (0,), (1.0,), 2, 200,
-                {"warmup_steps": 100, "update_after": 50, "hidden": (16, 16), "batch_size": 16,
-                 "log_every": 100, "checkpoint_every": 100, "buffer_size": 5000}, {})  # fmt: skip
+    grid = Grid(
+        "CompetitiveCartpoles-v0",
+        ("maddpg",),
+        (0,),
+        (1.0,),
+        2,
+        200,
+        {
+            "warmup_steps": 100,
+            "update_after": 50,
+            "hidden": (16, 16),
+            "batch_size": 16,
+            "log_every": 100,
+            "checkpoint_every": 100,
+            "buffer_size": 5000,
+        },
+        {},
+    )
     name = f"pg-{tmp_path.name}"
     request = SweepRequest(grid, name, tmp_path, PG_URL)
     first = run_sweep(request, use_ray=False)
@@ -207,20 +301,49 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
 def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
     ray_cli = Path(sys.executable).with_name("ray")
     port = "6388"
-    started = subprocess.run([str(ray_cli), "start", "--head", "--node-ip-address=127.0.0.1",
-                              f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
-                              "--disable-usage-stats"], capture_output=True, text=True,
-                             timeout=120)  # fmt: skip
+    started = subprocess.run(
+        [
+            str(ray_cli),
+            "start",
+            "--head",
+            "--node-ip-address=127.0.0.1",
+            f"--port={port}",
+            "--num-cpus=2",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert started.returncode == 0, started.stderr
     try:
         root = tmp_path / "arena"
-        done = cli("sweep", "cartpoles", "--algo", "maddpg", "--seeds", "2", "--steps", "200",
-                   "--set", "checkpoint_every=200", *TINY, "--root", str(root),
-                   "--address", f"127.0.0.1:{port}")  # fmt: skip
+        done = cli(
+            "sweep",
+            "cartpoles",
+            "--algo",
+            "maddpg",
+            "--seeds",
+            "2",
+            "--steps",
+            "200",
+            "--set",
+            "checkpoint_every=200",
+            *TINY,
+            "--root",
+            str(root),
+            "--address",
+            f"127.0.0.1:{port}",
+        )
         assert done.returncode == 0, done.stderr
         assert "2 runs trained" in done.stdout
-        status = subprocess.run([str(ray_cli), "status", f"--address=127.0.0.1:{port}"],
-                                capture_output=True, text=True, timeout=60)  # fmt: skip
+        status = subprocess.run(
+            [str(ray_cli), "status", f"--address=127.0.0.1:{port}"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert status.returncode == 0  # the cluster outlives the sweep that joined it
         assert counts(root / "arena.db")["checkpoints"] == 2
     finally:

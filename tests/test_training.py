@@ -14,8 +14,14 @@ from stackarena.agents.policies import ActorPolicy, Policy, RandomPolicy, ZeroPo
 from stackarena.agents.train import train
 from stackarena.envs import make
 
-SMALL = {"hidden": (32, 32), "warmup_steps": 300, "update_after": 200, "batch_size": 32,
-         "log_every": 250, "buffer_size": 10_000}  # fmt: skip
+SMALL = {
+    "hidden": (32, 32),
+    "warmup_steps": 300,
+    "update_after": 200,
+    "batch_size": 32,
+    "log_every": 250,
+    "buffer_size": 10_000,
+}
 
 
 def config(algo: str, **kw) -> MADDPGConfig:
@@ -78,8 +84,9 @@ def test_interrupted_run_resumes_with_the_same_numbers(algo: str, tmp_path: Path
 
 
 def test_checkpoint_round_trip_and_corruption(tmp_path: Path) -> None:
-    result = train(config("maddpg", steps=400, checkpoint_every=0), make("cartpoles"),
-                   run_dir=tmp_path)  # fmt: skip
+    result = train(
+        config("maddpg", steps=400, checkpoint_every=0), make("cartpoles"), run_dir=tmp_path
+    )
     assert result.last_checkpoint is not None
     policy = ActorPolicy.from_checkpoint(result.last_checkpoint, player=1)
     saved = load_checkpoint(result.last_checkpoint)["learner"]["actors"][1]

@@ -26,8 +26,10 @@ def draw_game(url: str, root: Path, game_id: int, out: Path) -> Path:
         if game.trajectory is None:
             raise GridError(f"game {game_id} has no stored trajectory (see --trajectories)")
         path, sha, env_id = root / game.trajectory, game.sha256, game.env_id
-        title = (f"game {game_id}: {game.p0} vs {game.p1} ({game.setting}), "
-                 f"score {game.score:+g}, {game.length} steps, {game.outcome}")  # fmt: skip
+        title = (
+            f"game {game_id}: {game.p0} vs {game.p1} ({game.setting}), "
+            f"score {game.score:+g}, {game.length} steps, {game.outcome}"
+        )
     engine.dispose()
     data = path.read_bytes()
     if hashlib.sha256(data).hexdigest() != sha:
