@@ -93,6 +93,8 @@ class MLPPoint:
             self.h.append(h)
             self.d1.append(d1)
             self.d2.append(d2)
+        # Layers whose activation has a second derivative (the rest are piecewise linear).
+        self.curved = [activation != "relu"] * last + [output != "identity"]
         self._gz: list[Tensor] | None = None
         self._gh: list[Tensor] | None = None
 
@@ -131,12 +133,13 @@ class MLPPoint:
         for i, (w, _) in enumerate(self.layers):
             r: Tensor | None = None
             prev = rh[-1]
-            if prev is not None:
-                r = prev @ w.t()
             if d_params is not None:
                 dw, db = d_params[2 * i], d_params[2 * i + 1]
-                term = torch.addmm(db, self.h[i], dw.t())
-                r = term if r is None else r + term
+                r = torch.addmm(db, self.h[i], dw.t())
+                if prev is not None:  # accumulate in place of a separate add
+                    r = torch.addmm(r, prev, w.t()) if prev.dim() == 2 else r + prev @ w.t()
+            elif prev is not None:
+                r = prev @ w.t()
             assert r is not None, "r_forward needs a direction"
             rz.append(r)
             rh.append(self.d1[i] * r)
@@ -158,19 +161,28 @@ class MLPPoint:
         r_gh = r_g_out
         for i in reversed(range(n)):
             w, _ = self.layers[i]
-            r_gz = self._gh[i + 1] * self.d2[i] * rf.rz[i]
-            if r_gh is not None:
-                r_gz = r_gz + r_gh * self.d1[i]
+            if self.curved[i]:
+                r_gz = self._gh[i + 1] * self.d2[i] * rf.rz[i]
+                if r_gh is not None:
+                    r_gz = r_gz + r_gh * self.d1[i]
+            elif r_gh is not None:  # piecewise-linear layer: σ'' = 0
+                r_gz = r_gh * self.d1[i]
+            else:
+                r_gz = torch.zeros_like(rf.rz[i])
             if need_params:
-                r_gw = _outer_sum(r_gz, self.h[i])
                 prev = rf.rh[i]
-                if prev is not None:
-                    r_gw = r_gw + _outer_sum(self._gz[i], prev)
+                if prev is not None and prev.dim() == 2:
+                    r_gw = torch.addmm(self._gz[i].t() @ prev, r_gz.t(), self.h[i])
+                else:
+                    r_gw = _outer_sum(r_gz, self.h[i])
+                    if prev is not None:
+                        r_gw = r_gw + _outer_sum(self._gz[i], prev)
                 grads[:0] = [r_gw, r_gz.sum(-2)]
             if i > 0 or need_input:
-                r_gh = r_gz @ w
                 if d_params is not None:
-                    r_gh = r_gh + self._gz[i] @ d_params[2 * i]
+                    r_gh = torch.addmm(r_gz @ w, self._gz[i], d_params[2 * i])
+                else:
+                    r_gh = r_gz @ w
         return grads, (r_gh if need_input else None)
 
 
