@@ -31,6 +31,8 @@ def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> F
             fontsize=7,
         )
     ax.axhline(0, color="grey", lw=0.6)
+    low, high = ax.get_ylim()
+    ax.set_ylim(low, high + 0.18 * (high - low))  # room for the labels above the tallest box
     ax.set_xticks(range(len(settings)), settings, rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("score of the trained player")
     ax.set_title(title, fontsize=9)
