@@ -51,7 +51,7 @@ def sweep_seconds(root: Path, workers: int, steps: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--steps", type=int, default=6000)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         overhead = sweep_seconds(Path(tmp) / "overhead", 1, 1)
