@@ -142,6 +142,12 @@ class FencingEnv(MujocoParallelEnv):
         self._sites_all = np.array([i for r in AGENTS for i in self.bat_sites[r]])
         self._low = np.concatenate([self.ranges[r][:, 0] for r in AGENTS])
         self._high = np.concatenate([self.ranges[r][:, 1] for r in AGENTS])
+        # The MJCF lists the protector's joints and servos, then the attacker's, first:
+        # the hot path then reads and writes slices, not gathers.
+        contiguous = np.arange(14)
+        for index in (self._q_all, self._d_all, self._servos_all):
+            assert np.array_equal(index, contiguous), "joint and servo order in fencing.xml"
+        self._ends: np.ndarray | None = None  # bat ends of this step, relative to the target
         # The attacker's observation is the protector's with the two arms' parts swapped.
         own, opp = list(range(0, 14)), list(range(14, 28))
         self._swap = np.array(opp + own + list(range(34, 40)) + list(range(28, 34)) + [40])
@@ -161,8 +167,14 @@ class FencingEnv(MujocoParallelEnv):
     def bat_in_target(self, role: str) -> bool:
         return segment_distance(self.target, *self.bat(role)) < self.target_radius
 
+    def _bat_ends(self) -> np.ndarray:
+        """The four bat ends relative to the target, (4, 3), computed once per step."""
+        if self._ends is None:
+            self._ends = self.data.site_xpos[self._sites_all] - self.target
+        return self._ends
+
     def _bats_in_target(self) -> tuple[bool, bool]:
-        ends = (self.data.site_xpos[self._sites_all] - self.target).tolist()
+        ends = self._bat_ends().tolist()
         r = self.target_radius
         protector = _distance_to_origin(*ends[0], *ends[1]) < r
         return protector, _distance_to_origin(*ends[2], *ends[3]) < r
@@ -182,6 +194,7 @@ class FencingEnv(MujocoParallelEnv):
         self.data.qvel[self.dof_index[role]] = 0.0
         self.data.ctrl[self.servo_index[role]] = angles
         mujoco.mj_forward(self.model, self.data)
+        self._ends = None
 
     # Hooks ----------------------------------------------------------------------------
     def reset_model(self) -> None:
@@ -192,23 +205,23 @@ class FencingEnv(MujocoParallelEnv):
             self.data.ctrl[self.servo_index[role]] = angles
         self._camp, self._attacks = 0, 0
         mujoco.mj_forward(self.model, self.data)
+        self._ends = None
         self._attacker_in = self.bat_in_target("attacker")
 
     def _apply_actions(self, actions: list[np.ndarray]) -> None:
-        step = np.concatenate(actions)
-        np.clip(step, -1.0, 1.0, out=step)
-        ctrl, servos = self.data.ctrl, self._servos_all
-        ctrl[servos] = np.minimum(
-            np.maximum(ctrl[servos] + step * self.max_delta, self._low), self._high
-        )
+        # ufuncs, not np.clip: its Python wrapper costs more than the arithmetic here
+        ctrl, delta = self.data.ctrl, self.max_delta
+        ctrl[:7] += np.minimum(np.maximum(actions[0], -1.0), 1.0) * delta
+        ctrl[7:] += np.minimum(np.maximum(actions[1], -1.0), 1.0) * delta
+        np.minimum(np.maximum(ctrl, self._low, out=ctrl), self._high, out=ctrl)
+        self._ends = None
 
     def state(self) -> np.ndarray:
         """The protector's observation: own arm, the attacker's, both bats, the camp clock."""
-        q = self.data.qpos[self._q_all]
-        d = self.data.qvel[self._d_all]
-        ends = (self.data.site_xpos[self._sites_all] - self.target).ravel()
+        q, d = self.data.qpos, self.data.qvel
         camp = self._camp / max(self.camp_limit, 1)
-        return np.concatenate((q[:7], d[:7], q[7:], d[7:], ends, (camp,))).astype(np.float32)
+        parts = (q[:7], d[:7], q[7:14], d[7:14], self._bat_ends().ravel(), (camp,))
+        return np.concatenate(parts, dtype=np.float32)
 
     def _obs_of(self, role: str) -> np.ndarray:
         s = self.state()
@@ -229,18 +242,24 @@ class FencingEnv(MujocoParallelEnv):
         self._camp = self._camp + 1 if protector_in else 0
         camping = 10.0 if self._camp > self.camp_limit else 0.0
         score = hit + parried + camping
-        terms = {"attack": hit, "parried": parried, "camping": camping}
-        info = {
-            "reward_terms": terms,
-            "attacks": self._attacks,
-            "touch": touch,
-            "outcome": "ongoing",
-        }
-        if self.steps >= self.max_steps:
-            info["outcome"] = "draw"
+        outcome = "draw" if self.steps >= self.max_steps else "ongoing"
         infos = {
-            "protector": {**info, "reward_terms": {k: -v for k, v in terms.items()}},
-            "attacker": dict(info),
+            "protector": {
+                "reward_terms": {
+                    "attack": 0.0 - hit,
+                    "parried": 0.0 - parried,
+                    "camping": 0.0 - camping,
+                },
+                "attacks": self._attacks,
+                "touch": touch,
+                "outcome": outcome,
+            },
+            "attacker": {
+                "reward_terms": {"attack": hit, "parried": parried, "camping": camping},
+                "attacks": self._attacks,
+                "touch": touch,
+                "outcome": outcome,
+            },
         }
         return {"protector": -score, "attacker": score}, False, infos
 
@@ -251,3 +270,4 @@ class FencingEnv(MujocoParallelEnv):
         self._camp = int(state["camp"])
         self._attacks = int(state["attacks"])
         self._attacker_in = bool(state["attacker_in"])
+        self._ends = None
