@@ -43,7 +43,6 @@ class PPOConfig:
     init_log_std: float = -0.5  # initial log standard deviation of the actions
     seed: int = 0  # seed of networks, sampling and the env
     checkpoint_every: int = 10_000  # env steps between checkpoints (at epoch ends)
-    log_every: int = 1_000  # unused by PPO beyond the per-epoch log; kept for one CLI
     device: str = "cpu"  # torch device
     env_options: dict[str, Any] = field(default_factory=dict)  # arguments of the game
 

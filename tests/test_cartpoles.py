@@ -6,15 +6,19 @@ import mujoco
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
+from stackarena.agents.scripted import CartpoleBalancer
 from stackarena.envs import UnknownEnvError, make
 from stackarena.envs.cartpoles import CART_JOINTS, CompetitiveCartpolesEnv
 
 ZERO = np.zeros(1, dtype=np.float32)
 
 
+BALANCER = CartpoleBalancer(make("cartpoles").action_space("player_0"))
+
+
 def balance(obs: np.ndarray) -> np.ndarray:
-    """A PD controller on the own pole (angle and angular velocity are entries 2, 3)."""
-    return np.clip(np.array([10.0 * obs[2] + 2.0 * obs[3] + 0.1 * obs[1]], np.float32), -1, 1)
+    """The scripted balancer: a PD controller on the own pole (entries 2, 3)."""
+    return BALANCER.act(obs[None])[0]
 
 
 def test_pettingzoo_parallel_api() -> None:
