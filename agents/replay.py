@@ -5,19 +5,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-FIELDS = (
-    "state",
-    "obs0",
-    "obs1",
-    "act0",
-    "act1",
-    "reward",
-    "next_state",
-    "next_obs0",
-    "next_obs1",
-    "done",
-)
-
 
 class ReplayBuffer:
     """Ring buffer of (s, o1, o2, a1, a2, r, s', o1', o2', d); r is player 1's reward.

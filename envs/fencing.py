@@ -223,10 +223,6 @@ class FencingEnv(MujocoParallelEnv):
         parts = (q[:7], d[:7], q[7:14], d[7:14], self._bat_ends().ravel(), (camp,))
         return np.concatenate(parts, dtype=np.float32)
 
-    def _obs_of(self, role: str) -> np.ndarray:
-        s = self.state()
-        return s if role == "protector" else s[self._swap]
-
     def _get_obs(self) -> dict[str, np.ndarray]:
         s = self.state()
         return {"protector": s, "attacker": s[self._swap]}
