@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+
 from stackarena.envs._mujoco import load_model, name_id
 from stackarena.envs.fencing import JOINTS
 

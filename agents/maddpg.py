@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from stackarena.agents.config import MADDPGConfig
 from stackarena.agents.networks import Actor, Critic
 from stackarena.agents.stackelberg import critic_game_gradients

@@ -12,6 +12,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 from gymnasium import spaces
+
 from stackarena.agents.checkpoint import load_checkpoint
 from stackarena.agents.networks import Actor
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from stackarena.agents.networks import Actor, mlp
 
 PPO_ALGORITHMS = ("ppo", "st-ppo")

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 from gymnasium import spaces
+
 from stackarena.agents.policies import Policy, RandomPolicy, ZeroPolicy
 
 

@@ -28,6 +28,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
+
 from stackarena.agents.mlp_calculus import MLPPoint, linear_layers
 from stackarena.agents.networks import Actor, Critic
 

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from stackarena.agents.checkpoint import load_checkpoint, save_checkpoint
 from stackarena.agents.config import MADDPGConfig
 from stackarena.agents.maddpg import MADDPG, GameSpec

@@ -14,6 +14,7 @@ import argparse
 import time
 
 import torch
+
 from stackarena.agents.config import default_config
 from stackarena.agents.maddpg import MADDPG, GameSpec
 from stackarena.agents.stackelberg import critic_game_gradients

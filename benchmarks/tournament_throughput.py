@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from stackarena.agents.checkpoint import save_checkpoint
 from stackarena.agents.networks import Actor
 from stackarena.agents.policies import ActorPolicy

@@ -15,6 +15,7 @@ import argparse
 import time
 
 import torch
+
 from stackarena.agents.config import default_config
 from stackarena.agents.train import train
 from stackarena.envs import make

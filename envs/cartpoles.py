@@ -7,6 +7,7 @@ from typing import Any
 import mujoco
 import numpy as np
 from gymnasium import spaces
+
 from stackarena.envs._mujoco import MujocoParallelEnv, load_model, name_id
 
 AGENTS = ["player_0", "player_1"]

@@ -8,6 +8,7 @@ from typing import Any
 import mujoco
 import numpy as np
 from gymnasium import spaces
+
 from stackarena.envs._mujoco import MujocoParallelEnv, load_model, name_id
 
 AGENTS = ["protector", "attacker"]

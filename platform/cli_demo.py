@@ -6,6 +6,7 @@ from typing import Annotated
 
 import numpy as np
 import typer
+
 from stackarena.agents.scripted import CartpoleBalancer
 from stackarena.envs import UnknownEnvError, make
 

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
 from stackarena.platform.cli_sweep import DbOption, RootOption
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import StoreError

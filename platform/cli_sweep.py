@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+
 from stackarena.agents.config import ALGORITHMS, SWEEP_LAMBDAS
 from stackarena.envs import UnknownEnvError, make, spec
 from stackarena.platform.grid import (

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
 from stackarena.platform.cli_sweep import DbOption, RootOption, _existing_store
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import StoreError

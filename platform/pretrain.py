@@ -16,6 +16,7 @@ from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+
 from stackarena.agents.config import default_config
 from stackarena.envs import make
 from stackarena.platform.grid import GridError, RunSpec, Setting, derive_seed

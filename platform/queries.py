@@ -6,6 +6,7 @@ from typing import Any
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
+
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import Metric, Sweep, open_store
 

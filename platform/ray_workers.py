@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 import ray
+
 from stackarena.platform.sweep import execute_run
 
 

@@ -21,6 +21,7 @@ from typing import Any
 from sqlalchemy import delete, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
+
 from stackarena.platform.grid import Grid, GridError, RunSpec, runs
 from stackarena.platform.progress import Progress
 from stackarena.platform.store import Checkpoint, Metric, Run, Sweep, open_store, utcnow
@@ -64,6 +65,7 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
     last checkpoint even if the driver dies between receiving and writing a record.
     """
     import torch
+
     from stackarena.agents.config import config_from_dict
     from stackarena.agents.train import train
     from stackarena.envs import make
@@ -299,6 +301,7 @@ def _run_on_ray(
     failures: dict,
 ) -> None:
     import ray
+
     from stackarena.platform.ray_workers import Board, train_task
 
     if not ids:

@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.figure import Figure
+
 from stackarena.platform.store import open_store
 from stackarena.reports import figures
 from stackarena.reports.data import ReportData, TournamentData, load

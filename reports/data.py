@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 from sqlalchemy import text
 from sqlalchemy.engine import Engine
+
 from stackarena.platform.grid import GridError
 
 SWEEP_SQL = (

@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+
 from stackarena.platform.grid import Grid
 from stackarena.platform.store import default_url
 from stackarena.platform.sweep import SweepRequest, run_sweep

@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
+
 from stackarena.agents.scripted import CartpoleBalancer
 from stackarena.envs import UnknownEnvError, make
 from stackarena.envs.cartpoles import CART_JOINTS, CompetitiveCartpolesEnv

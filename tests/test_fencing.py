@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
+
 from stackarena.agents.fencing_players import BatIK, HeuristicProtector, StraightInAttacker
 from stackarena.envs import make
 from stackarena.envs.fencing import REST_POSE, FencingEnv

@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
+
 from stackarena.envs import make
 
 

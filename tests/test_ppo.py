@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from stackarena.agents.checkpoint import load_checkpoint
 from stackarena.agents.policies import ActorPolicy
 from stackarena.agents.ppo import PPOConfig, clipped_objective, gae

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import torch
+
 from stackarena.agents.checkpoint import load_checkpoint
 from stackarena.agents.config import default_config
 from stackarena.agents.maddpg import MADDPG, GameSpec

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy import stats
+
 from stackarena.platform.store import default_url, open_store
 from stackarena.reports.build import build, make_report
 from stackarena.reports.data import load

@@ -6,6 +6,8 @@ import warnings
 
 import pytest
 import torch
+from torch.func import functional_call, grad, hessian, jacrev
+
 from stackarena.agents.networks import Actor, Critic
 from stackarena.agents.stackelberg import (
     conjugate_gradient,
@@ -13,7 +15,6 @@ from stackarena.agents.stackelberg import (
     flat,
     total_derivative,
 )
-from torch.func import functional_call, grad, hessian, jacrev
 
 
 @pytest.fixture(autouse=True)

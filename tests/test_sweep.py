@@ -12,11 +12,12 @@ import time
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
+
 from stackarena.platform.cli import app, main
 from stackarena.platform.grid import Grid, runs
 from stackarena.platform.store import default_url
 from stackarena.platform.sweep import SweepRequest, run_sweep
-from typer.testing import CliRunner
 
 TINY = [
     "--set",

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stackarena.platform.store import default_url
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.play import checkpoint_loader, play_chunk

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
 from stackarena.agents.config import MADDPGConfig, default_config
 from stackarena.agents.policies import ActorPolicy, Policy, RandomPolicy, ZeroPolicy

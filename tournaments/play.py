@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from stackarena.agents.policies import ActorPolicy, Policy
 from stackarena.agents.scripted import make_scripted
 from stackarena.envs import make

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import ray
+
 from stackarena.tournaments.run import play_job
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 from sqlalchemy.orm import Session
+
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import Game, open_store
 
@@ -16,6 +17,7 @@ def draw_game(url: str, root: Path, game_id: int, out: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from stackarena.envs import make
 
     engine = open_store(url)

@@ -18,6 +18,7 @@ from typing import Any
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
+
 from stackarena.agents.scripted import scripted_names
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
@@ -297,6 +298,7 @@ def run_tournament(
 
 def _play_on_ray(jobs: list[dict], store: Any, request: TournamentRequest) -> None:
     import ray
+
     from stackarena.tournaments.ray_tasks import play_task
 
     owns_ray = not ray.is_initialized()
