@@ -103,7 +103,7 @@ class MLPPoint:
         return self.h[-1]
 
     def backward(
-        self, g_out: Tensor, need_input: bool = False
+        self, g_out: Tensor, need_input: bool = False, need_params: bool = True
     ) -> tuple[list[Tensor], Tensor | None]:
         """Parameter gradients (W_1, b_1, W_2, ...) of ⟨g_out, output⟩, and the input's.
 
@@ -117,7 +117,8 @@ class MLPPoint:
         for i in reversed(range(n)):
             w, _ = self.layers[i]
             gz[i] = g * self.d1[i]
-            grads[:0] = [gz[i].t() @ self.h[i], gz[i].sum(0)]
+            if need_params:
+                grads[:0] = [gz[i].t() @ self.h[i], gz[i].sum(0)]
             if i > 0 or need_input:
                 g = gz[i] @ w
                 gh[i] = g

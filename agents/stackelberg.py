@@ -160,7 +160,8 @@ def action_derivatives(
     d0, d1 = actions[0].shape[1], actions[1].shape[1]
     x = torch.cat((state, actions[0], actions[1]), dim=-1)
     point = MLPPoint(linear_layers(critic.net), critic.activation, x)
-    _, gx = point.backward(torch.ones(batch, 1, dtype=x.dtype, device=x.device), need_input=True)
+    ones = torch.ones(batch, 1, dtype=x.dtype, device=x.device)
+    _, gx = point.backward(ones, need_input=True, need_params=False)
     assert gx is not None
     cols = (slice(ds, ds + d0), slice(ds + d0, ds + d0 + d1))
     d_f = (d0, d1)[follower]

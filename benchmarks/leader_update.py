@@ -73,8 +73,13 @@ def main() -> None:
             p.grad = grad
         optim.step()
 
-    t_plain = timed(plain, args.repeats, device)
-    t_leader = timed(leader, args.repeats, device)
+    # Interleaved rounds, best of each: a shared machine's noise hits both alike.
+    rounds = 5
+    plain_times, leader_times = [], []
+    for _ in range(rounds):
+        plain_times.append(timed(plain, args.repeats // rounds, device))
+        leader_times.append(timed(leader, args.repeats // rounds, device))
+    t_plain, t_leader = min(plain_times), min(leader_times)
     print(f"plain actor update:   {t_plain * 1e3:8.3f} ms")
     print(f"ST-MADDPG leader update (5 CG iterations): {t_leader * 1e3:8.3f} ms")
     print(f"ratio leader/plain: {t_leader / t_plain:.2f}")
