@@ -53,6 +53,7 @@ class MujocoParallelEnv(ParallelEnv):
         self._np_random, self._np_random_seed = seeding.np_random(None)
         self._observation_spaces: dict[str, spaces.Box] = {}
         self._action_spaces: dict[str, spaces.Box] = {}
+        self._action_shapes: list[tuple[str, tuple[int, ...]]] = []  # on first use
         self.metadata = {"name": self.env_id, "render_modes": [], "is_parallelizable": True}
 
     # PettingZoo contract ------------------------------------------------------------
@@ -95,7 +96,7 @@ class MujocoParallelEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("step() called on a finished game; call reset() first")
         self._apply_actions(self._check_actions(actions))
-        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        mujoco.mj_step(self.model, self.data, self.frame_skip)  # positional: cheaper
         self.steps += 1
         rewards, terminated, infos = self._after_step()
         truncated = not terminated and self.steps >= self.max_steps
@@ -116,14 +117,15 @@ class MujocoParallelEnv(ParallelEnv):
         shape with finite entries (bounds are the game's to apply: MuJoCo clamps
         actuator controls to their ctrlrange)."""
         checked = []
-        for agent in self.possible_agents:
+        if not self._action_shapes:
+            self._action_shapes = [(a, self._action_spaces[a].shape) for a in self.possible_agents]
+        for agent, shape in self._action_shapes:
             try:
                 action = actions[agent]
             except KeyError:
                 raise ValueError(f"no action for {agent}") from None
             if not isinstance(action, np.ndarray):
                 action = np.asarray(action, dtype=np.float64)
-            shape = self._action_spaces[agent].shape
             if action.shape != shape:
                 raise ValueError(f"{agent}'s action has shape {action.shape}, expected {shape}")
             # a·a is NaN or inf exactly when an entry is: one cheap reduction.

@@ -35,7 +35,8 @@ def _distance_to_origin(ax: float, ay: float, az: float, bx: float, by: float, b
     """Distance from the origin to the segment a–b, in plain floats (a per-step hot path)."""
     dx, dy, dz = bx - ax, by - ay, bz - az
     length2 = dx * dx + dy * dy + dz * dz
-    t = 0.0 if length2 == 0 else min(1.0, max(0.0, -(ax * dx + ay * dy + az * dz) / length2))
+    t = -(ax * dx + ay * dy + az * dz) / length2 if length2 > 0.0 else 0.0
+    t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t  # not min/max: builtin calls cost more
     px, py, pz = ax + t * dx, ay + t * dy, az + t * dz
     return math.sqrt(px * px + py * py + pz * pz)
 
@@ -54,14 +55,16 @@ class FencingEnv(MujocoParallelEnv):
     game is player 0's return, the protector's, which is its negative.
 
     ## Action Space
-    `Box(-1, 1, (7,), float32)` per arm: joint position deltas as a fraction of
-    `max_delta` rad per step, added to the targets of the arm's PD servos.
+    `Box(-1, 1, (7,), float32)` per arm: the velocities of the targets of the arm's PD
+    servos, as a fraction of `max_delta` rad per step (over a step a target moves by
+    action · max_delta, within the joint's range).
 
     ## Observation Space
-    `Box(-inf, inf, (41,), float32)`: own joint angles and velocities (7 + 7), the
-    opponent's (7 + 7), own bat base and tip (3 + 3), the opponent's (3 + 3), positions
-    relative to the target's centre, and how long the protector's bat has stayed in the
-    target (consecutive steps / camp_limit). `state()` is the protector's observation.
+    `Box(-inf, inf, (41,), float32)`: joint angles, own then the opponent's (7 + 7), joint
+    velocities in the same order (7 + 7), own bat base and tip (3 + 3), the opponent's
+    (3 + 3), positions relative to the target's centre, and how long the protector's bat
+    has stayed in the target (consecutive steps / camp_limit). `state()` is the
+    protector's observation.
 
     ## Rewards
     Each step (Algorithm 2 of the paper): if the attacker's bat is in the target, the
@@ -136,27 +139,36 @@ class FencingEnv(MujocoParallelEnv):
             )
         )
         self.ranges = {r: m.jnt_range[[m.dof_jntid[d] for d in self.dof_index[r]]] for r in AGENTS}
-        # Hot-path gathers: both arms' joints, the four bat ends, the servo bounds.
-        self._q_all = np.concatenate([self.qpos_index[r] for r in AGENTS])
-        self._d_all = np.concatenate([self.dof_index[r] for r in AGENTS])
-        self._servos_all = np.concatenate([self.servo_index[r] for r in AGENTS])
-        self._sites_all = np.array([i for r in AGENTS for i in self.bat_sites[r]])
-        self._low = np.concatenate([self.ranges[r][:, 0] for r in AGENTS])
-        self._high = np.concatenate([self.ranges[r][:, 1] for r in AGENTS])
-        # The MJCF lists the protector's joints and servos, then the attacker's, first:
-        # the hot path then reads and writes slices, not gathers.
-        contiguous = np.arange(14)
-        for index in (self._q_all, self._d_all, self._servos_all):
-            assert np.array_equal(index, contiguous), "joint and servo order in fencing.xml"
-        self._ends: np.ndarray | None = None  # bat ends of this step, relative to the target
+        # The MJCF lists the protector's joints and servos, then the attacker's, and each
+        # bat's sites base, centre, tip: the hot path reads and writes views, not gathers.
+        for index in (self.qpos_index, self.dof_index, self.servo_index):
+            order = np.concatenate([index[r] for r in AGENTS])
+            assert np.array_equal(order, np.arange(14)), "joint and servo order in fencing.xml"
+        # The world is centred on the target: site positions are relative to it.
+        assert not self.target.any(), "the target sits at the origin in fencing.xml"
+        (p_base, p_tip), (a_base, a_tip) = (self.bat_sites[r] for r in AGENTS)
+        ends = [p_base, p_tip, a_base, a_tip]
+        assert ends == list(range(p_base, p_base + 4)), "consecutive bat ends in fencing.xml"
+        # MuJoCo integrates the actions itself: each servo's activation is its target
+        # angle over `servo_scale` = max_delta / dt, so that act' = ctrl = the action,
+        # clamped to ctrlrange [-1, 1], moves the target by action · max_delta a step,
+        # and actrange keeps the targets inside the joint ranges.
+        self.servo_scale = max_delta / self.dt
+        m.actuator_gainprm[:, 0] *= self.servo_scale
+        m.actuator_actrange[:] /= self.servo_scale
+        d = self.data
+        self._ctrl = (d.ctrl[:7], d.ctrl[7:])
+        self._joints = (d.qpos[:14], d.qvel[:14])
+        self._bat_ends = d.site_xpos.reshape(-1)[3 * p_base : 3 * p_base + 12]  # a view
         # The attacker's observation is the protector's with the two arms' parts swapped.
-        own, opp = list(range(0, 14)), list(range(14, 28))
-        self._swap = np.array(opp + own + list(range(34, 40)) + list(range(28, 34)) + [40])
+        swap = [(7, 14), (0, 7), (21, 28), (14, 21), (34, 40), (28, 34), (40, 41)]
+        self._swap = np.concatenate([np.arange(a, b) for a, b in swap])
         obs_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self._observation_spaces = {a: obs_space for a in AGENTS}
         self._action_spaces = {a: spaces.Box(-1.0, 1.0, (7,), np.float32) for a in AGENTS}
         self.state_space = obs_space
         self._camp = 0
+        self._camp_unit = 1.0 / max(camp_limit, 1)  # the camp clock's observed unit
         self._attacks = 0
         self._attacker_in = False
 
@@ -168,17 +180,9 @@ class FencingEnv(MujocoParallelEnv):
     def bat_in_target(self, role: str) -> bool:
         return segment_distance(self.target, *self.bat(role)) < self.target_radius
 
-    def _bat_ends(self) -> np.ndarray:
-        """The four bat ends relative to the target, (4, 3), computed once per step."""
-        if self._ends is None:
-            self._ends = self.data.site_xpos[self._sites_all] - self.target
-        return self._ends
-
     def _bats_in_target(self) -> tuple[bool, bool]:
-        ends = self._bat_ends().tolist()
-        r = self.target_radius
-        protector = _distance_to_origin(*ends[0], *ends[1]) < r
-        return protector, _distance_to_origin(*ends[2], *ends[3]) < r
+        ends, r = self._bat_ends.tolist(), self.target_radius
+        return _distance_to_origin(*ends[:6]) < r, _distance_to_origin(*ends[6:]) < r
 
     def bats_touch(self) -> bool:
         """Whether the two bats are in contact (the only geoms that collide)."""
@@ -193,9 +197,9 @@ class FencingEnv(MujocoParallelEnv):
         The game sees the move at the next step: a bat put into the target is an entry."""
         self.data.qpos[self.qpos_index[role]] = angles
         self.data.qvel[self.dof_index[role]] = 0.0
-        self.data.ctrl[self.servo_index[role]] = angles
+        self.data.act[self.servo_index[role]] = angles / self.servo_scale
+        self.data.ctrl[self.servo_index[role]] = 0.0
         mujoco.mj_forward(self.model, self.data)
-        self._ends = None
 
     # Hooks ----------------------------------------------------------------------------
     def reset_model(self) -> None:
@@ -203,25 +207,23 @@ class FencingEnv(MujocoParallelEnv):
         for role in AGENTS:
             angles = REST_POSE + rng.uniform(-self.reset_noise, self.reset_noise, 7)
             self.data.qpos[self.qpos_index[role]] = angles
-            self.data.ctrl[self.servo_index[role]] = angles
+            self.data.act[self.servo_index[role]] = angles / self.servo_scale
         self._camp, self._attacks = 0, 0
         mujoco.mj_forward(self.model, self.data)
-        self._ends = None
         self._attacker_in = self.bat_in_target("attacker")
 
+    def servo_targets(self, role: str) -> np.ndarray:
+        """The angles an arm's servos are driving its joints to."""
+        return self.data.act[self.servo_index[role]] * self.servo_scale
+
     def _apply_actions(self, actions: list[np.ndarray]) -> None:
-        # ufuncs, not np.clip: its Python wrapper costs more than the arithmetic here
-        ctrl, delta = self.data.ctrl, self.max_delta
-        ctrl[:7] += np.minimum(np.maximum(actions[0], -1.0), 1.0) * delta
-        ctrl[7:] += np.minimum(np.maximum(actions[1], -1.0), 1.0) * delta
-        np.minimum(np.maximum(ctrl, self._low, out=ctrl), self._high, out=ctrl)
-        self._ends = None
+        # MuJoCo clamps ctrl to [-1, 1] and integrates it into the servo targets.
+        self._ctrl[0][:] = actions[0]
+        self._ctrl[1][:] = actions[1]
 
     def state(self) -> np.ndarray:
-        """The protector's observation: own arm, the attacker's, both bats, the camp clock."""
-        q, d = self.data.qpos, self.data.qvel
-        camp = self._camp / max(self.camp_limit, 1)
-        parts = (q[:7], d[:7], q[7:14], d[7:14], self._bat_ends().ravel(), (camp,))
+        """The protector's observation: both arms' joints, both bats, the camp clock."""
+        parts = (*self._joints, self._bat_ends, (self._camp * self._camp_unit,))
         return np.concatenate(parts, dtype=np.float32)
 
     def _get_obs(self) -> dict[str, np.ndarray]:
@@ -267,4 +269,3 @@ class FencingEnv(MujocoParallelEnv):
         self._camp = int(state["camp"])
         self._attacks = int(state["attacks"])
         self._attacker_in = bool(state["attacker_in"])
-        self._ends = None

@@ -26,11 +26,11 @@ def pose_for(role: str, center, direction) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def poses() -> dict[str, np.ndarray]:
-    target = [0.0, 0.0, 1.0]
+    target = [0.0, 0.0, 0.0]  # the world is centred on the target
     return {
         "attacker_in": pose_for("attacker", target, [0, 1, 0]),
         "protector_in": pose_for("protector", target, [0, 0, 1]),  # crosses the attacker's
-        "protector_low": pose_for("protector", [0.0, 0.0, 0.55], [0, 1, 0]),  # below the target
+        "protector_low": pose_for("protector", [0.0, 0.0, -0.45], [0, 1, 0]),  # below the target
     }
 
 
@@ -59,6 +59,23 @@ def test_every_mjcf_component_is_named() -> None:
         names = [mujoco.mj_id2name(m, kind, i) for i in range(1 if kind == 1 else 0, count)]
         assert all(names), (kind, names)
     assert m.nu == 14 and m.njnt == 14  # two 7-DoF arms
+
+
+def test_actions_move_the_servo_targets_by_max_delta_within_the_joint_ranges() -> None:
+    env = make("fencing", max_delta=0.04)
+    env.reset(seed=1)
+    start = {r: env.servo_targets(r) for r in env.possible_agents}
+    push = np.array([1.0, -0.5, 0.25, 0.0, 3.0, -7.0, 0.5], np.float32)  # 3 and -7 act as ±1
+    env.step({"protector": push, "attacker": ZERO})
+    moved = env.servo_targets("protector") - start["protector"]
+    np.testing.assert_allclose(moved, 0.04 * np.clip(push, -1, 1), atol=1e-12)
+    np.testing.assert_allclose(env.servo_targets("attacker"), start["attacker"], atol=1e-12)
+    for _ in range(200):  # far past the shoulder pan's upper limit
+        env.step({"protector": np.ones(7, np.float32), "attacker": ZERO})
+    low, high = env.ranges["protector"].T
+    np.testing.assert_allclose(env.servo_targets("protector"), high, atol=1e-9)
+    assert np.all(env.data.qpos[env.qpos_index["protector"]] <= high + 0.05)
+    assert np.all(low < high)
 
 
 def test_bat_in_target_without_contact_scores_plus_one_per_step(poses) -> None:

@@ -4,8 +4,11 @@
   PR2-like kinematics for both arms (shoulder pan, shoulder lift, upper-arm roll, elbow
   flex, forearm roll, wrist flex, wrist roll), built from primitives, with the same
   capabilities: equal link lengths, joint ranges, servos and damping. The protector's
-  base is at x = -0.55, the attacker's at x = +0.55 (turned to face it), both 1 m high;
-  the target (a site, not a body) is the sphere of radius 0.25 m midway between them.
+  base is at x = -0.55, the attacker's at x = +0.55 (turned to face it), both 1 m above
+  the floor; the target (a site, not a body) is the sphere of radius 0.25 m midway between
+  them, at the world's origin, so that site positions are relative to the target.
+  The four bat ends are consecutive sites (protector base, tip, attacker base, tip), the
+  protector's bat centre coming before them and the attacker's after.
   Gravity is off, as on a gravity-compensated arm. Only the two bats collide (with each
   other); the arm links pass through everything.
 -->
@@ -17,9 +20,9 @@
     <geom contype="0" conaffinity="0" density="400"/>
   </default>
   <worldbody>
-    <geom name="floor" type="plane" size="2 2 0.1" rgba="0.85 0.85 0.85 1"/>
-    <site name="target" pos="0 0 1.0" size="0.25" rgba="1 0.5 0 0.25"/>
-    <body name="protector_base" pos="-0.55 0 1.0" quat="1 0 0 0">
+    <geom name="floor" type="plane" pos="0 0 -1" size="2 2 0.1" rgba="0.85 0.85 0.85 1"/>
+    <site name="target" pos="0 0 0" size="0.25" rgba="1 0.5 0 0.25"/>
+    <body name="protector_base" pos="-0.55 0 0" quat="1 0 0 0">
       <geom name="protector_pedestal" type="cylinder" size="0.06 0.5" pos="0 0 -0.5" rgba="0.4 0.4 0.4 1"/>
       <body name="protector_shoulder">
         <joint name="protector_shoulder_pan" axis="0 0 1" range="-1.6 1.6"/>
@@ -38,15 +41,15 @@
               <geom name="protector_hand_geom" type="sphere" size="0.035" rgba="0.2 0.4 0.8 1"/>
               <geom name="protector_bat" type="capsule" fromto="0.05 0 0 0.75 0 0" size="0.02" mass="0.3"
                     contype="1" conaffinity="1" rgba="0.9 0.9 0.2 1"/>
-              <site name="protector_bat_base" pos="0.05 0 0" size="0.01"/>
               <site name="protector_bat_center" pos="0.4 0 0" size="0.01"/>
+              <site name="protector_bat_base" pos="0.05 0 0" size="0.01"/>
               <site name="protector_bat_tip" pos="0.75 0 0" size="0.01"/>
             </body>
           </body>
         </body>
       </body>
     </body>
-    <body name="attacker_base" pos="0.55 0 1.0" quat="0 0 0 1">
+    <body name="attacker_base" pos="0.55 0 0" quat="0 0 0 1">
       <geom name="attacker_pedestal" type="cylinder" size="0.06 0.5" pos="0 0 -0.5" rgba="0.4 0.4 0.4 1"/>
       <body name="attacker_shoulder">
         <joint name="attacker_shoulder_pan" axis="0 0 1" range="-1.6 1.6"/>
@@ -66,8 +69,8 @@
               <geom name="attacker_bat" type="capsule" fromto="0.05 0 0 0.75 0 0" size="0.02" mass="0.3"
                     contype="1" conaffinity="1" rgba="0.9 0.9 0.2 1"/>
               <site name="attacker_bat_base" pos="0.05 0 0" size="0.01"/>
-              <site name="attacker_bat_center" pos="0.4 0 0" size="0.01"/>
               <site name="attacker_bat_tip" pos="0.75 0 0" size="0.01"/>
+              <site name="attacker_bat_center" pos="0.4 0 0" size="0.01"/>
             </body>
           </body>
         </body>
@@ -75,19 +78,19 @@
     </body>
   </worldbody>
   <actuator>
-    <position name="protector_shoulder_pan_servo" joint="protector_shoulder_pan" kp="60" ctrlrange="-1.6 1.6"/>
-    <position name="protector_shoulder_lift_servo" joint="protector_shoulder_lift" kp="60" ctrlrange="-1.4 1.4"/>
-    <position name="protector_upper_arm_roll_servo" joint="protector_upper_arm_roll" kp="60" ctrlrange="-2.6 2.6"/>
-    <position name="protector_elbow_flex_servo" joint="protector_elbow_flex" kp="60" ctrlrange="-2.3 2.3"/>
-    <position name="protector_forearm_roll_servo" joint="protector_forearm_roll" kp="60" ctrlrange="-3.1 3.1"/>
-    <position name="protector_wrist_flex_servo" joint="protector_wrist_flex" kp="60" ctrlrange="-2.0 2.0"/>
-    <position name="protector_wrist_roll_servo" joint="protector_wrist_roll" kp="60" ctrlrange="-3.1 3.1"/>
-    <position name="attacker_shoulder_pan_servo" joint="attacker_shoulder_pan" kp="60" ctrlrange="-1.6 1.6"/>
-    <position name="attacker_shoulder_lift_servo" joint="attacker_shoulder_lift" kp="60" ctrlrange="-1.4 1.4"/>
-    <position name="attacker_upper_arm_roll_servo" joint="attacker_upper_arm_roll" kp="60" ctrlrange="-2.6 2.6"/>
-    <position name="attacker_elbow_flex_servo" joint="attacker_elbow_flex" kp="60" ctrlrange="-2.3 2.3"/>
-    <position name="attacker_forearm_roll_servo" joint="attacker_forearm_roll" kp="60" ctrlrange="-3.1 3.1"/>
-    <position name="attacker_wrist_flex_servo" joint="attacker_wrist_flex" kp="60" ctrlrange="-2.0 2.0"/>
-    <position name="attacker_wrist_roll_servo" joint="attacker_wrist_roll" kp="60" ctrlrange="-3.1 3.1"/>
+    <intvelocity name="protector_shoulder_pan_servo" joint="protector_shoulder_pan" kp="60" actrange="-1.6 1.6" ctrlrange="-1 1"/>
+    <intvelocity name="protector_shoulder_lift_servo" joint="protector_shoulder_lift" kp="60" actrange="-1.4 1.4" ctrlrange="-1 1"/>
+    <intvelocity name="protector_upper_arm_roll_servo" joint="protector_upper_arm_roll" kp="60" actrange="-2.6 2.6" ctrlrange="-1 1"/>
+    <intvelocity name="protector_elbow_flex_servo" joint="protector_elbow_flex" kp="60" actrange="-2.3 2.3" ctrlrange="-1 1"/>
+    <intvelocity name="protector_forearm_roll_servo" joint="protector_forearm_roll" kp="60" actrange="-3.1 3.1" ctrlrange="-1 1"/>
+    <intvelocity name="protector_wrist_flex_servo" joint="protector_wrist_flex" kp="60" actrange="-2.0 2.0" ctrlrange="-1 1"/>
+    <intvelocity name="protector_wrist_roll_servo" joint="protector_wrist_roll" kp="60" actrange="-3.1 3.1" ctrlrange="-1 1"/>
+    <intvelocity name="attacker_shoulder_pan_servo" joint="attacker_shoulder_pan" kp="60" actrange="-1.6 1.6" ctrlrange="-1 1"/>
+    <intvelocity name="attacker_shoulder_lift_servo" joint="attacker_shoulder_lift" kp="60" actrange="-1.4 1.4" ctrlrange="-1 1"/>
+    <intvelocity name="attacker_upper_arm_roll_servo" joint="attacker_upper_arm_roll" kp="60" actrange="-2.6 2.6" ctrlrange="-1 1"/>
+    <intvelocity name="attacker_elbow_flex_servo" joint="attacker_elbow_flex" kp="60" actrange="-2.3 2.3" ctrlrange="-1 1"/>
+    <intvelocity name="attacker_forearm_roll_servo" joint="attacker_forearm_roll" kp="60" actrange="-3.1 3.1" ctrlrange="-1 1"/>
+    <intvelocity name="attacker_wrist_flex_servo" joint="attacker_wrist_flex" kp="60" actrange="-2.0 2.0" ctrlrange="-1 1"/>
+    <intvelocity name="attacker_wrist_roll_servo" joint="attacker_wrist_roll" kp="60" actrange="-3.1 3.1" ctrlrange="-1 1"/>
   </actuator>
 </mujoco>
