@@ -40,42 +40,57 @@ Params = Sequence[Tensor]
 class CGResult:
     """Solution of A x = b and how the solve went."""
 
-    x: torch.Tensor
+    x: torch.Tensor  # empty where the caller did not ask for it
     iterations: int
     residual: float  # ‖b − A x‖ / ‖b‖ (recursive residual; 0 when b = 0)
     min_curvature: float  # smallest pᵀAp / pᵀp seen; ≤ 0 means A is not positive definite
 
 
 def conjugate_gradient(
-    matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int, tol: float = 1e-10
+    matvec: Callable[[torch.Tensor], torch.Tensor],
+    b: torch.Tensor,
+    iters: int,
+    tol: float = 1e-10,
+    on_step: Callable[[float], object] | None = None,
+    solution: bool = True,
 ) -> CGResult:
     """Solve A x = b for a symmetric A given as `matvec`, from x = 0.
 
     Stops after `iters` iterations, when ‖r‖ ≤ tol·‖b‖, or when pᵀAp ≤ 0 (A is not
-    positive definite along p: the step would not be a descent step).
+    positive definite along p: the step would not be a descent step). x = Σ αₖ pₖ:
+    `on_step(αₖ)` follows each step taken along the last `matvec`'s direction, so that
+    callers can accumulate any linear image of x (e.g. J x from the J p of each product)
+    and skip x itself (`solution=False`: `x` is then empty). `matvec` may return the
+    same buffer each call; `b` is only read.
     """
-    x = torch.zeros_like(b)
+    x = torch.zeros_like(b) if solution else b.new_empty(0)
     r = b.clone()
-    p = r.clone()
-    rs = float(r @ r)
+    p, spare = b, None  # directions after the first alternate between two buffers
+    rs = float(r.dot(r))
+    pp = rs
     b_norm = math.sqrt(rs)
     min_curvature = math.inf
     done = 0
-    for _ in range(iters):
-        if math.sqrt(rs) <= tol * b_norm or b_norm == 0.0:
-            break
+    while done < iters and b_norm > 0.0 and math.sqrt(rs) > tol * b_norm:
         ap = matvec(p)
-        p_ap = float(p @ ap)
-        min_curvature = min(min_curvature, p_ap / float(p @ p))
+        p_ap = float(p.dot(ap))
+        min_curvature = min(min_curvature, p_ap / pp)
         if p_ap <= 0.0:
             break
         alpha = rs / p_ap
-        x.add_(p, alpha=alpha)
+        if solution:
+            x.add_(p, alpha=alpha)
+        if on_step is not None:
+            on_step(alpha)
         r.add_(ap, alpha=-alpha)
-        rs_new = float(r @ r)
-        p = r + (rs_new / rs) * p
-        rs = rs_new
+        rs_new = float(r.dot(r))
         done += 1
+        if done < iters:  # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
+            beta = rs_new / rs
+            following = torch.add(r, p, alpha=beta, out=spare if spare is not None else None)
+            spare, p = (p if p is not b else None), following
+            pp = rs_new + beta * beta * pp
+        rs = rs_new
     residual = math.sqrt(rs) / b_norm if b_norm > 0 else 0.0
     return CGResult(x, done, residual, min_curvature)
 
@@ -93,9 +108,7 @@ def unflat(vector: torch.Tensor, like: Params) -> list[torch.Tensor]:
     return out
 
 
-def diagnostics(cg: CGResult, direct: torch.Tensor, implicit: torch.Tensor) -> dict[str, float]:
-    direct_norm = float(direct.norm())
-    implicit_norm = float(implicit.norm())
+def diagnostics(cg: CGResult, direct_norm: float, implicit_norm: float) -> dict[str, float]:
     return {
         "cg_iterations": float(cg.iterations),
         "cg_residual": cg.residual,
@@ -134,7 +147,8 @@ def total_derivative(
         [torch.zeros_like(p) if m is None else m for p, m in zip(leader_params, mixed, strict=True)]
     )
     grads = direct - implicit
-    return unflat(grads.detach(), leader_params), diagnostics(cg, direct, implicit)
+    metrics = diagnostics(cg, float(direct.norm()), float(implicit.norm()))
+    return unflat(grads.detach(), leader_params), metrics
 
 
 @dataclass
@@ -152,30 +166,41 @@ def action_derivatives(
 ) -> ActionDerivatives:
     """First derivatives of Q in both actions, second derivatives in the follower's.
 
-    One backward pass for ∂Q/∂x, then one R-pass per follower action dimension, all
-    dimensions at once along a leading axis.
+    One backward pass for ∂Q/∂a, then one R-pass along each follower action axis, all
+    axes at once along a leading axis (none for a 1-D action). An axis direction's
+    R{z_1} is a column of W_1.
     """
     follower = 1 - leader
-    batch, ds = state.shape
+    ds = state.shape[1]
     d0, d1 = actions[0].shape[1], actions[1].shape[1]
     x = torch.cat((state, actions[0], actions[1]), dim=-1)
     point = MLPPoint(linear_layers(critic.net), critic.activation, x)
-    ones = torch.ones(batch, 1, dtype=x.dtype, device=x.device)
-    _, gx = point.backward(ones, need_input=True, need_params=False)
-    assert gx is not None
-    cols = (slice(ds, ds + d0), slice(ds + d0, ds + d0 + d1))
+    ones = torch.ones(x.shape[0], 1, dtype=x.dtype, device=x.device)
+    acts = slice(ds, ds + d0 + d1)  # both actions' input columns
+    _, ga = point.backward(ones, need_input=True, need_params=False, input_cols=acts)
+    assert ga is not None
+    w1 = point.layers[0][0]
+    start = ds + (0 if follower == 0 else d0)
     d_f = (d0, d1)[follower]
-    directions = torch.zeros(d_f, batch, x.shape[1], dtype=x.dtype, device=x.device)
-    for k in range(d_f):
-        directions[k, :, cols[follower].start + k] = 1.0
-    rf = point.r_forward(d_input=directions)
-    _, r_gx = point.r_backward(rf, None, need_params=False, need_input=True)
-    assert r_gx is not None  # (d_F, B, in): row k is ∂(∂Q/∂x)/∂a_F,k
+    columns = w1[:, start : start + d_f].t()  # (d_F, hidden): R{z_1} along each axis
+    d_first = columns if d_f == 1 else columns.unsqueeze(1)
+    rf = point.r_forward(d_first=d_first)
+    _, r_ga = point.r_backward(rf, None, need_params=False, need_input=True, input_cols=acts)
+    assert r_ga is not None  # (B, d0 + d1), or (d_F, B, d0 + d1): ∂(∂Q/∂a)/∂a_F,k
+    r_ga = r_ga.unsqueeze(-1) if d_f == 1 else r_ga.permute(1, 2, 0)  # [b, i, k]
+    own = (slice(0, d0), slice(d0, d0 + d1))
     return ActionDerivatives(
-        q=(gx[:, cols[0]], gx[:, cols[1]]),
-        q_ff=r_gx[:, :, cols[follower]].permute(1, 2, 0),
-        q_lf=r_gx[:, :, cols[leader]].permute(1, 2, 0),
+        q=(ga[:, own[0]], ga[:, own[1]]),
+        q_ff=r_ga[:, own[follower]],
+        q_lf=r_ga[:, own[leader]],
     )
+
+
+def _batched_matvec(m: Tensor, v: Tensor) -> Tensor:
+    """[b, i] = Σ_k m[b, i, k] v[b, k]."""
+    if m.shape[2] == 1:
+        return m[:, :, 0] * v
+    return torch.bmm(m, v.unsqueeze(-1)).squeeze(-1)
 
 
 def _actor_point(actor: Actor, obs: Tensor) -> MLPPoint:
@@ -207,36 +232,61 @@ def critic_game_gradients(
     deriv = action_derivatives(critic, state, (points[0].output, points[1].output), leader)
     point_l, point_f = points[leader], points[follower]
 
-    # ∇θF J, and Hessian-vector products of J through the follower's actor: the
-    # objective's curvature in a_F is Q_FF, its slope q_F (module doc).
-    grad_j_f, _ = point_f.backward(deriv.q[follower] / batch)
+    # ∇θF f_F = −sign_l ∇θF J, through the follower's actor with cotangent −sign_l q_F / B,
+    # into one flat vector; ∇θF f_L is its negative.
+    like_f = _like(point_f)
+    grad_f = state.new_empty(sum(t.numel() for t in like_f))
+    grads_f = unflat(grad_f, like_f)
+    point_f.backward(deriv.q[follower] * (-sign_l / batch), out=grads_f)
 
-    def hessian_j_f(v: Tensor) -> Tensor:
-        dv = unflat(v, grad_j_f)
-        rf = point_f.r_forward(dv)
-        r_g = torch.einsum("bik,bk->bi", deriv.q_ff, rf.output) / batch
-        hv, _ = point_f.r_backward(rf, r_g, dv)
-        return flat(hv)
+    # (∇²θF f_F + λI) p by an R-pass through the follower's actor: the objective's
+    # curvature in a_F is −sign_l Q_FF / B, its slope the cotangent above (module doc).
+    # CG solves for y = −x (b = ∇θF f_F, no negated copy) and tracks u = J_F x only.
+    q_ff = deriv.q_ff * (-sign_l / batch)
+    product = torch.empty_like(grad_f)
+    product_parts = unflat(product, like_f)
+    views: dict[int, list[Tensor]] = {}  # CG's direction buffers, each viewed once
+    u = torch.zeros_like(points[follower].output)
+    jp: list[Tensor] = []
 
-    # (∇²θF f_F + λI) x = ∇θF f_L, with ∇²θF f_F = −sign_l ∇²θF J, ∇θF f_L = sign_l ∇θF J.
+    def matvec(p: Tensor) -> Tensor:
+        dp = views.get(p.data_ptr()) or views.setdefault(p.data_ptr(), unflat(p, like_f))
+        rf = point_f.r_forward(dp)
+        jp[:] = [rf.output]
+        r_g = _batched_matvec(q_ff, rf.output)
+        point_f.r_backward(rf, r_g, dp, out=product_parts)
+        return product.add_(p, alpha=lam)
+
     cg = conjugate_gradient(
-        lambda v: (-sign_l) * hessian_j_f(v) + lam * v,
-        sign_l * flat(grad_j_f),
+        matvec,
+        grad_f,
         cg_iters,
         cg_tol,
+        on_step=lambda alpha: u.add_(jp[0], alpha=-alpha),
+        solution=False,
     )
     # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so both parts
-    # are backward passes through the leader's actor, with cotangents q_L and Q_LF u.
-    u = point_f.r_forward(unflat(cg.x, grad_j_f)).output
-    scale = sign_l / batch
-    direct = flat(point_l.backward(deriv.q[leader])[0]) * scale
-    implicit_cot = torch.einsum("bik,bk->bi", deriv.q_lf, u)
-    implicit = flat(point_l.backward(implicit_cot)[0]) * scale
-    grads_l = unflat(direct + implicit, _like(point_l))
-    grads_f = [(-sign_l) * g for g in grad_j_f]
-    metrics = diagnostics(cg, direct, implicit)
+    # are backward passes through the leader's actor, taken together along a leading axis,
+    # with cotangents q_L and Q_LF u.
+    cotangents = torch.stack((deriv.q[leader], _batched_matvec(deriv.q_lf, u)))
+    like_l = _like(point_l)
+    parts = state.new_empty(2, sum(t.numel() for t in like_l))
+    point_l.backward(cotangents.mul_(sign_l / batch), out=_unflat_rows(parts, like_l))
+    direct_norm, implicit_norm = torch.linalg.vector_norm(parts, dim=1).tolist()
+    grads_l = unflat(parts.sum(0), like_l)
+    metrics = diagnostics(cg, direct_norm, implicit_norm)
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics
+
+
+def _unflat_rows(rows: Tensor, like: Params) -> list[Tensor]:
+    """Views of each row of `rows`, (R, N), shaped as `like`: (R, *shape) each."""
+    out, i = [], 0
+    for t in like:
+        n = t.numel()
+        out.append(rows[:, i : i + n].unflatten(1, t.shape))
+        i += n
+    return out
 
 
 def _like(point: MLPPoint) -> list[Tensor]:

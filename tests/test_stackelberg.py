@@ -91,9 +91,9 @@ def test_conjugate_gradient_solves_and_stops_on_negative_curvature() -> None:
 
 
 # Tiny networks: the fast path against materialized Hessians and an explicit solve -----
-def tiny_game(critic_activation: str = "silu", seed: int = 0):
+def tiny_game(critic_activation: str = "silu", seed: int = 0, act_dims=(2, 3)):
     torch.manual_seed(seed)
-    obs_dims, act_dims, state_dim, batch = (3, 4), (2, 3), 5, 16
+    obs_dims, state_dim, batch = (3, 4), 5, 16
     actors = (
         Actor(obs_dims[0], act_dims[0], (6, 5), 1.5, "tanh"),
         Actor(obs_dims[1], act_dims[1], (6, 5), 0.7, "relu"),
@@ -154,6 +154,16 @@ def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float) -> No
     torch.testing.assert_close(got_l, expected_l, rtol=1e-4, atol=1e-10)
     torch.testing.assert_close(got_f, expected_f, rtol=1e-8, atol=1e-12)
     assert diag["implicit_norm"] > 0.0
+
+
+@pytest.mark.parametrize("leader", [0, 1])
+def test_one_dimensional_actions_take_the_same_solution(leader: int) -> None:
+    """Cartpoles' 1-D actions go a path of their own through the critic's derivatives."""
+    critic, actors, state, obs = tiny_game(seed=4, act_dims=(1, 1))
+    grads, _ = critic_game_gradients(critic, actors, state, obs, leader, 0.5, 200, 1e-14)
+    expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
+    torch.testing.assert_close(flat(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(flat(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
 
 
 def test_fast_path_agrees_with_generic_double_backward() -> None:
