@@ -10,78 +10,11 @@ times as many policy steps as the leader on the same batch.
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass, field
-from typing import Any
-
 import numpy as np
 import torch
 
+from stackarena.agents.config import PPOConfig
 from stackarena.agents.networks import Actor, mlp
-
-PPO_ALGORITHMS = ("ppo", "st-ppo")
-
-
-@dataclass(frozen=True)
-class PPOConfig:
-    """PPO and ST-PPO (Spinning Up's defaults)."""
-
-    algo: str = "ppo"  # "ppo" or "st-ppo" (the follower takes k× the leader's policy steps)
-    leader: int | None = None  # ST-PPO's leader: 0 or 1
-    k: int = 10  # ST-PPO: follower policy steps per leader policy step
-    steps: int = 100_000  # env steps of training
-    rollout_steps: int = 4000  # env steps per epoch (one batch)
-    pi_iters: int = 80  # policy steps per batch (ST-PPO: the follower's; the leader's is ÷k)
-    v_iters: int = 80  # value steps per batch
-    lr: float = 3e-4  # policy Adam step size
-    v_lr: float = 1e-3  # value Adam step size
-    gamma: float = 0.99  # discount
-    lam_gae: float = 0.97  # GAE λ
-    clip: float = 0.2  # PPO clip ratio
-    hidden: tuple[int, ...] = (64, 64)  # hidden units of policies and value nets
-    activation: str = "tanh"  # activation of both
-    init_log_std: float = -0.5  # initial log standard deviation of the actions
-    seed: int = 0  # seed of networks, sampling and the env
-    checkpoint_every: int = 10_000  # env steps between checkpoints (at epoch ends)
-    device: str = "cpu"  # torch device
-    env_options: dict[str, Any] = field(default_factory=dict)  # arguments of the game
-
-    def __post_init__(self) -> None:
-        if self.algo not in PPO_ALGORITHMS:
-            raise ValueError(f"unknown algo {self.algo!r}; known: {', '.join(PPO_ALGORITHMS)}")
-        if self.algo == "st-ppo" and self.leader not in (0, 1):
-            raise ValueError(f"st-ppo needs leader 0 or 1, got {self.leader!r}")
-        if self.algo == "ppo" and self.leader is not None:
-            raise ValueError("ppo has no leader; use algo st-ppo")
-        for name in ["steps", "rollout_steps", "pi_iters", "v_iters", "k"]:
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer ≥ 1, got {value!r}")
-        for name in ["lr", "v_lr", "gamma", "lam_gae", "clip"]:
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
-
-    @property
-    def stackelberg(self) -> bool:
-        return self.algo == "st-ppo"
-
-    def policy_iters(self) -> tuple[int, int]:
-        """Policy steps per batch of player 0 and player 1."""
-        if not self.stackelberg:
-            return self.pi_iters, self.pi_iters
-        leader = max(1, self.pi_iters // self.k)
-        follower = leader * self.k
-        return (leader, follower) if self.leader == 0 else (follower, leader)
-
-    def replace(self, **changes: Any) -> PPOConfig:
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
 
 
 def gae(

@@ -1,11 +1,14 @@
 """Sweep speed-up from one to two Ray workers, and a sweep's fixed overhead.
 
-    python benchmarks/sweep_scaling.py [--steps 2000]
+    python benchmarks/sweep_scaling.py [--steps 12000]
 
 A 4-run cartpoles sweep (MADDPG, 2×64 networks) through the real CLI, first with
 `--workers 1`, then with `--workers 2`, each into a fresh root. The fixed overhead is
-the wall time of the same sweep with 1-step runs (process and Ray start, store set-up).
-The speed-up is printed last (goal ≥ 1.7× on 2 cores; overhead goal ≤ 10 s).
+the wall time of the same sweep with 1-step runs (process and Ray start, store set-up,
+the workers' imports). Runs of 12000 steps take about 25 s each, so that the wall-time
+speed-up measures the workers rather than that overhead, which is printed on its own;
+the speed-up net of it is printed too. The speed-up is printed last (goal ≥ 1.7× on
+2 cores; overhead goal ≤ 10 s).
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ def sweep_seconds(root: Path, workers: int, steps: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=6000)
+    parser.add_argument("--steps", type=int, default=12_000)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         overhead = sweep_seconds(Path(tmp) / "overhead", 1, 1)
@@ -60,6 +63,8 @@ def main() -> None:
     print(f"fixed overhead (Ray start, store, 4 one-step runs): {overhead:6.1f} s")
     print(f"4 runs, --workers 1: {one:6.1f} s")
     print(f"4 runs, --workers 2: {two:6.1f} s")
+    net = (one - overhead) / (two - overhead)
+    print(f"speed-up net of the fixed overhead: {net:.2f}")
     print(f"speed-up workers 2/1: {one / two:.2f}")
 
 

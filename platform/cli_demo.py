@@ -7,7 +7,6 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from stackarena.agents.scripted import CartpoleBalancer
 from stackarena.envs import UnknownEnvError, make
 
 
@@ -22,6 +21,7 @@ def demo(
     force_ratio: Annotated[float, typer.Option(help="Player 0's max force / player 1's.")] = 1.0,
 ) -> None:
     """Play GAMES games of random pushes against a balancing controller; print scores."""
+    from stackarena.agents.scripted import CartpoleBalancer  # imports torch: not for --help
     from stackarena.platform.cli import UsageError
 
     try:
