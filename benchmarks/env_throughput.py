@@ -93,8 +93,11 @@ def main() -> None:
         print(f"{ours_id + ' (ParallelEnv):':38s} {ours:10.0f} steps/s")
         print(f"{ref_id + ' (Gymnasium):':38s} {ref:10.0f} steps/s")
         ratios.append(f"{ours_id}/{ref_id}: {ours / ref:.2f}")
-    fencing = best_of(parallel_env_rate, args.repeats, "Fencing-v0", args.steps // 4)
-    raw = best_of(raw_mujoco_rate, args.repeats, "Fencing-v0", args.steps // 4)
+    # Interleaved rounds, best of each: a shared machine's noise hits both alike.
+    fencing, raw = 0.0, 0.0
+    for _ in range(args.repeats + 2):
+        fencing = max(fencing, parallel_env_rate("Fencing-v0", args.steps // 4))
+        raw = max(raw, raw_mujoco_rate("Fencing-v0", args.steps // 4))
     print(f"{'Fencing-v0 (ParallelEnv):':38s} {fencing:10.0f} steps/s")
     print(f"{'Fencing-v0 (raw mj_step):':38s} {raw:10.0f} steps/s")
     overhead = 1.0 - fencing / raw

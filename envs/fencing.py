@@ -227,7 +227,8 @@ class FencingEnv(MujocoParallelEnv):
         return np.concatenate(parts, dtype=np.float32)
 
     def _get_obs(self) -> dict[str, np.ndarray]:
-        s = self.state()
+        parts = (*self._joints, self._bat_ends, (self._camp * self._camp_unit,))
+        s = np.concatenate(parts, dtype=np.float32)  # state(), inlined: a per-step path
         return {"protector": s, "attacker": s[self._swap]}
 
     def _after_step(self) -> tuple[dict[str, float], bool, dict[str, dict[str, Any]]]:
@@ -235,7 +236,7 @@ class FencingEnv(MujocoParallelEnv):
         if attacker_in and not self._attacker_in:
             self._attacks += 1
         self._attacker_in = attacker_in
-        touch = self.bats_touch()
+        touch = self.data.ncon > 0 and self.bats_touch()
         hit = 1.0 if attacker_in and not touch else 0.0
         parried = -10.0 if attacker_in and touch else 0.0
         self._camp = self._camp + 1 if protector_in else 0
