@@ -139,8 +139,8 @@ class FencingEnv(MujocoParallelEnv):
             )
         )
         self.ranges = {r: m.jnt_range[[m.dof_jntid[d] for d in self.dof_index[r]]] for r in AGENTS}
-        # The MJCF lists the protector's joints and servos, then the attacker's, and each
-        # bat's sites base, centre, tip: the hot path reads and writes views, not gathers.
+        # The MJCF lists the protector's joints and servos, then the attacker's: the hot
+        # path reads and writes views of MjData, not gathers.
         for index in (self.qpos_index, self.dof_index, self.servo_index):
             order = np.concatenate([index[r] for r in AGENTS])
             assert np.array_equal(order, np.arange(14)), "joint and servo order in fencing.xml"
