@@ -97,6 +97,43 @@ def _prune_states(run_dir: Path, keep: int | None) -> None:
         path.unlink()
 
 
+def _write_checkpoint(
+    run_dir: Path,
+    step: int,
+    config: MADDPGConfig | PPOConfig,
+    arch: list[dict[str, Any]],
+    learner: Any,
+    resume_state: dict[str, Any],
+    on_checkpoint: CheckpointCallback | None,
+) -> Path:
+    """The actors file (what tournaments load), then the state file (what a resumed run
+    loads: the learner and `resume_state`); report the pair, prune older states.
+    Returns the actors file."""
+    actors_file = f"actors-{step:09d}.pt"
+    sha = save_checkpoint(
+        run_dir / actors_file,
+        {
+            "step": step,
+            "config": config.to_dict(),
+            "actor_arch": arch,
+            "learner": {"actors": [a.state_dict() for a in learner.actors]},
+        },
+    )
+    save_checkpoint(
+        run_dir / f"state-{step:09d}.pt",
+        {
+            "step": step,
+            "actors_file": actors_file,
+            "config": config.to_dict(),
+            "learner": learner.state_dict(),
+            **resume_state,
+        },
+    )
+    keep = on_checkpoint(step, run_dir / actors_file, sha) if on_checkpoint is not None else None
+    _prune_states(run_dir, keep)
+    return run_dir / actors_file
+
+
 def train(
     config: MADDPGConfig | PPOConfig,
     env: Any,
@@ -156,24 +193,16 @@ def train(
         nonlocal last_checkpoint
         if run_dir is None:
             return
-        actors_file = f"actors-{step:09d}.pt"
-        actors_payload = {
-            "step": step,
-            "config": c.to_dict(),
-            "actor_arch": actor_arch(c, spec),
-            "learner": {"actors": [a.state_dict() for a in learner.actors]},
-        }
-        sha = save_checkpoint(run_dir / actors_file, actors_payload)
-        save_checkpoint(
-            run_dir / f"state-{step:09d}.pt",
+        last_checkpoint = _write_checkpoint(
+            run_dir,
+            step,
+            c,
+            actor_arch(c, spec),
+            learner,
             {
-                "step": step,
                 "episodes": episodes,
                 "episode_return": episode_return,
                 "episode_length": episode_length,
-                "actors_file": actors_file,
-                "config": c.to_dict(),
-                "learner": learner.state_dict(),
                 "buffer": buffer.state_dict(),
                 "rng": {
                     "explore": explore_rng.bit_generator.state,
@@ -182,10 +211,8 @@ def train(
                 },
                 "env": env.snapshot(),
             },
+            on_checkpoint,
         )
-        last_checkpoint = run_dir / actors_file
-        keep = on_checkpoint(step, last_checkpoint, sha) if on_checkpoint is not None else None
-        _prune_states(run_dir, keep)
 
     sums: dict[str, float] = defaultdict(float)
     count = 0
@@ -193,6 +220,7 @@ def train(
     start = time.perf_counter()
     start_step = step
     device = learner.device
+    state = env.state()
     while step < c.steps:
         if step < c.warmup_steps:
             actions = [explore_rng.uniform(s.low, s.high).astype(np.float32) for s in spaces]
@@ -202,8 +230,8 @@ def train(
                 a = learner.act(i, obs[agent])
                 a = a + c.noise * spec.act_limits[i] * explore_rng.standard_normal(a.shape)
                 actions.append(np.clip(a, spaces[i].low, spaces[i].high).astype(np.float32))
-        state = env.state()
         next_obs, rewards, terms, truncs, _ = env.step({a0: actions[0], a1: actions[1]})
+        next_state = env.state()
         reward = rewards[a0]
         terminated, truncated = terms[a0], truncs[a0]
         buffer.add(
@@ -213,7 +241,7 @@ def train(
             act0=actions[0],
             act1=actions[1],
             reward=reward,
-            next_state=env.state(),
+            next_state=next_state,
             next_obs0=next_obs[a0],
             next_obs1=next_obs[a1],
             done=float(terminated),
@@ -221,12 +249,13 @@ def train(
         step += 1
         episode_return += reward
         episode_length += 1
-        obs = next_obs
+        obs, state = next_obs, next_state
         if terminated or truncated:
             episodes += 1
             emit(step, {"episode/score": episode_return, "episode/length": episode_length})
             final["episode/score"] = episode_return
             obs, _ = env.reset()
+            state = env.state()
             episode_return, episode_length = 0.0, 0
 
         if step >= c.update_after and buffer.size >= c.batch_size:
@@ -350,33 +379,21 @@ def train_ppo(
         if run_dir is not None and (
             step >= c.steps or (next_checkpoint and step >= next_checkpoint)
         ):
-            actors_file = f"actors-{step:09d}.pt"
-            sha = save_checkpoint(
-                run_dir / actors_file,
+            last_checkpoint = _write_checkpoint(
+                run_dir,
+                step,
+                c,
+                arch,
+                learner,
                 {
-                    "step": step,
-                    "config": c.to_dict(),
-                    "actor_arch": arch,
-                    "learner": {"actors": [a.state_dict() for a in learner.actors]},
-                },
-            )
-            save_checkpoint(
-                run_dir / f"state-{step:09d}.pt",
-                {
-                    "step": step,
                     "episodes": episodes,
                     "episode_return": episode_return,
                     "episode_length": episode_length,
-                    "actors_file": actors_file,
-                    "config": c.to_dict(),
-                    "learner": learner.state_dict(),
                     "rng": {"sampler": sampler.get_state(), "torch": torch.get_rng_state()},
                     "env": env.snapshot(),
                 },
+                on_checkpoint,
             )
-            last_checkpoint = run_dir / actors_file
-            keep = on_checkpoint(step, last_checkpoint, sha) if on_checkpoint else None
-            _prune_states(run_dir, keep)
             while next_checkpoint and next_checkpoint <= step:
                 next_checkpoint += c.checkpoint_every
     return TrainResult(step, episodes, time.perf_counter() - start, last_checkpoint, final)

@@ -9,7 +9,6 @@ disagree about what was done.
 
 from __future__ import annotations
 
-import logging
 import shutil
 import time
 import traceback
@@ -24,6 +23,7 @@ from sqlalchemy.orm import Session
 
 from stackarena.platform.grid import Grid, GridError, RunSpec, runs
 from stackarena.platform.progress import Progress
+from stackarena.platform.ray_session import ray_session
 from stackarena.platform.store import Checkpoint, Metric, Run, Sweep, open_store, utcnow
 
 
@@ -306,17 +306,7 @@ def _run_on_ray(
 
     if not ids:
         return
-    owns_ray = not ray.is_initialized()
-    if owns_ray:
-        ray.init(
-            address=request.address,
-            num_cpus=None if request.address else request.workers,
-            include_dashboard=False,
-            logging_level=logging.ERROR,
-            log_to_driver=False,
-            configure_logging=True,
-        )
-    try:
+    with ray_session(request.address, request.workers):
         board = Board.remote()  # type: ignore[attr-defined]
         waiting = list(ids)
         running: dict[Any, dict] = {}
@@ -338,9 +328,6 @@ def _run_on_ray(
                     continue
                 drain(board, driver)
                 driver.finish(job["key"], result, None)
-    finally:
-        if owns_ray:
-            ray.shutdown()
 
 
 def drain(board: Any, driver: Driver) -> None:

@@ -12,6 +12,19 @@ from stackarena.platform.store import default_url
 from stackarena.platform.sweep import SweepRequest, run_sweep
 
 
+def tiny_runs(**changes: object) -> dict[str, object]:
+    """Config overrides of the tests' sweeps: 16-unit networks, a few hundred steps."""
+    base = {
+        "warmup_steps": 100,
+        "update_after": 50,
+        "hidden": (16, 16),
+        "batch_size": 16,
+        "log_every": 100,
+        "buffer_size": 5000,
+    }
+    return base | changes
+
+
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory) -> Path:
     """A finished sweep: MADDPG and ST-MADDPG (leader 0), 2 seeds each, tiny runs."""
@@ -23,15 +36,7 @@ def trained(tmp_path_factory) -> Path:
         (1.0,),
         2,
         300,
-        {
-            "warmup_steps": 100,
-            "update_after": 50,
-            "hidden": (16, 16),
-            "batch_size": 16,
-            "log_every": 100,
-            "checkpoint_every": 300,
-            "buffer_size": 5000,
-        },
+        tiny_runs(checkpoint_every=300),
         {},
     )
     outcome = run_sweep(SweepRequest(grid, "tiny", root, default_url(root)), use_ray=False)

@@ -35,16 +35,21 @@ def same(a: dict, b: dict) -> bool:
     return all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_each_stage_changes_only_the_player_it_trains(tmp_path: Path) -> None:
-    request = PretrainRequest(
+def one_round(root: Path) -> PretrainRequest:
+    """One round of two 200-step stages on cartpoles, into `root`."""
+    return PretrainRequest(
         "CompetitiveCartpoles-v0",
         "pre",
-        tmp_path,
-        default_url(tmp_path),
+        root,
+        default_url(root),
         rounds=1,
         steps=200,
         overrides=SMALL,
     )
+
+
+def test_each_stage_changes_only_the_player_it_trains(tmp_path: Path) -> None:
+    request = one_round(tmp_path)
     path, _ = run_pretrain(request)
     specs = stage_specs(request)
     stage0 = actors(tmp_path / specs[1].config.init)
@@ -60,15 +65,7 @@ def test_each_stage_changes_only_the_player_it_trains(tmp_path: Path) -> None:
 
 
 def test_a_run_with_init_starts_from_the_stored_pair(tmp_path: Path) -> None:
-    request = PretrainRequest(
-        "CompetitiveCartpoles-v0",
-        "pre",
-        tmp_path,
-        default_url(tmp_path),
-        rounds=1,
-        steps=200,
-        overrides=SMALL,
-    )
+    request = one_round(tmp_path)
     path, sha = run_pretrain(request)
     config = default_config(
         "CompetitiveCartpoles-v0",

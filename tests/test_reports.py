@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tiny_runs
 from scipy import stats
 
 from stackarena.platform.store import default_url, open_store
@@ -150,15 +151,7 @@ def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) 
         (50.0,),
         2,
         200,
-        {
-            "warmup_steps": 100,
-            "update_after": 50,
-            "hidden": (16, 16),
-            "batch_size": 16,
-            "log_every": 100,
-            "checkpoint_every": 200,
-            "buffer_size": 5000,
-        },
+        tiny_runs(checkpoint_every=200),
         {"max_steps": 200},
     )
     assert run_sweep(SweepRequest(grid, "fence", root, default_url(root)), use_ray=False).done == 4

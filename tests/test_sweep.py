@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import tiny_runs
 from typer.testing import CliRunner
 
 from stackarena.platform.cli import app, main
@@ -162,14 +163,7 @@ def test_same_seed_same_final_metrics(tmp_path: Path) -> None:
         (1.0,),
         1,
         300,
-        {
-            "warmup_steps": 100,
-            "update_after": 50,
-            "hidden": (16, 16),
-            "batch_size": 16,
-            "log_every": 100,
-            "buffer_size": 5000,
-        },
+        tiny_runs(),
         {},
     )
     finals = []
@@ -268,15 +262,7 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
         (1.0,),
         2,
         200,
-        {
-            "warmup_steps": 100,
-            "update_after": 50,
-            "hidden": (16, 16),
-            "batch_size": 16,
-            "log_every": 100,
-            "checkpoint_every": 100,
-            "buffer_size": 5000,
-        },
+        tiny_runs(checkpoint_every=100),
         {},
     )
     name = f"pg-{tmp_path.name}"

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tiny_runs
 
 from stackarena.platform.store import default_url
 from stackarena.tournaments import schedule as sched
@@ -194,15 +195,7 @@ def test_disturbance_evaluation_on_the_hopper(tmp_path: Path) -> None:
         (1.0,),
         2,
         200,
-        {
-            "warmup_steps": 100,
-            "update_after": 50,
-            "hidden": (16, 16),
-            "batch_size": 16,
-            "log_every": 100,
-            "checkpoint_every": 200,
-            "buffer_size": 5000,
-        },
+        tiny_runs(checkpoint_every=200),
         {},
     )
     assert run_sweep(SweepRequest(grid, "hop", root, default_url(root)), use_ray=False).done == 2

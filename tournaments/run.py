@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.scripted import scripted_names
 from stackarena.platform.grid import GridError
+from stackarena.platform.ray_session import ray_session
 from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
@@ -301,16 +301,7 @@ def _play_on_ray(jobs: list[dict], store: Any, request: TournamentRequest) -> No
 
     from stackarena.tournaments.ray_tasks import play_task
 
-    owns_ray = not ray.is_initialized()
-    if owns_ray:
-        ray.init(
-            address=request.address,
-            num_cpus=None if request.address else request.workers,
-            include_dashboard=False,
-            logging_level=logging.ERROR,
-            log_to_driver=False,
-        )
-    try:
+    with ray_session(request.address, request.workers):
         waiting: list[dict] = list(jobs)
         running: list[Any] = []
         while waiting or running:
@@ -319,9 +310,6 @@ def _play_on_ray(jobs: list[dict], store: Any, request: TournamentRequest) -> No
             ready, running = ray.wait(running, num_returns=1)
             for ref in ready:
                 store(ray.get(ref))
-    finally:
-        if owns_ray:
-            ray.shutdown()
 
 
 def tournament_table(url: str) -> list[dict[str, Any]]:
