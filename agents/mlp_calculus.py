@@ -20,7 +20,6 @@ that stay fixed across the R-passes of one point are formed once.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -30,9 +29,11 @@ Derivatives = tuple[Tensor, Tensor | None, Tensor | None]  # σ(z), σ'(z), σ''
 
 
 def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
-    """σ(z), σ'(z) (None: 1) and σ''(z) (None: 0) of an activation or output map."""
+    """σ(z), σ'(z) (None: 1) and σ''(z) (None: 0) of an activation or output map.
+
+    `z` is a scratch buffer: it may be overwritten."""
     if name == "relu":
-        h = torch.relu(z)
+        h = torch.relu_(z)
         return h, torch.sign(h), None  # sign(relu(z)) is the 0/1 step, in one pass
     if name == "tanh":
         t = torch.tanh(z)
@@ -43,11 +44,11 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
         return t, d1, d2
     if name == "silu":
         s = torch.sigmoid(z)
+        h = z * s
         u = 1.0 - s
-        zs, zu = z * s, z * u
-        d1 = torch.addcmul(s, s, zu)  # s (1 + z (1 − s))
-        d2 = (s * u).mul_(zu.sub_(zs).add_(2.0))  # s (1 − s) (2 + z (1 − 2s))
-        return zs, d1, d2
+        d1 = torch.addcmul(s, h, u)  # s (1 + z (1 − s))
+        d2 = u.mul_(s).mul_(z.add_(h, alpha=-2.0).add_(2.0))  # s (1 − s) (2 + z (1 − 2s))
+        return h, d1, d2
     if name == "softplus":
         s = torch.sigmoid(z)
         return nn.functional.softplus(z), s, s * (1.0 - s)
@@ -63,20 +64,6 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
 def linear_layers(net: nn.Sequential) -> list[tuple[Tensor, Tensor]]:
     """(W, b) of each Linear layer of `net`, detached."""
     return [(m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, nn.Linear)]
-
-
-@dataclass
-class RForward:
-    """Directional derivatives R{z_i}, R{h_i} of a forward pass."""
-
-    rz: list[Tensor]
-    rh: list[Tensor | None]  # rh[0] is the input direction (None: zero)
-
-    @property
-    def output(self) -> Tensor:
-        out = self.rh[-1]
-        assert out is not None
-        return out
 
 
 def _times(a: Tensor, d: Tensor | None) -> Tensor:
@@ -107,9 +94,9 @@ def _sum_rows(a: Tensor, out: Tensor | None = None) -> Tensor:
 class MLPPoint:
     """An MLP's forward pass at fixed parameters and input, and its derivatives there.
 
-    Tensors may carry leading batch dimensions beyond (B, features) in the backward and
-    R-passes (e.g. one per input direction). Parameter gradients come in the order
-    (W_1, b_1, W_2, ...); `out`, where given, is that list of tensors to write them to.
+    The backward pass takes leading batch dimensions beyond (B, features) (e.g. one per
+    cotangent). Parameter gradients come in the order (W_1, b_1, W_2, ...); `out`, where
+    given, is that list of tensors to write them to.
     """
 
     def __init__(
@@ -141,17 +128,11 @@ class MLPPoint:
     def output(self) -> Tensor:
         return self.h[-1]
 
-    def backward(
-        self,
-        g_out: Tensor,
-        need_input: bool = False,
-        need_params: bool = True,
-        out: Sequence[Tensor] | None = None,
-        input_cols: slice | None = None,
-    ) -> tuple[list[Tensor], Tensor | None]:
-        """Parameter gradients of ⟨g_out, output⟩, and the input's (its `input_cols`).
+    def backward(self, g_out: Tensor, out: Sequence[Tensor] | None = None) -> list[Tensor]:
+        """Parameter gradients of ⟨g_out, output⟩.
 
-        The adjoints are kept for `r_backward` (the last call's `g_out` is the base point).
+        The adjoints are kept for `ParameterHessian` (the last call's `g_out` is the base
+        point).
         """
         n = len(self.layers)
         gz: list[Tensor] = [g_out] * n
@@ -159,110 +140,159 @@ class MLPPoint:
         grads: list[Tensor] = []
         g = g_out
         for i in reversed(range(n)):
-            w, _ = self.layers[i]
             gz[i] = _times(g, self.d1[i])
-            if need_params:
-                o_w, o_b = (out[2 * i], out[2 * i + 1]) if out is not None else (None, None)
-                grads[:0] = [_outer_sum(gz[i], self.h[i], o_w), _sum_rows(gz[i], o_b)]
+            o_w, o_b = (out[2 * i], out[2 * i + 1]) if out is not None else (None, None)
+            grads[:0] = [_outer_sum(gz[i], self.h[i], o_w), _sum_rows(gz[i], o_b)]
             if i > 0:
-                g = gz[i] @ w
+                g = gz[i] @ self.layers[i][0]
                 gh[i] = g
-            elif need_input:
-                g = gz[0] @ (w if input_cols is None else w[:, input_cols])
         self._gz, self._gh, self._curvature = gz, gh, None
-        return grads, (g if need_input else None)
+        return grads
 
-    def r_forward(
-        self,
-        d_params: Sequence[Tensor] | None = None,
-        d_input: Tensor | None = None,
-        d_first: Tensor | None = None,
-    ) -> RForward:
-        """Derivatives of every z_i, h_i along a parameter and/or input direction.
-
-        `d_first`, instead of `d_input`, gives the first layer's R{z_1} directly (for an
-        input direction along a coordinate axis: a column of W_1, no product needed).
-        """
-        rz: list[Tensor] = []
-        rh: list[Tensor | None] = [d_input]
-        for i, (w, _) in enumerate(self.layers):
-            r: Tensor | None = None
-            prev = rh[-1]
-            if d_params is not None:
-                dw, db = d_params[2 * i], d_params[2 * i + 1]
-                r = torch.addmm(db, self.h[i], dw.t())
-                if prev is not None:  # accumulate in place of a separate add
-                    r = torch.addmm(r, prev, w.t()) if prev.dim() == 2 else r + prev @ w.t()
-            elif prev is not None:
-                r = prev @ w.t()
-            if i == 0 and d_first is not None:
-                r = d_first if r is None else r + d_first
-            assert r is not None, "r_forward needs a direction"
-            rz.append(r)
-            rh.append(_times(r, self.d1[i]))
-        return RForward(rz, rh)
-
-    def r_backward(
-        self,
-        rf: RForward,
-        r_g_out: Tensor | None,
-        d_params: Sequence[Tensor] | None = None,
-        need_params: bool = True,
-        need_input: bool = False,
-        out: Sequence[Tensor] | None = None,
-        input_cols: slice | None = None,
-    ) -> tuple[list[Tensor], Tensor | None]:
-        """Derivatives, along the direction of `rf`, of the gradients of the last
-        `backward`; `r_g_out` is the derivative of its `g_out` (None: constant)."""
+    def curvature(self) -> list[Tensor | None]:
+        """σ''(z_i) ⊙ ∂/∂h_i of the last `backward` (None where σ'' = 0): fixed at this point."""
         assert self._gz, "call backward() first"
-        if self._curvature is None:  # σ''(z_i) ⊙ ∂/∂h_i: fixed at this point
+        if self._curvature is None:
             self._curvature = [
                 None if d2 is None or gh is None else gh * d2
                 for d2, gh in zip(self.d2, self._gh[1:], strict=True)
             ]
-        n = len(self.layers)
-        grads: list[Tensor] = []
-        r_gh = r_g_out
-        for i in reversed(range(n)):
-            w, _ = self.layers[i]
-            # R{gz_i} = R{gh_{i+1}} ⊙ σ' + gh_{i+1} ⊙ σ'' ⊙ R{z_i}
-            curvature, d1 = self._curvature[i], self.d1[i]
-            r_gz: Tensor | None
-            if curvature is None:
-                r_gz = None if r_gh is None else _times(r_gh, d1)
-            elif r_gh is None:
-                r_gz = curvature * rf.rz[i]
-            elif d1 is None:
-                r_gz = torch.addcmul(r_gh, curvature, rf.rz[i])
+        return self._curvature
+
+
+@torch.no_grad()
+def input_derivatives(
+    layers: Sequence[tuple[Tensor, Tensor]], activation: str, x: Tensor, cols: slice, axes: slice
+) -> tuple[Tensor, Tensor]:
+    """∂f/∂x_c, (B, C), and ∂²f/∂x_a ∂x_c, (A, B, C), of a scalar MLP f (identity output)
+    for the input columns c in `cols` and the input axes a in `axes`.
+
+    One forward pass that carries the derivatives along the A axes beside it (along an
+    axis, R{z_1} is a column of W_1), then one backward pass of the adjoint and of its
+    derivatives, R{gz_i} = R{gh_i} ⊙ σ' + gh_i ⊙ σ'' ⊙ R{z_i}. f itself is never formed.
+    """
+    w, b = layers[0]
+    z = torch.addmm(b, x, w.t())
+    rz = w[:, axes].t().contiguous().unsqueeze(1)  # (A, 1, H): broadcast over the batch
+    hidden: list[tuple[Tensor | None, Tensor | None, Tensor]] = []  # σ', σ'', R{z} each
+    for i in range(1, len(layers)):
+        h, d1, d2 = _derivatives(activation, z)
+        hidden.append((d1, d2, rz))
+        if i == len(layers) - 1:  # the last hidden layer feeds only f
+            break
+        w, b = layers[i]
+        z = torch.addmm(b, h, w.t())
+        rz = _times(rz, d1) @ w.t()
+    gh: Tensor = layers[-1][0]  # ∂f/∂h of the last hidden layer, (1, H); its R{} is 0
+    r_gh: Tensor | None = None
+    for i in reversed(range(len(hidden))):
+        d1, d2, rz = hidden[i]
+        gz = _times(gh, d1)
+        r_gz = _times(r_gh, d1) if r_gh is not None else None
+        if d2 is not None:
+            curvature = gh * d2
+            r_gz = curvature * rz if r_gz is None else r_gz.addcmul_(curvature, rz)
+        w = layers[i][0] if i > 0 else layers[0][0][:, cols].contiguous()
+        gh = gz @ w
+        r_gh = None if r_gz is None else r_gz @ w
+    if r_gh is None:  # piecewise-linear: no second derivatives
+        r_gh = gh.new_zeros(axes.stop - axes.start, *gh.shape)
+    return gh, r_gh
+
+
+class ParameterHessian:
+    """(H + λI) v for the Hessian H in the parameters of ⟨g, f(θ)⟩ + ½ Σ_b δf_bᵀ C_b δf_b
+    at one point (g the last `backward`'s `g_out`, C the per-sample output curvature,
+    (B, d, d)), and the output's directional derivative J v that comes with it.
+
+    The products go straight into buffers allocated once: `apply` allocates nothing, so
+    that the conjugate-gradient loop that calls it keeps a small, cache-resident working
+    set. λ v enters as the β·C term of the parameter products.
+    """
+
+    def __init__(self, point: MLPPoint, out_curvature: Tensor, lam: float) -> None:
+        assert point._gz, "call backward() first"
+        self.lam = lam
+        self.c = out_curvature[:, :, 0] if out_curvature.shape[2] == 1 else out_curvature
+        curvature, h, gz = point.curvature(), point.h, point._gz
+        n = len(point.layers)
+        self.ones = h[0].new_ones(h[0].shape[0])
+        self.r_g_out = torch.empty_like(h[-1])
+        # Layer i's R{z_i} buffer, then that of R{h_{i+1}} (the same one where R{z_i} is
+        # not needed later), which R{gh_{i+1}} and R{gz_i} overwrite in the backward pass.
+        rz = [torch.empty_like(g) for g in gz]
+        rh: list[Tensor] = [h[0]]  # unused: the input does not move
+        for i in range(n):
+            separate = (curvature[i] is not None and point.d1[i] is not None) or i == n - 1
+            rh.append(torch.empty_like(rz[i]) if separate else rz[i])
+        self.output = rh[-1]  # J v of the last `apply`, overwritten by the next
+        self.layers = [
+            _HessianLayer(
+                w,
+                point.d1[i],
+                curvature[i],
+                h[i],
+                gz[i],
+                rz[i],
+                rh[i],
+                rh[i + 1],
+                self.r_g_out if i == n - 1 else rh[i + 1],
+            )
+            for i, (w, _) in enumerate(point.layers)
+        ]
+
+    def apply(self, v: Sequence[Tensor], out: Sequence[Tensor]) -> None:
+        """out = (H + λI) v, both as per-parameter lists (W_1, b_1, W_2, ...)."""
+        lam = self.lam
+        for i, layer in enumerate(self.layers):
+            rz = torch.addmm(v[2 * i + 1], layer.h, v[2 * i].t(), out=layer.rz)
+            if i > 0:
+                rz.addmm_(layer.rh_in, layer.wt)
+            rh, d1 = layer.rh_out, layer.d1
+            if d1 is None:
+                if rh is not rz:
+                    rh.copy_(rz)
+            elif rh is rz:
+                rh.mul_(d1)
             else:
-                r_gz = torch.addcmul(r_gh * d1, curvature, rf.rz[i])
-            if need_params:
-                o_w, o_b = (out[2 * i], out[2 * i + 1]) if out is not None else (None, None)
-                if r_gz is None:
-                    r_gz = torch.zeros_like(rf.rz[i])
-                prev = rf.rh[i]
-                if prev is not None and prev.dim() == 2 and r_gz.dim() == 2:
-                    r_gw = _outer_sum(self._gz[i], prev, o_w).addmm_(r_gz.t(), self.h[i])
-                else:
-                    r_gw = _outer_sum(r_gz, self.h[i], o_w)
-                    if prev is not None:
-                        r_gw.add_(_outer_sum(self._gz[i], prev))
-                grads[:0] = [r_gw, _sum_rows(r_gz, o_b)]
-            if i > 0 or need_input:
-                if i == 0 and input_cols is not None:
-                    assert d_params is None, "input columns along a parameter direction"
-                    w = w[:, input_cols]
-                if d_params is not None:  # R{gz_i W_i} = R{gz_i} W_i + gz_i R{W_i}
-                    base = self._gz[i] @ d_params[2 * i]
-                    if r_gz is None:
-                        r_gh = base
-                    elif r_gz.dim() == 2:
-                        r_gh = base.addmm_(r_gz, w)
-                    else:
-                        r_gh = base + r_gz @ w
-                else:
-                    r_gh = None if r_gz is None else r_gz @ w
-        if need_input and r_gh is None:  # a piecewise-linear net along an input direction
-            x = self.h[0] if input_cols is None else self.h[0][:, input_cols]
-            r_gh = x.new_zeros(*rf.rz[0].shape[:-2], *x.shape)
-        return grads, (r_gh if need_input else None)
+                torch.mul(rz, d1, out=rh)
+        if self.c.dim() == 2:
+            torch.mul(self.c, self.output, out=self.r_g_out)
+        else:
+            torch.bmm(self.c, self.output.unsqueeze(-1), out=self.r_g_out.unsqueeze(-1))
+        for i in reversed(range(len(self.layers))):
+            layer = self.layers[i]
+            dw, db, o_w, o_b = v[2 * i], v[2 * i + 1], out[2 * i], out[2 * i + 1]
+            r_gz = layer.r_g  # R{gz_i}, in place of R{gh_{i+1}}
+            if layer.d1 is not None:
+                r_gz.mul_(layer.d1)
+            if layer.curvature is not None:
+                r_gz.addcmul_(layer.curvature, layer.rz)
+            # R{∂W_i} = gz_iᵀ R{h_i} + R{gz_i}ᵀ h_i (R{h_0} = 0); R{∂b_i} = Σ_b R{gz_i}.
+            torch.addmm(dw, layer.r_g_t, layer.h, beta=lam, out=o_w)
+            torch.addmv(db, layer.r_g_t, self.ones, beta=lam, out=o_b)
+            if i > 0:
+                o_w.addmm_(layer.gz_t, layer.rh_in)
+                # R{gh_i} = R{gz_i} W_i + gz_i R{W_i}, where R{h_i} was
+                torch.mm(layer.gz, dw, out=layer.rh_in).addmm_(r_gz, layer.w)
+
+
+class _HessianLayer:
+    """One layer's fixed terms and buffers for `ParameterHessian` (transposes taken once)."""
+
+    def __init__(
+        self,
+        w: Tensor,
+        d1: Tensor | None,
+        curvature: Tensor | None,
+        h: Tensor,
+        gz: Tensor,
+        rz: Tensor,
+        rh_in: Tensor,
+        rh_out: Tensor,
+        r_g: Tensor,
+    ) -> None:
+        self.w, self.wt, self.d1, self.curvature = w, w.t(), d1, curvature
+        self.h, self.gz, self.gz_t = h, gz, gz.t()
+        self.rz, self.rh_in, self.rh_out = rz, rh_in, rh_out
+        self.r_g, self.r_g_t = r_g, r_g.t()

@@ -29,7 +29,12 @@ from dataclasses import dataclass
 
 import torch
 
-from stackarena.agents.mlp_calculus import MLPPoint, linear_layers
+from stackarena.agents.mlp_calculus import (
+    MLPPoint,
+    ParameterHessian,
+    input_derivatives,
+    linear_layers,
+)
 from stackarena.agents.networks import Actor, Critic
 
 Tensor = torch.Tensor
@@ -61,12 +66,13 @@ def conjugate_gradient(
     `on_step(αₖ)` follows each step taken along the last `matvec`'s direction, so that
     callers can accumulate any linear image of x (e.g. J x from the J p of each product)
     and skip x itself (`solution=False`: `x` is then empty). `matvec` may return the
-    same buffer each call; `b` is only read.
+    same buffer each call; `b` is only read, and the second direction's buffer is
+    reused for all later ones.
     """
     x = torch.zeros_like(b) if solution else b.new_empty(0)
-    r = b.clone()
-    p, spare = b, None  # directions after the first alternate between two buffers
-    rs = float(r.dot(r))
+    r = b  # r₀ = b; r₁ = b − α₀ A b is the first written, to a buffer of its own
+    p = b  # the first direction; the others share one buffer, updated in place
+    rs = float(b.dot(b))
     pp = rs
     b_norm = math.sqrt(rs)
     min_curvature = math.inf
@@ -82,13 +88,12 @@ def conjugate_gradient(
             x.add_(p, alpha=alpha)
         if on_step is not None:
             on_step(alpha)
-        r.add_(ap, alpha=-alpha)
+        r = torch.add(b, ap, alpha=-alpha) if r is b else r.add_(ap, alpha=-alpha)
         rs_new = float(r.dot(r))
         done += 1
         if done < iters:  # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
             beta = rs_new / rs
-            following = torch.add(r, p, alpha=beta, out=spare if spare is not None else None)
-            spare, p = (p if p is not b else None), following
+            p = torch.add(r, p, alpha=beta, out=None if p is b else p)
             pp = rs_new + beta * beta * pp
         rs = rs_new
     residual = math.sqrt(rs) / b_norm if b_norm > 0 else 0.0
@@ -164,30 +169,20 @@ class ActionDerivatives:
 def action_derivatives(
     critic: Critic, state: Tensor, actions: tuple[Tensor, Tensor], leader: int
 ) -> ActionDerivatives:
-    """First derivatives of Q in both actions, second derivatives in the follower's.
-
-    One backward pass for ∂Q/∂a, then one R-pass along each follower action axis, all
-    axes at once along a leading axis (none for a 1-D action). An axis direction's
-    R{z_1} is a column of W_1.
-    """
+    """First derivatives of Q in both actions, second derivatives in the follower's."""
     follower = 1 - leader
     ds = state.shape[1]
     d0, d1 = actions[0].shape[1], actions[1].shape[1]
     x = torch.cat((state, actions[0], actions[1]), dim=-1)
-    point = MLPPoint(linear_layers(critic.net), critic.activation, x)
-    ones = torch.ones(x.shape[0], 1, dtype=x.dtype, device=x.device)
-    acts = slice(ds, ds + d0 + d1)  # both actions' input columns
-    _, ga = point.backward(ones, need_input=True, need_params=False, input_cols=acts)
-    assert ga is not None
-    w1 = point.layers[0][0]
     start = ds + (0 if follower == 0 else d0)
-    d_f = (d0, d1)[follower]
-    columns = w1[:, start : start + d_f].t()  # (d_F, hidden): R{z_1} along each axis
-    d_first = columns if d_f == 1 else columns.unsqueeze(1)
-    rf = point.r_forward(d_first=d_first)
-    _, r_ga = point.r_backward(rf, None, need_params=False, need_input=True, input_cols=acts)
-    assert r_ga is not None  # (B, d0 + d1), or (d_F, B, d0 + d1): ∂(∂Q/∂a)/∂a_F,k
-    r_ga = r_ga.unsqueeze(-1) if d_f == 1 else r_ga.permute(1, 2, 0)  # [b, i, k]
+    ga, r_ga = input_derivatives(
+        linear_layers(critic.net),
+        critic.activation,
+        x,
+        cols=slice(ds, ds + d0 + d1),  # both actions' input columns
+        axes=slice(start, start + (d0, d1)[follower]),  # the follower's
+    )  # r_ga: [k, b, i] = ∂²Q/∂a_F,k ∂a_i
+    r_ga = r_ga.permute(1, 2, 0)  # [b, i, k]
     own = (slice(0, d0), slice(d0, d0 + d1))
     return ActionDerivatives(
         q=(ga[:, own[0]], ga[:, own[1]]),
@@ -242,27 +237,23 @@ def critic_game_gradients(
     # (∇²θF f_F + λI) p by an R-pass through the follower's actor: the objective's
     # curvature in a_F is −sign_l Q_FF / B, its slope the cotangent above (module doc).
     # CG solves for y = −x (b = ∇θF f_F, no negated copy) and tracks u = J_F x only.
-    q_ff = deriv.q_ff * (-sign_l / batch)
+    hessian = ParameterHessian(point_f, deriv.q_ff * (-sign_l / batch), lam)
     product = torch.empty_like(grad_f)
     product_parts = unflat(product, like_f)
     views: dict[int, list[Tensor]] = {}  # CG's direction buffers, each viewed once
-    u = torch.zeros_like(points[follower].output)
-    jp: list[Tensor] = []
+    u = torch.zeros_like(point_f.output)
 
     def matvec(p: Tensor) -> Tensor:
         dp = views.get(p.data_ptr()) or views.setdefault(p.data_ptr(), unflat(p, like_f))
-        rf = point_f.r_forward(dp)
-        jp[:] = [rf.output]
-        r_g = _batched_matvec(q_ff, rf.output)
-        point_f.r_backward(rf, r_g, dp, out=product_parts)
-        return product.add_(p, alpha=lam)
+        hessian.apply(dp, product_parts)
+        return product
 
     cg = conjugate_gradient(
         matvec,
         grad_f,
         cg_iters,
         cg_tol,
-        on_step=lambda alpha: u.add_(jp[0], alpha=-alpha),
+        on_step=lambda alpha: u.add_(hessian.output, alpha=-alpha),
         solution=False,
     )
     # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so both parts
@@ -273,7 +264,7 @@ def critic_game_gradients(
     parts = state.new_empty(2, sum(t.numel() for t in like_l))
     point_l.backward(cotangents.mul_(sign_l / batch), out=_unflat_rows(parts, like_l))
     direct_norm, implicit_norm = torch.linalg.vector_norm(parts, dim=1).tolist()
-    grads_l = unflat(parts.sum(0), like_l)
+    grads_l = unflat(parts[0].add_(parts[1]), like_l)  # (a sum over dim 0 zero-fills first)
     metrics = diagnostics(cg, direct_norm, implicit_norm)
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics
