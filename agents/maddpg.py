@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from stackarena.agents.config import MADDPGConfig
 from stackarena.agents.networks import Actor, Critic
-from stackarena.agents.stackelberg import critic_game_gradients
+from stackarena.agents.stackelberg import Workspace, critic_game_gradients
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,7 @@ class MADDPG:
         self._targets: list[torch.Tensor] = [
             p for net in [*self.target_actors, self.target_critic] for p in net.parameters()
         ]
+        self._workspace = Workspace()  # the Stackelberg update's buffers, kept between updates
         self.updates = 0
 
     # Acting ---------------------------------------------------------------------------
@@ -108,6 +109,7 @@ class MADDPG:
                 lam=c.lam,
                 cg_iters=c.cg_iters,
                 cg_tol=c.cg_tol,
+                workspace=self._workspace,
             )
             metrics.update(diag)
         else:

@@ -19,7 +19,7 @@ that stay fixed across the R-passes of one point are formed once.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -210,21 +210,28 @@ class ParameterHessian:
     set. λ v enters as the β·C term of the parameter products.
     """
 
-    def __init__(self, point: MLPPoint, out_curvature: Tensor, lam: float) -> None:
+    def __init__(
+        self,
+        point: MLPPoint,
+        out_curvature: Tensor,
+        lam: float,
+        empty_like: Callable[[str, Tensor], Tensor] = lambda _, t: torch.empty_like(t),
+    ) -> None:
+        """`empty_like(name, t)` gives the buffers (e.g. kept from an earlier point)."""
         assert point._gz, "call backward() first"
         self.lam = lam
         self.c = out_curvature[:, :, 0] if out_curvature.shape[2] == 1 else out_curvature
         curvature, h, gz = point.curvature(), point.h, point._gz
         n = len(point.layers)
-        self.ones = h[0].new_ones(h[0].shape[0])
-        self.r_g_out = torch.empty_like(h[-1])
+        self.ones = empty_like("ones", h[0][:, 0]).fill_(1.0)
+        self.r_g_out = empty_like("R{g_out}", h[-1])
         # Layer i's R{z_i} buffer, then that of R{h_{i+1}} (the same one where R{z_i} is
         # not needed later), which R{gh_{i+1}} and R{gz_i} overwrite in the backward pass.
-        rz = [torch.empty_like(g) for g in gz]
+        rz = [empty_like(f"R{{z_{i}}}", g) for i, g in enumerate(gz)]
         rh: list[Tensor] = [h[0]]  # unused: the input does not move
         for i in range(n):
             separate = (curvature[i] is not None and point.d1[i] is not None) or i == n - 1
-            rh.append(torch.empty_like(rz[i]) if separate else rz[i])
+            rh.append(empty_like(f"R{{h_{i + 1}}}", rz[i]) if separate else rz[i])
         self.output = rh[-1]  # J v of the last `apply`, overwritten by the next
         self.layers = [
             _HessianLayer(

@@ -58,6 +58,7 @@ def conjugate_gradient(
     tol: float = 1e-10,
     on_step: Callable[[float], object] | None = None,
     solution: bool = True,
+    buffers: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> CGResult:
     """Solve A x = b for a symmetric A given as `matvec`, from x = 0.
 
@@ -66,12 +67,13 @@ def conjugate_gradient(
     `on_step(αₖ)` follows each step taken along the last `matvec`'s direction, so that
     callers can accumulate any linear image of x (e.g. J x from the J p of each product)
     and skip x itself (`solution=False`: `x` is then empty). `matvec` may return the
-    same buffer each call; `b` is only read, and the second direction's buffer is
-    reused for all later ones.
+    same buffer each call; `b` is only read. The residuals after the first, and the
+    directions after the first, each take one buffer (`buffers`: those two, else new).
     """
     x = torch.zeros_like(b) if solution else b.new_empty(0)
-    r = b  # r₀ = b; r₁ = b − α₀ A b is the first written, to a buffer of its own
-    p = b  # the first direction; the others share one buffer, updated in place
+    r_buffer, p_buffer = buffers if buffers is not None else (None, None)
+    r = b  # r₀ = b, p₀ = b; the later ones are updated in place
+    p = b
     rs = float(b.dot(b))
     pp = rs
     b_norm = math.sqrt(rs)
@@ -88,12 +90,12 @@ def conjugate_gradient(
             x.add_(p, alpha=alpha)
         if on_step is not None:
             on_step(alpha)
-        r = torch.add(b, ap, alpha=-alpha) if r is b else r.add_(ap, alpha=-alpha)
+        r = torch.add(b, ap, alpha=-alpha, out=r_buffer) if r is b else r.add_(ap, alpha=-alpha)
         rs_new = float(r.dot(r))
         done += 1
         if done < iters:  # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
             beta = rs_new / rs
-            p = torch.add(r, p, alpha=beta, out=None if p is b else p)
+            p = torch.add(r, p, alpha=beta, out=p_buffer if p is b else p)
             pp = rs_new + beta * beta * pp
         rs = rs_new
     residual = math.sqrt(rs) / b_norm if b_norm > 0 else 0.0
@@ -111,6 +113,45 @@ def unflat(vector: torch.Tensor, like: Params) -> list[torch.Tensor]:
         out.append(vector[i : i + n].view_as(t))
         i += n
     return out
+
+
+class Workspace:
+    """Buffers of `critic_game_gradients` kept from one call to the next, with their views.
+
+    Shapes are part of each key, so one workspace serves a learner across all its updates
+    and allocates (and views) almost nothing after the first. Tensors taken from it are
+    overwritten by its next use: the gradients it returns live in it too.
+    """
+
+    def __init__(self) -> None:
+        self._kept: dict[tuple, object] = {}
+
+    def flat(self, name: str, like: Params) -> tuple[Tensor, list[Tensor]]:
+        """A flat buffer for tensors shaped as `like`, and its views shaped as them."""
+        key = (name, like[0].dtype, like[0].device, *(t.shape for t in like))
+        kept = self._kept.get(key)
+        if kept is None:
+            buffer = like[0].new_empty(sum(t.numel() for t in like))
+            kept = self._kept[key] = (buffer, unflat(buffer, like))
+        return kept  # type: ignore[return-value]
+
+    def rows(self, name: str, rows: int, like: Params) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        """A (rows, N) buffer, views of all rows shaped as `like` ((rows, *shape) each), and
+        views of its first row."""
+        key = (name, rows, like[0].dtype, like[0].device, *(t.shape for t in like))
+        kept = self._kept.get(key)
+        if kept is None:
+            buffer = like[0].new_empty(rows, sum(t.numel() for t in like))
+            kept = self._kept[key] = (buffer, _unflat_rows(buffer, like), unflat(buffer[0], like))
+        return kept  # type: ignore[return-value]
+
+    def like(self, name: str, t: Tensor) -> Tensor:
+        """A buffer shaped as `t`."""
+        key = (name, t.dtype, t.device, t.shape)
+        kept = self._kept.get(key)
+        if kept is None:
+            kept = self._kept[key] = torch.empty_like(t)
+        return kept  # type: ignore[return-value]
 
 
 def diagnostics(cg: CGResult, direct_norm: float, implicit_norm: float) -> dict[str, float]:
@@ -212,14 +253,16 @@ def critic_game_gradients(
     lam: float,
     cg_iters: int,
     cg_tol: float = 1e-10,
+    workspace: Workspace | None = None,
 ) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, float]]:
     """Both players' descent gradients in the MADDPG game with `leader` leading.
 
     J = mean_b Q(s, μ1(o1), μ2(o2)); player 0 (the paper's player 1) maximizes J. The
     leader's gradient is the regularized total derivative, the follower's the plain
     gradient of its own loss. Returns ((grads of actor 0, grads of actor 1), metrics),
-    each list in `parameters()` order.
+    each list in `parameters()` order; they live in `workspace` where one is given.
     """
+    ws = workspace if workspace is not None else Workspace()
     follower = 1 - leader
     sign_l = -1.0 if leader == 0 else 1.0  # f_L = sign_l · J, f_F = −sign_l · J
     batch = state.shape[0]
@@ -230,22 +273,19 @@ def critic_game_gradients(
     # ∇θF f_F = −sign_l ∇θF J, through the follower's actor with cotangent −sign_l q_F / B,
     # into one flat vector; ∇θF f_L is its negative.
     like_f = _like(point_f)
-    grad_f = state.new_empty(sum(t.numel() for t in like_f))
-    grads_f = unflat(grad_f, like_f)
+    grad_f, grads_f = ws.flat("follower gradient", like_f)
     point_f.backward(deriv.q[follower] * (-sign_l / batch), out=grads_f)
 
     # (∇²θF f_F + λI) p by an R-pass through the follower's actor: the objective's
     # curvature in a_F is −sign_l Q_FF / B, its slope the cotangent above (module doc).
     # CG solves for y = −x (b = ∇θF f_F, no negated copy) and tracks u = J_F x only.
-    hessian = ParameterHessian(point_f, deriv.q_ff * (-sign_l / batch), lam)
-    product = torch.empty_like(grad_f)
-    product_parts = unflat(product, like_f)
-    views: dict[int, list[Tensor]] = {}  # CG's direction buffers, each viewed once
+    hessian = ParameterHessian(point_f, deriv.q_ff * (-sign_l / batch), lam, ws.like)
+    product, product_parts = ws.flat("product", like_f)
+    direction, direction_parts = ws.flat("direction", like_f)
     u = torch.zeros_like(point_f.output)
 
     def matvec(p: Tensor) -> Tensor:
-        dp = views.get(p.data_ptr()) or views.setdefault(p.data_ptr(), unflat(p, like_f))
-        hessian.apply(dp, product_parts)
+        hessian.apply(grads_f if p is grad_f else direction_parts, product_parts)
         return product
 
     cg = conjugate_gradient(
@@ -255,16 +295,16 @@ def critic_game_gradients(
         cg_tol,
         on_step=lambda alpha: u.add_(hessian.output, alpha=-alpha),
         solution=False,
+        buffers=(ws.like("residual", grad_f), direction),
     )
     # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so both parts
     # are backward passes through the leader's actor, taken together along a leading axis,
     # with cotangents q_L and Q_LF u.
     cotangents = torch.stack((deriv.q[leader], _batched_matvec(deriv.q_lf, u)))
-    like_l = _like(point_l)
-    parts = state.new_empty(2, sum(t.numel() for t in like_l))
-    point_l.backward(cotangents.mul_(sign_l / batch), out=_unflat_rows(parts, like_l))
+    parts, part_rows, grads_l = ws.rows("leader gradients", 2, _like(point_l))
+    point_l.backward(cotangents.mul_(sign_l / batch), out=part_rows)
     direct_norm, implicit_norm = torch.linalg.vector_norm(parts, dim=1).tolist()
-    grads_l = unflat(parts[0].add_(parts[1]), like_l)  # (a sum over dim 0 zero-fills first)
+    parts[0].add_(parts[1])  # into grads_l (a sum over dim 0 would zero-fill first)
     metrics = diagnostics(cg, direct_norm, implicit_norm)
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics

@@ -17,7 +17,7 @@ import torch
 
 from stackarena.agents.config import default_config
 from stackarena.agents.maddpg import MADDPG, GameSpec
-from stackarena.agents.stackelberg import critic_game_gradients
+from stackarena.agents.stackelberg import Workspace, critic_game_gradients
 from stackarena.envs import make
 
 
@@ -51,6 +51,7 @@ def main() -> None:
     obs = tuple(torch.randn(args.batch, d, generator=g).to(device) for d in spec.obs_dims)
     actor, optim = learner.actors[0], learner.actor_optims[0]
     params = list(actor.parameters())
+    workspace = Workspace()  # as the learner keeps one
 
     def plain() -> None:
         j = learner.critic(state, actor(obs[0]), learner.actors[1](obs[1]).detach()).mean()
@@ -68,6 +69,7 @@ def main() -> None:
             lam=1.0,
             cg_iters=5,
             cg_tol=0.0,
+            workspace=workspace,
         )
         for p, grad in zip(params, grads[0], strict=True):
             p.grad = grad
