@@ -37,7 +37,7 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
         return h, torch.sign(h), None  # sign(relu(z)) is the 0/1 step, in one pass
     if name == "tanh":
         t = torch.tanh(z)
-        d1 = 1.0 - t * t
+        d1 = torch.rsub(t * t, 1.0)  # (a Python scalar first goes a slower way)
         d2 = (t * d1).mul_(-2.0 * scale)
         if scale != 1.0:
             t.mul_(scale), d1.mul_(scale)
@@ -45,7 +45,7 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
     if name == "silu":
         s = torch.sigmoid(z)
         h = z * s
-        u = 1.0 - s
+        u = torch.rsub(s, 1.0)
         d1 = torch.addcmul(s, h, u)  # s (1 + z (1 − s))
         d2 = u.mul_(s).mul_(z.add_(h, alpha=-2.0).add_(2.0))  # s (1 − s) (2 + z (1 − 2s))
         return h, d1, d2
@@ -64,6 +64,19 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
 def linear_layers(net: nn.Sequential) -> list[tuple[Tensor, Tensor]]:
     """(W, b) of each Linear layer of `net`, detached."""
     return [(m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, nn.Linear)]
+
+
+def _product(a: Tensor, b: Tensor, out: Tensor | None = None) -> Tensor:
+    """a @ b; with an inner dimension of 1 (a one-unit output layer's weights) by
+    broadcasting, which costs a fraction of a matrix-product call."""
+    if b.shape[0] == 1:
+        return torch.mul(a, b, out=out) if out is not None else a * b
+    return torch.matmul(a, b, out=out) if out is not None else a @ b
+
+
+def _add_product_(acc: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    """acc += a @ b for 2-D operands (see `_product`)."""
+    return acc.addcmul_(a, b) if b.shape[0] == 1 else acc.addmm_(a, b)
 
 
 def _times(a: Tensor, d: Tensor | None) -> Tensor:
@@ -144,7 +157,7 @@ class MLPPoint:
             o_w, o_b = (out[2 * i], out[2 * i + 1]) if out is not None else (None, None)
             grads[:0] = [_outer_sum(gz[i], self.h[i], o_w), _sum_rows(gz[i], o_b)]
             if i > 0:
-                g = gz[i] @ self.layers[i][0]
+                g = _product(gz[i], self.layers[i][0])
                 gh[i] = g
         self._gz, self._gh, self._curvature = gz, gh, None
         return grads
@@ -281,7 +294,7 @@ class ParameterHessian:
             if i > 0:
                 o_w.addmm_(layer.gz_t, layer.rh_in)
                 # R{gh_i} = R{gz_i} W_i + gz_i R{W_i}, where R{h_i} was
-                torch.mm(layer.gz, dw, out=layer.rh_in).addmm_(r_gz, layer.w)
+                _add_product_(_product(layer.gz, dw, out=layer.rh_in), r_gz, layer.w)
 
 
 class _HessianLayer:
