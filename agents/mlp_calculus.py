@@ -173,7 +173,6 @@ class MLPPoint:
         return self._curvature
 
 
-@torch.no_grad()
 def input_derivatives(
     layers: Sequence[tuple[Tensor, Tensor]], activation: str, x: Tensor, cols: slice, axes: slice
 ) -> tuple[Tensor, Tensor]:

@@ -206,11 +206,11 @@ class ActionDerivatives:
     q_lf: Tensor  # [b, i, k] = ∂²Q/∂a_L,i ∂a_F,k, (B, d_L, d_F)
 
 
-@torch.no_grad()
 def action_derivatives(
     critic: Critic, state: Tensor, actions: tuple[Tensor, Tensor], leader: int
 ) -> ActionDerivatives:
-    """First derivatives of Q in both actions, second derivatives in the follower's."""
+    """First derivatives of Q in both actions, second derivatives in the follower's (from
+    the critic's detached parameters: no graph is built)."""
     follower = 1 - leader
     ds = state.shape[1]
     d0, d1 = actions[0].shape[1], actions[1].shape[1]
