@@ -13,8 +13,9 @@ activation and σ_L the output map (`tanh`: c·tanh, or the identity).
 
 The passes run at a few hundred samples by a few hundred units, where an elementwise
 operation costs a sizeable fraction of a matrix product: derivatives that are 1 or 0
-are left out (None), products go straight into their destination (`out`), and terms
-that stay fixed across the R-passes of one point are formed once.
+are left out (None), products go straight into their destination (`out`) or into
+buffers allocated once, and terms that stay fixed across the R-passes of one point are
+formed once.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -124,34 +125,40 @@ class Workspace:
     """
 
     def __init__(self) -> None:
-        self._kept: dict[tuple, object] = {}
+        self._kept: dict[tuple, Any] = {}
+
+    def _keep(self, key: tuple, make: Callable[[], Any]) -> Any:
+        kept = self._kept.get(key)
+        if kept is None:
+            kept = self._kept[key] = make()
+        return kept
 
     def flat(self, name: str, like: Params) -> tuple[Tensor, list[Tensor]]:
         """A flat buffer for tensors shaped as `like`, and its views shaped as them."""
-        key = (name, like[0].dtype, like[0].device, *(t.shape for t in like))
-        kept = self._kept.get(key)
-        if kept is None:
+
+        def make() -> tuple[Tensor, list[Tensor]]:
             buffer = like[0].new_empty(sum(t.numel() for t in like))
-            kept = self._kept[key] = (buffer, unflat(buffer, like))
-        return kept  # type: ignore[return-value]
+            return buffer, unflat(buffer, like)
+
+        return self._keep((name, *_signature(like)), make)
 
     def rows(self, name: str, rows: int, like: Params) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         """A (rows, N) buffer, views of all rows shaped as `like` ((rows, *shape) each), and
         views of its first row."""
-        key = (name, rows, like[0].dtype, like[0].device, *(t.shape for t in like))
-        kept = self._kept.get(key)
-        if kept is None:
+
+        def make() -> tuple[Tensor, list[Tensor], list[Tensor]]:
             buffer = like[0].new_empty(rows, sum(t.numel() for t in like))
-            kept = self._kept[key] = (buffer, _unflat_rows(buffer, like), unflat(buffer[0], like))
-        return kept  # type: ignore[return-value]
+            return buffer, _unflat_rows(buffer, like), unflat(buffer[0], like)
+
+        return self._keep((name, rows, *_signature(like)), make)
 
     def like(self, name: str, t: Tensor) -> Tensor:
         """A buffer shaped as `t`."""
-        key = (name, t.dtype, t.device, t.shape)
-        kept = self._kept.get(key)
-        if kept is None:
-            kept = self._kept[key] = torch.empty_like(t)
-        return kept  # type: ignore[return-value]
+        return self._keep((name, *_signature([t])), lambda: torch.empty_like(t))
+
+
+def _signature(like: Params) -> tuple:
+    return (like[0].dtype, like[0].device, *(t.shape for t in like))
 
 
 def diagnostics(cg: CGResult, direct_norm: float, implicit_norm: float) -> dict[str, float]:

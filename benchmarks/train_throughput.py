@@ -1,12 +1,13 @@
 """Training env steps per second: MADDPG and ST-MADDPG on cartpoles beside SB3's DDPG.
 
     pip install -e '.[bench]'
-    python benchmarks/train_throughput.py [--steps 3000] [--device cpu]
+    python benchmarks/train_throughput.py [--steps 1500] [--rounds 3] [--device cpu]
 
 One update per env step after warm-up, batch 100, 2×256 networks, one thread. The
 reference, Stable-Baselines3's DDPG on Gymnasium's InvertedPendulum-v5 with the same
-settings, is measured in the same run. Ratios are printed last (goals: MADDPG ≥ 1.0,
-ST-MADDPG ≥ 0.6).
+settings, is measured in the same run: the three trainings run in turn, `--rounds`
+times, and each rate is the best of its rounds, so that a shared machine's slow spells
+hit all three alike. Ratios are printed last (goals: MADDPG ≥ 1.0, ST-MADDPG ≥ 0.6).
 """
 
 from __future__ import annotations
@@ -73,14 +74,17 @@ def sb3_ddpg(steps: int, warmup: int, device: str) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--warmup", type=int, default=500)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    ref = sb3_ddpg(args.steps, args.warmup, args.device)
-    maddpg = ours("maddpg", args.steps, args.warmup, args.device)
-    st = ours("st-maddpg", args.steps, args.warmup, args.device)
+    ref = maddpg = st = 0.0
+    for _ in range(args.rounds):
+        ref = max(ref, sb3_ddpg(args.steps, args.warmup, args.device))
+        maddpg = max(maddpg, ours("maddpg", args.steps, args.warmup, args.device))
+        st = max(st, ours("st-maddpg", args.steps, args.warmup, args.device))
     print(f"SB3 DDPG, InvertedPendulum-v5:   {ref:8.1f} steps/s")
     print(f"MADDPG, CompetitiveCartpoles-v0: {maddpg:8.1f} steps/s")
     print(f"ST-MADDPG (5 CG iterations):     {st:8.1f} steps/s")

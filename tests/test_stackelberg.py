@@ -10,6 +10,7 @@ from torch.func import functional_call, grad, hessian, jacrev
 
 from stackarena.agents.networks import Actor, Critic
 from stackarena.agents.stackelberg import (
+    Workspace,
     conjugate_gradient,
     critic_game_gradients,
     flat,
@@ -173,6 +174,22 @@ def test_fast_path_agrees_with_generic_double_backward() -> None:
     generic, _ = total_derivative(-j, j, p0, p1, lam=2.0, cg_iters=300, cg_tol=1e-14)
     fast, _ = critic_game_gradients(critic, actors, state, obs, 0, 2.0, 300, 1e-14)
     torch.testing.assert_close(flat(fast[0]), flat(generic), rtol=1e-6, atol=1e-10)
+
+
+def test_a_kept_workspace_gives_each_update_the_numbers_of_a_fresh_one() -> None:
+    """Buffers kept from one update to the next carry nothing over, whoever leads."""
+    critic, actors, state, obs = tiny_game(seed=5)
+    workspace, batches = Workspace(), [(state, obs), (state.flip(0), (obs[0].flip(0), obs[1]))]
+    for leader in (0, 1, 0):
+        for s, o in batches:
+            kept, kept_diag = critic_game_gradients(
+                critic, actors, s, o, leader, 0.5, 4, 0.0, workspace
+            )
+            kept = [flat(g).clone() for g in kept]
+            fresh, fresh_diag = critic_game_gradients(critic, actors, s, o, leader, 0.5, 4, 0.0)
+            for got, expected in zip(kept, fresh, strict=True):
+                torch.testing.assert_close(got, flat(expected), rtol=0, atol=0)
+            assert kept_diag == fresh_diag
 
 
 @pytest.mark.parametrize("leader", [0, 1])
