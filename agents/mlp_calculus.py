@@ -184,6 +184,7 @@ def input_derivatives(
     axis, R{z_1} is a column of W_1), then one backward pass of the adjoint and of its
     derivatives, R{gz_i} = R{gh_i} ⊙ σ' + gh_i ⊙ σ'' ⊙ R{z_i}. f itself is never formed.
     """
+    assert len(layers) > 1, "input_derivatives needs a hidden layer"
     w, b = layers[0]
     z = torch.addmm(b, x, w.t())
     rz = w[:, axes].t().contiguous().unsqueeze(1)  # (A, 1, H): broadcast over the batch
