@@ -79,9 +79,11 @@ class Progress:
         rate = new_steps / elapsed if elapsed > 0 else 0.0
         left = sum(self.steps_per_run - s for s in self.steps.values())
         eta = _duration(left / rate) if rate > 0 and left > 0 else "-"
+        # Runs report their step every `log_every` steps: none yet, no rate to show.
+        shown = f"{rate:,.0f}" if new_steps > 0 else "-"
         return (
             f"runs {self.done}/{self.total} done, {len(self.active)} running, "
-            f"{self.failed} failed | {rate:,.0f} env steps/s | elapsed "
+            f"{self.failed} failed | {shown} env steps/s | elapsed "
             f"{_duration(elapsed)} | ETA {eta}"
         )
 

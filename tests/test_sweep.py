@@ -335,3 +335,16 @@ def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
         assert counts(root / "arena.db")["checkpoints"] == 2
     finally:
         subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=120)
+
+
+def test_progress_shows_no_rate_before_any_run_has_reported_a_step() -> None:
+    from stackarena.platform.progress import Progress
+
+    progress = Progress(quiet=True)
+    progress.begin(total=2, done=0, steps_per_run=100, keys=["a", "b"])
+    progress.finish("a", ok=True)  # shorter than one log interval: no step was reported
+    assert "| - env steps/s |" in progress.summary()
+    progress.step("b", 10)
+    progress.step("b", 60)
+    assert "| - env steps/s |" not in progress.summary()
+    assert "runs 1/2 done, 1 running, 0 failed" in progress.summary()
