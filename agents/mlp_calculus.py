@@ -85,20 +85,16 @@ def _times(a: Tensor, d: Tensor | None) -> Tensor:
 
 
 def _outer_sum(a: Tensor, b: Tensor, out: Tensor | None = None) -> Tensor:
-    """Σ_batch aᵀ b over the sample axis (-2), for 2-D or batched 3-D operands.
+    """Σ_batch aᵀ b over the sample axis (-2); `a` may carry one leading axis (b 2-D).
 
-    Leading axes of `a` alone (b 2-D) go one 2-D product each: a batched product
-    would first copy b for every one of them."""
-    if a.dim() == 2 and b.dim() == 2:
+    Each leading index goes one 2-D product: a batched product would first copy b for
+    every one of them."""
+    if a.dim() == 2:
         return torch.mm(a.t(), b, out=out) if out is not None else a.t() @ b
-    if a.dim() == 3 and b.dim() == 2:
-        result = out if out is not None else a.new_empty(a.shape[0], a.shape[2], b.shape[1])
-        for k in range(a.shape[0]):
-            torch.mm(a[k].t(), b, out=result[k])
-        return result
-    if out is not None:
-        return torch.matmul(a.transpose(-1, -2), b, out=out)
-    return a.transpose(-1, -2) @ b
+    result = out if out is not None else a.new_empty(a.shape[0], a.shape[2], b.shape[1])
+    for k in range(a.shape[0]):
+        torch.mm(a[k].t(), b, out=result[k])
+    return result
 
 
 def _sum_rows(a: Tensor, out: Tensor | None = None) -> Tensor:

@@ -135,12 +135,8 @@ class Workspace:
 
     def flat(self, name: str, like: Params) -> tuple[Tensor, list[Tensor]]:
         """A flat buffer for tensors shaped as `like`, and its views shaped as them."""
-
-        def make() -> tuple[Tensor, list[Tensor]]:
-            buffer = like[0].new_empty(sum(t.numel() for t in like))
-            return buffer, unflat(buffer, like)
-
-        return self._keep((name, *_signature(like)), make)
+        buffer, _, views = self.rows(name, 1, like)
+        return buffer[0], views
 
     def rows(self, name: str, rows: int, like: Params) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         """A (rows, N) buffer, views of all rows shaped as `like` ((rows, *shape) each), and

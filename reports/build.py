@@ -233,20 +233,21 @@ def build(data: ReportData, unit: str = "game") -> list[Section]:
     runs = Section("Runs")
     status = data.runs.groupby(["setting", "status"]).size().unstack(fill_value=0).reset_index()
     runs.tables.append(("Runs by setting and status", status, data.queries["runs"]))
-    curves = figures.training_curves(
-        data.metrics,
-        ["episode/score", "update/critic_loss"],
-        "Training: player 0's episode score and critic loss",
-    )
-    if curves is not None:
-        runs.figures.append(("Training curves (mean over a setting's runs; band: min–max)", curves))
-    diag = figures.training_curves(
-        data.metrics,
-        ["update/cg_residual", "update/implicit_ratio"],
-        "Stackelberg diagnostics: CG residual, implicit/direct norm",
-    )
-    if diag is not None:
-        runs.figures.append(("Stackelberg diagnostics of the ST-MADDPG runs", diag))
+    for names, title, caption in (
+        (
+            ["episode/score", "update/critic_loss"],
+            "Training: player 0's episode score and critic loss",
+            "Training curves (mean over a setting's runs; band: min–max)",
+        ),
+        (
+            ["update/cg_residual", "update/implicit_ratio"],
+            "Stackelberg diagnostics: CG residual, implicit/direct norm",
+            "Stackelberg diagnostics of the ST-MADDPG runs",
+        ),
+    ):
+        curves = figures.training_curves(data.metrics, names, title)
+        if curves is not None:
+            runs.figures.append((caption, curves))
     if data.metrics.empty:
         runs.notes.append("No metrics stored yet.")
     sections.append(runs)
