@@ -133,6 +133,13 @@ class MLPPoint:
         self._gz: list[Tensor] = []
         self._gh: list[Tensor | None] = []
         self._curvature: list[Tensor | None] | None = None
+        # One output unit over a piecewise-linear last hidden layer (a ReLU actor with a
+        # 1-D action): that layer's adjoints are then its 0/1 slope M scaled per sample
+        # and per unit, and the products through it factor (`_backward_tail`).
+        self._mask = self.d1[-2] if len(self.layers) > 1 and self.d2[-2] is None else None
+        self.rank_one_tail = self._mask is not None and self.layers[-1][0].shape[0] == 1
+        self._tail_fixed: tuple[Tensor, Tensor | None] | None = None
+        self.tail_adjoint: tuple[Tensor, Tensor, Tensor] | None = None
 
     @property
     def output(self) -> Tensor:
@@ -147,17 +154,65 @@ class MLPPoint:
         n = len(self.layers)
         gz: list[Tensor] = [g_out] * n
         gh: list[Tensor | None] = [None] * n + [g_out]
-        grads: list[Tensor] = []
-        g = g_out
-        for i in reversed(range(n)):
+        grads: list[Tensor] = [g_out] * (2 * n)
+        top, g = n, g_out
+        if self.rank_one_tail:
+            top, g = n - 2, self._backward_tail(g_out, out, grads, gz, gh)
+        for i in reversed(range(top)):
             gz[i] = _times(g, self.d1[i])
             o_w, o_b = (out[2 * i], out[2 * i + 1]) if out is not None else (None, None)
-            grads[:0] = [_outer_sum(gz[i], self.h[i], o_w), _sum_rows(gz[i], o_b)]
+            grads[2 * i] = _outer_sum(gz[i], self.h[i], o_w)
+            grads[2 * i + 1] = _sum_rows(gz[i], o_b)
             if i > 0:
                 g = _product(gz[i], self.layers[i][0])
                 gh[i] = g
         self._gz, self._gh, self._curvature = gz, gh, None
         return grads
+
+    def _backward_tail(
+        self,
+        g_out: Tensor,
+        out: Sequence[Tensor] | None,
+        grads: list[Tensor],
+        gz: list[Tensor],
+        gh: list[Tensor | None],
+    ) -> Tensor:
+        """The output layer o and the last hidden layer a of a rank-one tail.
+
+        With s = gz_o (B, 1), the output row w and M the slope of h_{a+1}: gz_a = s M ⊙ w,
+        so ∂W_a = w ⊙ G with G = (s M)ᵀ h_a, ∂b_a = w ⊙ Σ_b s M, and gh_a = s F with
+        F = (M ⊙ w) W_a fixed at this point: one product for any number of cotangents.
+        """
+        o, a = len(self.layers) - 1, len(self.layers) - 2
+        w = self.layers[o][0]  # (1, H)
+        slots = (out[2 * a], out[2 * a + 1], out[2 * o], out[2 * o + 1]) if out else (None,) * 4
+        s, mask = _times(g_out, self.d1[o]), self._mask
+        assert mask is not None
+        gz[o] = s
+        grads[2 * o] = _outer_sum(s, self.h[o], slots[2])
+        grads[2 * o + 1] = _sum_rows(s, slots[3])
+        ms = s * mask
+        g_w = _outer_sum(ms, self.h[a])
+        m_bar = _sum_rows(ms)
+        grads[2 * a] = torch.mul(g_w, w.t(), out=slots[0])
+        grads[2 * a + 1] = torch.mul(m_bar, w[0], out=slots[1])
+        self.tail_adjoint = (ms, g_w, m_bar)
+        if a == 0:
+            return g_out  # nothing below
+        f = self.tail_fixed()[1]
+        assert f is not None
+        g = s * f
+        gh[a] = g
+        return g
+
+    def tail_fixed(self) -> tuple[Tensor, Tensor | None]:
+        """M ⊙ w and F = (M ⊙ w) W_a of a rank-one tail (F None where a is the first layer)."""
+        if self._tail_fixed is None:
+            a, mask = len(self.layers) - 2, self._mask
+            assert mask is not None
+            m_w = mask * self.layers[-1][0]
+            self._tail_fixed = (m_w, m_w @ self.layers[a][0] if a > 0 else None)
+        return self._tail_fixed
 
     def curvature(self) -> list[Tensor | None]:
         """σ''(z_i) ⊙ ∂/∂h_i of the last `backward` (None where σ'' = 0): fixed at this point."""
@@ -217,7 +272,9 @@ class ParameterHessian:
 
     The products go straight into buffers allocated once: `apply` allocates nothing, so
     that the conjugate-gradient loop that calls it keeps a small, cache-resident working
-    set. λ v enters as the β·C term of the parameter products.
+    set. λ v enters as the β·C term of the parameter products. A rank-one tail
+    (`MLPPoint.rank_one_tail`) takes 4 products of the last hidden layer's size instead
+    of 6 (`_RankOneTail`).
     """
 
     def __init__(
@@ -230,14 +287,20 @@ class ParameterHessian:
         """`empty_like(name, t)` gives the buffers (e.g. kept from an earlier point)."""
         assert point._gz, "call backward() first"
         self.lam = lam
-        self.c = out_curvature[:, :, 0] if out_curvature.shape[2] == 1 else out_curvature
         curvature, h, gz = point.curvature(), point.h, point._gz
         n = len(point.layers)
+        # R{gz} of the output layer is K R{z}, K = σ' C σ' + diag(σ'' g) per sample.
+        k, d1 = out_curvature, point.d1[-1]
+        if d1 is not None:
+            k = d1.unsqueeze(-1) * k * d1.unsqueeze(-2)
+        if curvature[-1] is not None:
+            k = k + torch.diag_embed(curvature[-1])
+        self.k = k[:, :, 0] if k.shape[2] == 1 else k
         self.ones = empty_like("ones", h[0][:, 0]).fill_(1.0)
-        self.r_g_out = empty_like("R{g_out}", h[-1])
+        self.r_g_out = empty_like("R{gz_out}", h[-1])
         # Layer i's R{z_i} buffer, then that of R{h_{i+1}} (the same one where R{z_i} is
         # not needed later), which R{gh_{i+1}} and R{gz_i} overwrite in the backward pass.
-        rz = [empty_like(f"R{{z_{i}}}", g) for i, g in enumerate(gz)]
+        rz = [empty_like(f"R{{z_{i}}}", h[i + 1]) for i in range(n)]
         rh: list[Tensor] = [h[0]]  # unused: the input does not move
         for i in range(n):
             separate = (curvature[i] is not None and point.d1[i] is not None) or i == n - 1
@@ -257,6 +320,7 @@ class ParameterHessian:
             )
             for i, (w, _) in enumerate(point.layers)
         ]
+        self.tail = _RankOneTail(point, self.layers, empty_like) if point.rank_one_tail else None
 
     def apply(self, v: Sequence[Tensor], out: Sequence[Tensor]) -> None:
         """out = (H + λI) v, both as per-parameter lists (W_1, b_1, W_2, ...)."""
@@ -273,25 +337,31 @@ class ParameterHessian:
                 rh.mul_(d1)
             else:
                 torch.mul(rz, d1, out=rh)
-        if self.c.dim() == 2:
-            torch.mul(self.c, self.output, out=self.r_g_out)
+        n = len(self.layers)
+        if self.k.dim() == 2:
+            torch.mul(self.k, self.layers[-1].rz, out=self.r_g_out)
         else:
-            torch.bmm(self.c, self.output.unsqueeze(-1), out=self.r_g_out.unsqueeze(-1))
-        for i in reversed(range(len(self.layers))):
+            torch.bmm(self.k, self.layers[-1].rz.unsqueeze(-1), out=self.r_g_out.unsqueeze(-1))
+        for i in reversed(range(n)):
             layer = self.layers[i]
+            if self.tail is not None and i == n - 2:
+                self.tail.apply(v, out, lam)
+                continue
             dw, db, o_w, o_b = v[2 * i], v[2 * i + 1], out[2 * i], out[2 * i + 1]
             r_gz = layer.r_g  # R{gz_i}, in place of R{gh_{i+1}}
-            if layer.d1 is not None:
-                r_gz.mul_(layer.d1)
-            if layer.curvature is not None:
-                r_gz.addcmul_(layer.curvature, layer.rz)
+            if i < n - 1:
+                if layer.d1 is not None:
+                    r_gz.mul_(layer.d1)
+                if layer.curvature is not None:
+                    r_gz.addcmul_(layer.curvature, layer.rz)
             # R{∂W_i} = gz_iᵀ R{h_i} + R{gz_i}ᵀ h_i (R{h_0} = 0); R{∂b_i} = Σ_b R{gz_i}.
             torch.addmm(dw, layer.r_g_t, layer.h, beta=lam, out=o_w)
             torch.addmv(db, layer.r_g_t, self.ones, beta=lam, out=o_b)
             if i > 0:
                 o_w.addmm_(layer.gz_t, layer.rh_in)
-                # R{gh_i} = R{gz_i} W_i + gz_i R{W_i}, where R{h_i} was
-                _add_product_(_product(layer.gz, dw, out=layer.rh_in), r_gz, layer.w)
+                if self.tail is None or i < n - 2:
+                    # R{gh_i} = R{gz_i} W_i + gz_i R{W_i}, where R{h_i} was
+                    _add_product_(_product(layer.gz, dw, out=layer.rh_in), r_gz, layer.w)
 
 
 class _HessianLayer:
@@ -313,3 +383,48 @@ class _HessianLayer:
         self.h, self.gz, self.gz_t = h, gz, gz.t()
         self.rz, self.rh_in, self.rh_out = rz, rh_in, rh_out
         self.r_g, self.r_g_t = r_g, r_g.t()
+
+
+class _RankOneTail:
+    """The last hidden layer a of a rank-one tail in `ParameterHessian`.
+
+    With r = R{gz_o} and s = gz_o (B, 1), the output row w and its direction u, and M the
+    slope of h_{a+1}: R{gz_a} = (r w + s u) ⊙ M, so that
+
+        R{∂W_a} = (M ⊙ w)ᵀ (r h_a + s R{h_a}) + uᵀ ⊙ G,   R{∂b_a} = (M ⊙ w)ᵀ r + u ⊙ Σ_b s M,
+        R{gh_a} = r F + (s M) (uᵀ ⊙ W_a + wᵀ ⊙ R{W_a}),
+
+    G and F as in `MLPPoint._backward_tail`: two products where the generic layer takes
+    four (R{gz_a}ᵀ h_a, gz_aᵀ R{h_a}, R{gz_a} W_a and gz_a R{W_a}).
+    """
+
+    def __init__(
+        self,
+        point: MLPPoint,
+        layers: Sequence[_HessianLayer],
+        empty_like: Callable[[str, Tensor], Tensor],
+    ) -> None:
+        assert point.tail_adjoint is not None and point.tail_adjoint[0].dim() == 2, (
+            "the base point's backward() takes one cotangent"
+        )
+        self.a = a = len(layers) - 2
+        self.ms, self.g, self.m_bar = point.tail_adjoint
+        m_w, self.f = point.tail_fixed()
+        self.m_w_t = m_w.t()
+        self.layer, self.out_layer = layers[a], layers[a + 1]
+        self.w_t = self.out_layer.w.t()  # (H, 1)
+        self.s = self.out_layer.gz  # (B, 1)
+        self.y = empty_like("r h + s R{h}", point.h[a])
+
+    def apply(self, v: Sequence[Tensor], out: Sequence[Tensor], lam: float) -> None:
+        a, layer = self.a, self.layer
+        u_t, dw, db, o_w, o_b = v[2 * a + 2].t(), v[2 * a], v[2 * a + 1], out[2 * a], out[2 * a + 1]
+        r = self.out_layer.r_g
+        y = torch.mul(r, layer.h, out=self.y)
+        if self.f is not None:  # a > 0
+            y.addcmul_(self.s, layer.rh_in)
+            t = torch.mul(layer.w, u_t, out=o_w)  # o_w's slot holds uᵀ ⊙ W_a + wᵀ ⊙ R{W_a}
+            t.addcmul_(dw, self.w_t)
+            torch.mm(self.ms, t, out=layer.rh_in).addcmul_(r, self.f)  # R{gh_a}, where R{h_a} was
+        torch.addmm(dw, self.m_w_t, y, beta=lam, out=o_w).addcmul_(self.g, u_t)
+        torch.addmv(db, self.m_w_t, r[:, 0], beta=lam, out=o_b).addcmul_(self.m_bar, u_t[:, 0])

@@ -8,6 +8,7 @@ import pytest
 import torch
 from torch.func import functional_call, grad, hessian, jacrev
 
+from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian, linear_layers
 from stackarena.agents.networks import Actor, Critic
 from stackarena.agents.stackelberg import (
     Workspace,
@@ -15,6 +16,7 @@ from stackarena.agents.stackelberg import (
     critic_game_gradients,
     flat,
     total_derivative,
+    unflat,
 )
 
 
@@ -209,3 +211,36 @@ def test_relu_critic_kills_the_implicit_term_and_warns() -> None:
     critic, actors, state, obs = tiny_game("silu")
     _, diag = critic_game_gradients(critic, actors, state, obs, 0, 1.0, 20)
     assert diag["implicit_norm"] > 0.0
+
+
+@pytest.mark.parametrize("hidden", [(6,), (6, 5)])
+def test_rank_one_tail_products_match_torch_func(hidden) -> None:
+    """A ReLU actor with a 1-D action factors its last layers: its gradients (one or two
+    cotangents) and (H + λI) v against torch.func on ⟨g, a⟩ + ½ Σ_b c_b (a_b − a_b⁰)²."""
+    torch.manual_seed(7)
+    actor, batch, lam = Actor(4, 1, hidden, 1.3, "relu"), 9, 0.3
+    obs, g, c = torch.randn(batch, 4), torch.randn(batch, 1), torch.randn(batch, 1, 1)
+    point = MLPPoint(linear_layers(actor.net), "relu", obs, "tanh", 1.3)
+    assert point.rank_one_tail
+    assert not MLPPoint(linear_layers(actor.net), "tanh", obs, "tanh", 1.3).rank_one_tail
+    names = [name for name, _ in actor.named_parameters()]
+    theta = [p.detach() for p in actor.parameters()]
+    a0 = point.output
+
+    def act(*params):
+        return functional_call(actor, dict(zip(names, params, strict=True)), (obs,))
+
+    def objective(*params):
+        a = act(*params)
+        return (g * a).sum() + 0.5 * (c[:, :, 0] * (a - a0) ** 2).sum()
+
+    two = torch.randn(2, batch, 1)
+    jac = jacrev(act, argnums=tuple(range(len(theta))))(*theta)  # [b, 0, *shape] each
+    for got, j in zip(point.backward(two), jac, strict=True):
+        torch.testing.assert_close(got, torch.einsum("rbk,bk...->r...", two, j))
+    point.backward(g)
+    h = hessian(lambda th: objective(*unflat(th, theta)))(flat(theta))
+    v = [torch.randn_like(t) for t in theta]
+    out = [torch.empty_like(t) for t in theta]
+    ParameterHessian(point, c, lam).apply(v, out)
+    torch.testing.assert_close(flat(out), (h + lam * torch.eye(len(h))) @ flat(v))
