@@ -16,7 +16,11 @@ import torch.nn.functional as F
 
 from stackarena.agents.config import MADDPGConfig
 from stackarena.agents.networks import Actor, Critic
-from stackarena.agents.stackelberg import Workspace, critic_game_gradients
+from stackarena.agents.stackelberg import (
+    Workspace,
+    critic_game_gradients,
+    plain_game_gradients,
+)
 
 
 @dataclass(frozen=True)
@@ -83,7 +87,7 @@ class MADDPG:
         self._targets: list[torch.Tensor] = [
             p for net in [*self.target_actors, self.target_critic] for p in net.parameters()
         ]
-        self._workspace = Workspace()  # the Stackelberg update's buffers, kept between updates
+        self._workspace = Workspace()  # the actor updates' buffers, kept between updates
         self.updates = 0
 
     # Acting ---------------------------------------------------------------------------
@@ -113,7 +117,9 @@ class MADDPG:
             )
             metrics.update(diag)
         else:
-            g0, g1 = self.plain_gradients(state, obs)
+            g0, g1 = plain_game_gradients(
+                self.critic, (self.actors[0], self.actors[1]), state, obs, self._workspace
+            )
         for player, (params, grads, optim) in enumerate(
             zip(self._actor_params, (g0, g1), self.actor_optims, strict=True)
         ):
@@ -140,15 +146,6 @@ class MADDPG:
         loss.backward()
         self.critic_optim.step()
         return {"critic_loss": float(loss.detach()), "q_mean": float(q.detach().mean())}
-
-    def plain_gradients(
-        self, state: torch.Tensor, obs: tuple[torch.Tensor, torch.Tensor]
-    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """Both players' descent gradients from one backward pass of J (MADDPG)."""
-        j = self.critic(state, self.actors[0](obs[0]), self.actors[1](obs[1])).mean()
-        p0, p1 = self._actor_params
-        grads = torch.autograd.grad(j, p0 + p1)
-        return [-g for g in grads[: len(p0)]], list(grads[len(p0) :])
 
     # Checkpointing --------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -29,8 +29,9 @@ Tensor = torch.Tensor
 Derivatives = tuple[Tensor, Tensor | None, Tensor | None]  # σ(z), σ'(z), σ''(z); None: 1 or 0
 
 
-def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
-    """σ(z), σ'(z) (None: 1) and σ''(z) (None: 0) of an activation or output map.
+def _derivatives(name: str, z: Tensor, scale: float = 1.0, second: bool = True) -> Derivatives:
+    """σ(z), σ'(z) (None: 1) and σ''(z) (None: 0) of an activation or output map; σ'' may be
+    left out (None) where `second` is false.
 
     `z` is a scratch buffer: it may be overwritten."""
     if name == "relu":
@@ -39,7 +40,7 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
     if name == "tanh":
         t = torch.tanh(z)
         d1 = torch.rsub(t * t, 1.0)  # (a Python scalar first goes a slower way)
-        d2 = (t * d1).mul_(-2.0 * scale)
+        d2 = (t * d1).mul_(-2.0 * scale) if second else None
         if scale != 1.0:
             t.mul_(scale), d1.mul_(scale)
         return t, d1, d2
@@ -48,7 +49,10 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0) -> Derivatives:
         h = z * s
         u = torch.rsub(s, 1.0)
         d1 = torch.addcmul(s, h, u)  # s (1 + z (1 − s))
-        d2 = u.mul_(s).mul_(z.add_(h, alpha=-2.0).add_(2.0))  # s (1 − s) (2 + z (1 − 2s))
+        if not second:
+            return h, d1, None
+        # s (1 − s) (2 + z (1 − 2s)) = (1 − s) (h + 2 s (1 − h)), with h = z s
+        d2 = torch.addcmul(h, s, torch.rsub(h, 1.0), value=2.0).mul_(u)
         return h, d1, d2
     if name == "softplus":
         s = torch.sigmoid(z)
@@ -196,7 +200,7 @@ class MLPPoint:
         m_bar = _sum_rows(ms)
         grads[2 * a] = torch.mul(g_w, w.t(), out=slots[0])
         grads[2 * a + 1] = torch.mul(m_bar, w[0], out=slots[1])
-        self.tail_adjoint = (ms, g_w, m_bar)
+        self.tail_adjoint = (ms, g_w, m_bar) if ms.dim() == 2 else None
         if a == 0:
             return g_out  # nothing below
         f = self.tail_fixed()[1]
@@ -226,10 +230,15 @@ class MLPPoint:
 
 
 def input_derivatives(
-    layers: Sequence[tuple[Tensor, Tensor]], activation: str, x: Tensor, cols: slice, axes: slice
-) -> tuple[Tensor, Tensor]:
+    layers: Sequence[tuple[Tensor, Tensor]],
+    activation: str,
+    x: Tensor,
+    cols: slice,
+    axes: slice | None = None,
+) -> tuple[Tensor, Tensor | None]:
     """∂f/∂x_c, (B, C), and ∂²f/∂x_a ∂x_c, (A, B, C), of a scalar MLP f (identity output)
-    for the input columns c in `cols` and the input axes a in `axes`.
+    for the input columns c in `cols` and the input axes a in `axes` (None: the first
+    derivatives alone, and None for the second).
 
     One forward pass that carries the derivatives along the A axes beside it (along an
     axis, R{z_1} is a column of W_1), then one backward pass of the adjoint and of its
@@ -238,29 +247,31 @@ def input_derivatives(
     assert len(layers) > 1, "input_derivatives needs a hidden layer"
     w, b = layers[0]
     z = torch.addmm(b, x, w.t())
-    rz = w[:, axes].t().contiguous().unsqueeze(1)  # (A, 1, H): broadcast over the batch
-    hidden: list[tuple[Tensor | None, Tensor | None, Tensor]] = []  # σ', σ'', R{z} each
+    # R{z_1} along each axis, (A, 1, H): broadcast over the batch
+    rz = None if axes is None else w.t()[axes].unsqueeze(1)
+    hidden: list[tuple[Tensor | None, Tensor | None, Tensor | None]] = []  # σ', σ'', R{z}
     for i in range(1, len(layers)):
-        h, d1, d2 = _derivatives(activation, z)
+        h, d1, d2 = _derivatives(activation, z, second=rz is not None)
         hidden.append((d1, d2, rz))
         if i == len(layers) - 1:  # the last hidden layer feeds only f
             break
         w, b = layers[i]
         z = torch.addmm(b, h, w.t())
-        rz = _times(rz, d1) @ w.t()
+        if rz is not None:
+            rz = _times(rz, d1) @ w.t()
     gh: Tensor = layers[-1][0]  # ∂f/∂h of the last hidden layer, (1, H); its R{} is 0
     r_gh: Tensor | None = None
     for i in reversed(range(len(hidden))):
         d1, d2, rz = hidden[i]
         gz = _times(gh, d1)
         r_gz = _times(r_gh, d1) if r_gh is not None else None
-        if d2 is not None:
+        if d2 is not None and rz is not None:
             curvature = gh * d2
             r_gz = curvature * rz if r_gz is None else r_gz.addcmul_(curvature, rz)
         w = layers[i][0] if i > 0 else layers[0][0][:, cols].contiguous()
         gh = gz @ w
         r_gh = None if r_gz is None else r_gz @ w
-    if r_gh is None:  # piecewise-linear: no second derivatives
+    if r_gh is None and axes is not None:  # piecewise-linear: no second derivatives
         r_gh = gh.new_zeros(axes.stop - axes.start, *gh.shape)
     return gh, r_gh
 
@@ -404,9 +415,7 @@ class _RankOneTail:
         layers: Sequence[_HessianLayer],
         empty_like: Callable[[str, Tensor], Tensor],
     ) -> None:
-        assert point.tail_adjoint is not None and point.tail_adjoint[0].dim() == 2, (
-            "the base point's backward() takes one cotangent"
-        )
+        assert point.tail_adjoint is not None, "the base point's backward() takes one cotangent"
         self.a = a = len(layers) - 2
         self.ms, self.g, self.m_bar = point.tail_adjoint
         m_w, self.f = point.tail_fixed()

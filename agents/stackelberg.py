@@ -19,6 +19,8 @@ Two implementations:
   Hessian-vector products go through the follower's actor alone: its Hessian of J is
   that of the surrogate mean_b [q_b·a_b + ½ Δa_bᵀ Q_aa,b Δa_b] (Δa = a − a.detach()),
   which has the same first and second derivatives at the current parameters.
+  `plain_game_gradients` takes the same passes without the implicit term: MADDPG's
+  update, so that the two learners differ by the Stackelberg term alone.
 """
 
 from __future__ import annotations
@@ -214,25 +216,53 @@ def action_derivatives(
 ) -> ActionDerivatives:
     """First derivatives of Q in both actions, second derivatives in the follower's (from
     the critic's detached parameters: no graph is built)."""
-    follower = 1 - leader
-    ds = state.shape[1]
-    d0, d1 = actions[0].shape[1], actions[1].shape[1]
-    x = torch.cat((state, actions[0], actions[1]), dim=-1)
-    start = ds + (0 if follower == 0 else d0)
-    ga, r_ga = input_derivatives(
-        linear_layers(critic.net),
-        critic.activation,
-        x,
-        cols=slice(ds, ds + d0 + d1),  # both actions' input columns
-        axes=slice(start, start + (d0, d1)[follower]),  # the follower's
-    )  # r_ga: [k, b, i] = ∂²Q/∂a_F,k ∂a_i
-    r_ga = r_ga.permute(1, 2, 0)  # [b, i, k]
-    own = (slice(0, d0), slice(d0, d0 + d1))
-    return ActionDerivatives(
-        q=(ga[:, own[0]], ga[:, own[1]]),
-        q_ff=r_ga[:, own[follower]],
-        q_lf=r_ga[:, own[leader]],
+    follower, d0 = 1 - leader, actions[0].shape[1]
+    start = state.shape[1] + (0 if follower == 0 else d0)
+    q, r_ga = _critic_input_derivatives(
+        critic, state, actions, slice(start, start + actions[follower].shape[1])
     )
+    assert r_ga is not None
+    r_ga = r_ga.permute(1, 2, 0)  # [b, i, k] = ∂²Q/∂a_i ∂a_F,k, i over both actions
+    own = (slice(0, d0), slice(d0, None))
+    return ActionDerivatives(q=q, q_ff=r_ga[:, own[follower]], q_lf=r_ga[:, own[leader]])
+
+
+def _critic_input_derivatives(
+    critic: Critic, state: Tensor, actions: tuple[Tensor, Tensor], axes: slice | None
+) -> tuple[tuple[Tensor, Tensor], Tensor | None]:
+    """∂Q/∂a_i of both players, (B, d_i) each, and ∂²Q/∂x_k ∂a for the critic's input axes
+    k in `axes` ([k, b, i], i over both actions; None where `axes` is None)."""
+    ds, d0 = state.shape[1], actions[0].shape[1]
+    x = torch.cat((state, *actions), dim=-1)
+    ga, r_ga = input_derivatives(
+        linear_layers(critic.net), critic.activation, x, slice(ds, x.shape[1]), axes
+    )
+    return (ga[:, :d0], ga[:, d0:]), r_ga
+
+
+@torch.no_grad()
+def plain_game_gradients(
+    critic: Critic,
+    actors: tuple[Actor, Actor],
+    state: Tensor,
+    obs: tuple[Tensor, Tensor],
+    workspace: Workspace | None = None,
+) -> tuple[list[Tensor], list[Tensor]]:
+    """Both players' plain descent gradients in the MADDPG game, −∇θ0 J and ∇θ1 J: one
+    backward pass of J through the critic for both actions, then one through each actor.
+
+    The passes of `critic_game_gradients` without the implicit term (MADDPG's update);
+    the gradients live in `workspace` where one is given.
+    """
+    ws = workspace if workspace is not None else Workspace()
+    points = (_actor_point(actors[0], obs[0]), _actor_point(actors[1], obs[1]))
+    q, _ = _critic_input_derivatives(critic, state, (points[0].output, points[1].output), None)
+    grads = []
+    for i, sign in enumerate((-1.0, 1.0)):
+        _, parts = ws.flat(f"plain gradient {i}", _like(points[i]))
+        points[i].backward(q[i] * (sign / state.shape[0]), out=parts)
+        grads.append(parts)
+    return grads[0], grads[1]
 
 
 def _batched_matvec(m: Tensor, v: Tensor) -> Tensor:

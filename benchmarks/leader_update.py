@@ -1,6 +1,6 @@
 """Time of one ST-MADDPG leader update over one plain actor update, same run.
 
-    python benchmarks/leader_update.py [--device cpu] [--repeats 200]
+    python benchmarks/leader_update.py [--device cpu] [--repeats 400]
 
 Leader update: the regularized total derivative with 5 CG iterations (the follower's
 plain gradient comes with it) + the optimizer step. Plain actor update: the gradient
@@ -37,7 +37,7 @@ def timed(fn, repeats: int, device: torch.device) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=400)
     parser.add_argument("--batch", type=int, default=100)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -76,7 +76,7 @@ def main() -> None:
         optim.step()
 
     # Interleaved rounds, best of each: a shared machine's noise hits both alike.
-    rounds = 5
+    rounds = 20
     plain_times, leader_times = [], []
     for _ in range(rounds):
         plain_times.append(timed(plain, args.repeats // rounds, device))

@@ -15,6 +15,7 @@ from stackarena.agents.stackelberg import (
     conjugate_gradient,
     critic_game_gradients,
     flat,
+    plain_game_gradients,
     total_derivative,
     unflat,
 )
@@ -167,6 +168,17 @@ def test_one_dimensional_actions_take_the_same_solution(leader: int) -> None:
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
     torch.testing.assert_close(flat(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
     torch.testing.assert_close(flat(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("act_dims", [(2, 3), (1, 1)])
+def test_plain_gradients_are_autograds_of_j(act_dims) -> None:
+    """MADDPG's update: −∇θ0 J and ∇θ1 J by the hand-written passes, against autograd."""
+    critic, actors, state, obs = tiny_game(seed=6, act_dims=act_dims)
+    j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean()
+    got = plain_game_gradients(critic, actors, state, obs)
+    for sign, actor, grads in zip((-1.0, 1.0), actors, got, strict=True):
+        expected = torch.autograd.grad(sign * j, list(actor.parameters()), retain_graph=True)
+        torch.testing.assert_close(flat(grads), flat(expected), rtol=1e-10, atol=1e-12)
 
 
 def test_fast_path_agrees_with_generic_double_backward() -> None:
