@@ -51,8 +51,7 @@ def _derivatives(name: str, z: Tensor, scale: float = 1.0, second: bool = True) 
         d1 = torch.addcmul(s, h, u)  # s (1 + z (1 − s))
         if not second:
             return h, d1, None
-        # s (1 − s) (2 + z (1 − 2s)) = (1 − s) (h + 2 s (1 − h)), with h = z s
-        d2 = torch.addcmul(h, s, torch.rsub(h, 1.0), value=2.0).mul_(u)
+        d2 = u.mul_(s).mul_(z.add_(h, alpha=-2.0).add_(2.0))  # s (1 − s) (2 + z (1 − 2s))
         return h, d1, d2
     if name == "softplus":
         s = torch.sigmoid(z)
@@ -248,7 +247,7 @@ def input_derivatives(
     w, b = layers[0]
     z = torch.addmm(b, x, w.t())
     # R{z_1} along each axis, (A, 1, H): broadcast over the batch
-    rz = None if axes is None else w.t()[axes].unsqueeze(1)
+    rz = None if axes is None else w[:, axes].t().contiguous().unsqueeze(1)
     hidden: list[tuple[Tensor | None, Tensor | None, Tensor | None]] = []  # σ', σ'', R{z}
     for i in range(1, len(layers)):
         h, d1, d2 = _derivatives(activation, z, second=rz is not None)
