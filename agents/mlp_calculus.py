@@ -139,8 +139,12 @@ class MLPPoint:
         # One output unit over a piecewise-linear last hidden layer (a ReLU actor with a
         # 1-D action): that layer's adjoints are then its 0/1 slope M scaled per sample
         # and per unit, and the products through it factor (`_backward_tail`).
-        self._mask = self.d1[-2] if len(self.layers) > 1 and self.d2[-2] is None else None
-        self.rank_one_tail = self._mask is not None and self.layers[-1][0].shape[0] == 1
+        self.rank_one_tail = (
+            len(self.layers) > 1
+            and self.layers[-1][0].shape[0] == 1
+            and self.d1[-2] is not None
+            and self.d2[-2] is None
+        )
         self._tail_fixed: tuple[Tensor, Tensor | None] | None = None
         self.tail_adjoint: tuple[Tensor, Tensor, Tensor] | None = None
 
@@ -189,7 +193,7 @@ class MLPPoint:
         o, a = len(self.layers) - 1, len(self.layers) - 2
         w = self.layers[o][0]  # (1, H)
         slots = (out[2 * a], out[2 * a + 1], out[2 * o], out[2 * o + 1]) if out else (None,) * 4
-        s, mask = _times(g_out, self.d1[o]), self._mask
+        s, mask = _times(g_out, self.d1[o]), self.d1[a]
         assert mask is not None
         gz[o] = s
         grads[2 * o] = _outer_sum(s, self.h[o], slots[2])
@@ -211,7 +215,8 @@ class MLPPoint:
     def tail_fixed(self) -> tuple[Tensor, Tensor | None]:
         """M ⊙ w and F = (M ⊙ w) W_a of a rank-one tail (F None where a is the first layer)."""
         if self._tail_fixed is None:
-            a, mask = len(self.layers) - 2, self._mask
+            a = len(self.layers) - 2
+            mask = self.d1[a]
             assert mask is not None
             m_w = mask * self.layers[-1][0]
             self._tail_fixed = (m_w, m_w @ self.layers[a][0] if a > 0 else None)
