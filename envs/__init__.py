@@ -10,8 +10,15 @@ Nothing is registered or imported at import time beyond this table.
 from __future__ import annotations
 
 import importlib
+import inspect
+import os
 from dataclasses import dataclass
 from typing import Any
+
+# `render_mode="rgb_array"` draws with MuJoCo's own renderer; with no display, through
+# EGL (Mesa's software EGL where there is no GPU). MuJoCo reads this when it is imported.
+if not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pettingzoo import ParallelEnv
 
@@ -24,6 +31,7 @@ class EnvSpec:
     short_name: str  # the CLI's name
     entry_point: str  # "module:Class"
     description: str
+    demo_players: tuple[str, str]  # scripted players of `platform demo` (agents.scripted)
 
 
 REGISTRY: dict[str, EnvSpec] = {
@@ -34,18 +42,21 @@ REGISTRY: dict[str, EnvSpec] = {
             "cartpoles",
             "stackarena.envs.cartpoles:CompetitiveCartpolesEnv",
             "two cartpoles joined by a spring",
+            ("random", "balancer"),
         ),
         EnvSpec(
             "HopperAdversary-v0",
             "hopper",
             "stackarena.envs.hopper:HopperAdversaryEnv",
             "Gymnasium's hopper against an adversarial force on its foot",
+            ("zero", "random"),
         ),
         EnvSpec(
             "Fencing-v0",
             "fencing",
             "stackarena.envs.fencing:FencingEnv",
             "two 7-DoF arms with bats around a target sphere",
+            ("heuristic-protector", "straight-in-attacker"),
         ),
     ]
 }
@@ -66,11 +77,27 @@ def spec(name: str) -> EnvSpec:
     raise UnknownEnvError(f"unknown env {name!r}; known: {known}")
 
 
+def env_class(name: str) -> type:
+    module, cls = spec(name).entry_point.split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def arguments(name: str) -> list[str]:
+    """The game arguments `make(name, ...)` takes."""
+    return [p for p in inspect.signature(env_class(name)).parameters if p != "self"]
+
+
 def make(name: str, **kwargs: Any) -> ParallelEnv:
-    """Build the game `name` (a versioned id or a short name) with its arguments."""
-    env_spec = spec(name)
-    module, cls = env_spec.entry_point.split(":")
-    return getattr(importlib.import_module(module), cls)(**kwargs)
+    """Build the game `name` (a versioned id or a short name) with its arguments.
+
+    An argument the game does not take is a ValueError that names the ones it does."""
+    unknown = sorted(set(kwargs) - set(arguments(name)))
+    if unknown:
+        raise ValueError(
+            f"{spec(name).id} takes no argument {unknown[0]!r}; it takes: "
+            f"{', '.join(arguments(name))}"
+        )
+    return env_class(name)(**kwargs)
 
 
-__all__ = ["REGISTRY", "EnvSpec", "UnknownEnvError", "make", "spec"]
+__all__ = ["REGISTRY", "EnvSpec", "UnknownEnvError", "arguments", "make", "spec"]

@@ -39,7 +39,22 @@ class MujocoParallelEnv(ParallelEnv):
     env_id: str = ""
     possible_agents: ClassVar[list[str]] = []
 
-    def __init__(self, model: mujoco.MjModel, frame_skip: int, max_steps: int) -> None:
+    RENDER_MODES: ClassVar[list[str]] = ["rgb_array", "human"]
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        frame_skip: int,
+        max_steps: int,
+        render_mode: str | None = None,
+        width: int = 640,
+        height: int = 480,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.RENDER_MODES:
+            raise ValueError(
+                f"render_mode must be one of {', '.join(self.RENDER_MODES)} or None, "
+                f"got {render_mode!r}"
+            )
         if frame_skip < 1:
             raise ValueError(f"frame_skip must be ≥ 1, got {frame_skip}")
         if max_steps < 1:
@@ -54,7 +69,17 @@ class MujocoParallelEnv(ParallelEnv):
         self._observation_spaces: dict[str, spaces.Box] = {}
         self._action_spaces: dict[str, spaces.Box] = {}
         self._action_shapes: list[tuple[str, tuple[int, ...]]] = []  # on first use
-        self.metadata = {"name": self.env_id, "render_modes": [], "is_parallelizable": True}
+        self.render_mode = render_mode
+        self.width, self.height = width, height
+        self.metadata = {
+            "name": self.env_id,
+            "render_modes": list(self.RENDER_MODES),
+            "render_fps": round(1.0 / self.dt),
+            "is_parallelizable": True,
+        }
+        self._renderer: Any = None  # made on the first render()
+        self._viewer: Any = None
+        self._camera: Any = None
 
     # PettingZoo contract ------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Box:
@@ -108,7 +133,43 @@ class MujocoParallelEnv(ParallelEnv):
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
+    def render(self) -> np.ndarray | None:
+        """`rgb_array`: the scene as an (height, width, 3) uint8 array, drawn by MuJoCo's
+        own renderer (headless through EGL where no display is set); `human`: MuJoCo's
+        passive viewer window, synced to the current state."""
+        if self.render_mode is None:
+            raise RuntimeError(
+                f"{self.env_id} was made without a render_mode; pass render_mode='rgb_array'"
+            )
+        if self.render_mode == "human":
+            if self._viewer is None:
+                from mujoco import viewer
+
+                self._viewer = viewer.launch_passive(self.model, self.data)
+            self._viewer.sync()
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            self._camera = mujoco.MjvCamera()
+            mujoco.mjv_defaultFreeCamera(self.model, self._camera)
+            self._setup_camera(self._camera)
+        self._track_camera(self._camera)
+        self._renderer.update_scene(self.data, camera=self._camera)
+        return self._renderer.render()
+
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+
+    # Camera hooks of `render()` (the default: MuJoCo's free camera on the whole model) -
+    def _setup_camera(self, camera: Any) -> None:
+        pass
+
+    def _track_camera(self, camera: Any) -> None:
         pass
 
     # Validation -----------------------------------------------------------------------

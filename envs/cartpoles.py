@@ -62,6 +62,10 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
     `max_steps` (1000), `frame_skip` (1 semi-implicit Euler step of 0.02 s per env step,
     as the classic CartPole).
 
+    `render_mode` (None, `"rgb_array"` or `"human"`; `render()` draws the scene with
+    MuJoCo's renderer), `width` and `height` of `rgb_array` frames are not arguments:
+    set `env.width`/`env.height` before the first `render()`.
+
     ## Version History
     v0: initial version.
     """
@@ -93,6 +97,7 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
         reset_noise: float = 0.05,
         max_steps: int = 1000,
         frame_skip: int = 1,
+        render_mode: str | None = None,
     ) -> None:
         for name, value in [
             ("force_ratio", force_ratio),
@@ -110,7 +115,7 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {value}")
         model = load_model("competitive_cartpoles.xml")
-        super().__init__(model, frame_skip=frame_skip, max_steps=max_steps)
+        super().__init__(model, frame_skip=frame_skip, max_steps=max_steps, render_mode=render_mode)
         self.force_ratio = force_ratio
         self.max_force = max_force
         self.cart_offset = cart_offset
@@ -166,6 +171,10 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
         x0, t0, x1, t1 = self.data.qpos.tolist()
         v0, w0, v1, w1 = self.data.qvel.tolist()
         return [x0, v0, t0, w0, x1, v1, t1, w1, float(self._fallen[0]), float(self._fallen[1])]
+
+    def _setup_camera(self, camera: Any) -> None:
+        camera.lookat[:] = (0.0, 0.0, 0.5)
+        camera.distance, camera.elevation, camera.azimuth = 7.0, -8.0, 90.0
 
     def state(self) -> np.ndarray:
         return np.array(self._state_list(), dtype=np.float32)

@@ -85,6 +85,10 @@ class FencingEnv(MujocoParallelEnv):
     `max_delta` (0.05 rad), `target_radius` (0.25 m), `camp_limit` (200),
     `reset_noise` (0.05), `max_steps` (1000), `frame_skip` (5 physics steps of 2 ms).
 
+    `render_mode` (None, `"rgb_array"` or `"human"`; `render()` draws the scene with
+    MuJoCo's renderer), `width` and `height` of `rgb_array` frames are not arguments:
+    set `env.width`/`env.height` before the first `render()`.
+
     ## Version History
     v0: initial version.
     """
@@ -100,13 +104,19 @@ class FencingEnv(MujocoParallelEnv):
         reset_noise: float = 0.05,
         max_steps: int = 1000,
         frame_skip: int = 5,
+        render_mode: str | None = None,
     ) -> None:
         for name, value in [("max_delta", max_delta), ("target_radius", target_radius)]:
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be a finite number > 0, got {value}")
         if camp_limit < 0:
             raise ValueError(f"camp_limit must be ≥ 0, got {camp_limit}")
-        super().__init__(load_model("fencing.xml"), frame_skip=frame_skip, max_steps=max_steps)
+        super().__init__(
+            load_model("fencing.xml"),
+            frame_skip=frame_skip,
+            max_steps=max_steps,
+            render_mode=render_mode,
+        )
         m = self.model
         self.max_delta, self.target_radius = max_delta, target_radius
         self.camp_limit, self.reset_noise = camp_limit, reset_noise
@@ -220,6 +230,11 @@ class FencingEnv(MujocoParallelEnv):
         # MuJoCo clamps ctrl to [-1, 1] and integrates it into the servo targets.
         self._ctrl[0][:] = actions[0]
         self._ctrl[1][:] = actions[1]
+
+    def _setup_camera(self, camera: Any) -> None:
+        camera.lookat[:] = self.target
+        camera.distance *= 1.3
+        camera.elevation, camera.azimuth = -25.0, 60.0
 
     def state(self) -> np.ndarray:
         """The protector's observation: both arms' joints, both bats, the camp clock."""

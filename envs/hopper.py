@@ -57,6 +57,10 @@ class HopperAdversaryEnv(MujocoParallelEnv):
     `max_force` (0.001 N, the paper's training bound), `max_steps` (1000),
     `frame_skip` (4 physics steps of 0.002 s), `reset_noise` (0.005).
 
+    `render_mode` (None, `"rgb_array"` or `"human"`; `render()` draws the scene with
+    MuJoCo's renderer), `width` and `height` of `rgb_array` frames are not arguments:
+    set `env.width`/`env.height` before the first `render()`.
+
     ## Version History
     v0: initial version.
     """
@@ -83,12 +87,18 @@ class HopperAdversaryEnv(MujocoParallelEnv):
         max_steps: int = 1000,
         frame_skip: int = 4,
         reset_noise: float = 5e-3,
+        render_mode: str | None = None,
     ) -> None:
         if not np.isfinite(max_force) or max_force < 0:
             raise ValueError(f"max_force must be a finite number ≥ 0, got {max_force}")
         if not np.isfinite(reset_noise) or reset_noise < 0:
             raise ValueError(f"reset_noise must be a finite number ≥ 0, got {reset_noise}")
-        super().__init__(gymnasium_hopper_model(), frame_skip=frame_skip, max_steps=max_steps)
+        super().__init__(
+            gymnasium_hopper_model(),
+            frame_skip=frame_skip,
+            max_steps=max_steps,
+            render_mode=render_mode,
+        )
         self.max_force = max_force
         self.reset_noise = reset_noise
         self.foot = name_id(self.model, mujoco.mjtObj.mjOBJ_BODY, FOOT)
@@ -114,6 +124,12 @@ class HopperAdversaryEnv(MujocoParallelEnv):
         fx, fz = np.clip(actions[1], -1.0, 1.0) * self.max_force
         self.data.xfrc_applied[self.foot] = (fx, 0.0, fz, 0.0, 0.0, 0.0)
         self._x_before = float(self.data.qpos[0])
+
+    def _setup_camera(self, camera: Any) -> None:
+        camera.distance, camera.elevation, camera.azimuth = 3.5, -10.0, 90.0
+
+    def _track_camera(self, camera: Any) -> None:
+        camera.lookat[:] = (self.data.qpos[0], 0.0, 1.0)  # follow the hopper along x
 
     def state(self) -> np.ndarray:
         qvel = np.clip(self.data.qvel, -10.0, 10.0)

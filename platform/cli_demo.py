@@ -1,13 +1,12 @@
-"""`platform demo`: a few games of a StackArena game between scripted players."""
+"""`platform demo`: a few games of a StackArena game between its scripted players."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-import numpy as np
 import typer
 
-from stackarena.envs import UnknownEnvError, make
+from stackarena.envs import UnknownEnvError, make, spec
 
 
 def register(app: typer.Typer) -> None:
@@ -18,29 +17,44 @@ def demo(
     env: Annotated[str, typer.Argument(help="Env id or short name.")] = "cartpoles",
     games: Annotated[int, typer.Option(min=1, help="Games to play.")] = 5,
     seed: Annotated[int, typer.Option(help="Seed of the first game.")] = 0,
-    force_ratio: Annotated[float, typer.Option(help="Player 0's max force / player 1's.")] = 1.0,
+    env_option: Annotated[
+        list[str] | None, typer.Option("--env-option", help="Game argument KEY=VALUE (repeatable).")
+    ] = None,
 ) -> None:
-    """Play GAMES games of random pushes against a balancing controller; print scores."""
-    from stackarena.agents.scripted import CartpoleBalancer  # imports torch: not for --help
+    """Play GAMES games between the game's two scripted players; print scores.
+
+    cartpoles: random pushes against the balancer; hopper: a motionless hopper against
+    random pushes on its foot; fencing: the heuristic protector against the straight-in
+    attacker. Example: platform demo cartpoles --games 2 --env-option force_ratio=0.3
+    """
+    from stackarena.agents.scripted import make_scripted  # imports torch: not for --help
     from stackarena.platform.cli import UsageError
+    from stackarena.platform.grid import GridError, parse_env_options
 
     try:
-        game = make(env, force_ratio=force_ratio)
-    except (UnknownEnvError, ValueError) as error:
+        env_spec = spec(env)
+        game = make(env_spec.id, **parse_env_options(env_option or []))
+    except (UnknownEnvError, GridError) as error:
         raise UsageError(str(error)) from None
-    rng = np.random.default_rng(seed)
-    balancer = CartpoleBalancer(game.action_space("player_1"))
+    except (TypeError, ValueError) as error:
+        raise UsageError(f"--env-option: {error}") from None
+    agents = game.possible_agents
+    names = env_spec.demo_players
     for index in range(games):
-        obs, _ = game.reset(seed=seed + index)
+        game_seed = seed + index
+        players = [
+            make_scripted(name, env_spec.id, game.action_space(agent), 2 * game_seed + i)
+            for i, (name, agent) in enumerate(zip(names, agents, strict=True))
+        ]
+        obs, _ = game.reset(seed=game_seed)
         score = 0.0
         infos: dict = {}
         while game.agents:
-            push = rng.uniform(-1, 1, 1).astype(np.float32)
-            hold = balancer.act(obs["player_1"][None])[0]
-            obs, rewards, _, _, infos = game.step({"player_0": push, "player_1": hold})
-            score += rewards["player_0"]
-        outcome = infos["player_0"]["outcome"]
+            actions = {a: p.act(obs[a][None])[0] for a, p in zip(agents, players, strict=True)}
+            obs, rewards, _, _, infos = game.step(actions)
+            score += float(rewards[agents[0]])
+        outcome = infos[agents[0]]["outcome"]
         typer.echo(
-            f"game {index}: random pusher vs balancer  score {score:+7.0f}  "
+            f"game {index}: {names[0]} vs {names[1]}  score {score:+9.1f}  "
             f"length {game.steps:4d}  winner {outcome}"
         )

@@ -203,17 +203,26 @@ def list_tournaments(
 
 
 def replay(
-    game: Annotated[int, typer.Argument(help="Game id (see `platform tournament list`).")],
-    out: Annotated[Path, typer.Option(help="Picture to write (.png, .pdf, .svg).")],
+    game: Annotated[int, typer.Argument(help="Game id (see `platform games TOURNAMENT`).")],
+    out: Annotated[
+        Path,
+        typer.Option(help="File to write: a video (.mp4, .gif) or a picture (.png, .pdf, .svg)."),
+    ],
+    fps: Annotated[
+        float | None, typer.Option(help="Video frames per second (default: real time, ≤ 30).")
+    ] = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
-    """Draw one stored game: its state over time and player 0's running score."""
+    """Replay one stored game: a video of the scene, re-played in MuJoCo from the game's
+    seed and stored actions, or a picture of its state over time and player 0's score."""
     from stackarena.platform.cli import UsageError
-    from stackarena.tournaments.replay import draw_game
+    from stackarena.tournaments.replay import replay as replay_game
 
     try:
-        path = draw_game(_existing_store(root, db), root, game, out)
+        if fps is not None and not fps > 0:
+            raise GridError(f"--fps must be > 0, got {fps}")
+        path = replay_game(_existing_store(root, db), root, game, out, fps)
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
     typer.echo(f"wrote {path}")

@@ -167,7 +167,7 @@ def _last_checkpoint(session: Session, run_id: int) -> tuple[str, str]:
 
 def pretrained_pair(db_url: str, name: str, env_id: str) -> tuple[str, str]:
     """The final pair of a finished pre-training, for `platform sweep --init NAME`."""
-    engine = open_store(db_url)
+    engine = open_store(db_url, create=False)
     try:
         with Session(engine) as session:
             sweep = session.scalar(select(Sweep).where(Sweep.name == name))

@@ -13,7 +13,7 @@ from stackarena.platform.store import Metric, Sweep, open_store
 
 def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
     """One dict per run, with its sweep, setting, status and last value of each metric."""
-    engine = open_store(url)
+    engine = open_store(url, create=False)
     with Session(engine) as session:
         query = select(Sweep).order_by(Sweep.id)
         if sweep_name is not None:

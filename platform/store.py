@@ -139,6 +139,7 @@ class Game(Base):
     trajectory: Mapped[str | None] = mapped_column(Text, nullable=True)  # relative to the root
     sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     bytes: Mapped[int] = mapped_column(Integer, default=0)
+    tournament: Mapped[Tournament] = relationship()
 
 
 class StoreError(Exception):
@@ -202,8 +203,12 @@ def _connect_timeout(backend: str) -> dict[str, Any]:
     return {"connect_timeout": 5} if backend == "postgresql" else {}
 
 
-def open_store(url: str) -> Engine:
-    """Open (create or upgrade) the store at `url` and return its engine."""
+def open_store(url: str, create: bool = True) -> Engine:
+    """Open the store at `url` and return its engine.
+
+    `create=True` (writers: sweeps, tournaments) creates or upgrades the schema;
+    `create=False` (readers: lists, reports, replays) refuses a database without one and
+    writes nothing."""
     url = normalize_url(url)
     parsed = make_url(url)
     backend = parsed.get_backend_name()
@@ -212,6 +217,20 @@ def open_store(url: str) -> Engine:
         event.listen(engine, "connect", _sqlite_pragmas)
     try:
         tables = set(inspect(engine).get_table_names())
+        if not create:
+            if "schema_info" not in tables:
+                engine.dispose()
+                raise StoreError(
+                    f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
+                )
+            with Session(engine) as session:
+                version = session.scalar(select(SchemaInfo.version))
+            if version is not None and version > SCHEMA_VERSION:
+                raise StoreError(
+                    f"the store has schema version {version}, newer than this StackArena's "
+                    f"{SCHEMA_VERSION}; upgrade StackArena"
+                )
+            return engine
         if "schema_info" in tables:
             with Session(engine) as session:
                 version = session.scalar(select(SchemaInfo.version))

@@ -361,7 +361,7 @@ def make_report(
     tournaments: list[int] | None = None,
     unit: str = "game",
 ) -> list[Path]:
-    engine = open_store(url)
+    engine = open_store(url, create=False)
     try:
         data = load(engine, sweep, tournaments)
     finally:

@@ -1,9 +1,16 @@
-"""Draw one stored game from its trajectory file."""
+"""Replaying one stored game: a picture of its state over time, or a video of the scene.
+
+A video re-plays the game in MuJoCo from its seed and stored actions (the physics is
+deterministic, so the replay retraces the stored states; this is checked as it goes)
+and draws each step with MuJoCo's renderer.
+"""
 
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session
@@ -11,37 +18,77 @@ from sqlalchemy.orm import Session
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import Game, open_store
 
+PICTURES = (".png", ".pdf", ".svg")
+VIDEOS = (".mp4", ".gif")
 
-def draw_game(url: str, root: Path, game_id: int, out: Path) -> Path:
+
+@dataclass(frozen=True)
+class StoredGame:
+    id: int
+    env_id: str
+    env_options: dict[str, Any]
+    seed: int
+    title: str
+    arrays: dict[str, np.ndarray]
+
+
+def load_game(url: str, root: Path, game_id: int) -> StoredGame:
+    """A stored game's trajectory (its sha256 checked) and what is needed to replay it."""
+    from stackarena.envs import arguments
+
+    engine = open_store(url, create=False)
+    with Session(engine) as session:
+        game = session.get(Game, game_id)
+        if game is None:
+            raise GridError(f"no game {game_id} in the store (see `platform games TOURNAMENT`)")
+        if game.trajectory is None:
+            raise GridError(f"game {game_id} has no stored trajectory (see --trajectories)")
+        path, sha, env_id = root / game.trajectory, game.sha256, game.env_id
+        takes = set(arguments(env_id))
+        options = {
+            **game.tournament.sweep.grid.get("env_options", {}),
+            **{k: v for k, v in (game.stats or {}).items() if k in takes},
+        }
+        title = (
+            f"game {game_id}: {game.p0} vs {game.p1} ({game.setting}), "
+            f"score {game.score:+g}, {game.length} steps, {game.outcome}"
+        )
+        seed = game.seed
+    engine.dispose()
+    if not path.is_file():
+        raise GridError(f"trajectory {path} is missing")
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != sha:
+        raise GridError(f"trajectory {path} does not match its sha256")
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    return StoredGame(game_id, env_id, options, seed, title, arrays)
+
+
+def replay(url: str, root: Path, game_id: int, out: Path, fps: float | None = None) -> Path:
+    """Write game `game_id` to `out`: a picture (.png, .pdf, .svg) or a video (.mp4, .gif)."""
+    suffix = out.suffix.lower()
+    if suffix not in PICTURES + VIDEOS:
+        raise GridError(f"--out: use one of {', '.join(PICTURES + VIDEOS)}, got {out.name!r}")
+    game = load_game(url, root, game_id)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if suffix in VIDEOS:
+        return write_video(game, out, fps)
+    return draw_game(game, out)
+
+
+def draw_game(game: StoredGame, out: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stackarena.envs import make
+    from stackarena.envs import env_class
 
-    engine = open_store(url)
-    with Session(engine) as session:
-        game = session.get(Game, game_id)
-        if game is None:
-            raise GridError(f"no game {game_id} in the store")
-        if game.trajectory is None:
-            raise GridError(f"game {game_id} has no stored trajectory (see --trajectories)")
-        path, sha, env_id = root / game.trajectory, game.sha256, game.env_id
-        title = (
-            f"game {game_id}: {game.p0} vs {game.p1} ({game.setting}), "
-            f"score {game.score:+g}, {game.length} steps, {game.outcome}"
-        )
-    engine.dispose()
-    data = path.read_bytes()
-    if hashlib.sha256(data).hexdigest() != sha:
-        raise GridError(f"trajectory {path} does not match its sha256")
-    with np.load(path) as arrays:
-        state, reward = arrays["state"], arrays["reward"]
-    labels = getattr(type(make(env_id)), "state_labels", None) or [
-        f"state[{i}]" for i in range(state.shape[1])
-    ]
-    dt = make(env_id).dt
+    state, reward = game.arrays["state"], game.arrays["reward"]
+    cls = env_class(game.env_id)
+    labels = getattr(cls, "state_labels", None) or [f"state[{i}]" for i in range(state.shape[1])]
+    dt = cls(**game.env_options).dt
     t = np.arange(len(state)) * dt
     shown = [i for i in range(state.shape[1]) if "fallen" not in labels[i]][:8]
     fig, axes = plt.subplots(len(shown) + 1, 1, figsize=(9, 1.4 * (len(shown) + 1)), sharex=True)
@@ -49,11 +96,58 @@ def draw_game(url: str, root: Path, game_id: int, out: Path) -> Path:
         ax.plot(t, state[:, i], lw=1)
         ax.set_ylabel(labels[i], rotation=0, ha="right", fontsize=8)
     axes[-1].plot(t, np.cumsum(reward), color="black", lw=1)
-    axes[-1].set_ylabel("player 0\nscore", rotation=0, ha="right", fontsize=8)
+    axes[-1].set_ylabel("player 0's\nscore", rotation=0, ha="right", fontsize=8)
     axes[-1].set_xlabel("time (s)")
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle(game.title, fontsize=9)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
+    return out
+
+
+def replay_frames(game: StoredGame, width: int = 480, height: int = 360):
+    """Re-play the game in MuJoCo and yield one RGB frame per step (the first: the start).
+
+    Raises GridError if the replay leaves the stored states (a changed game or file)."""
+    from stackarena.envs import make
+
+    env = make(game.env_id, render_mode="rgb_array", **game.env_options)
+    env.width, env.height = width, height
+    a0, a1 = env.possible_agents
+    act0, act1, states = game.arrays["act0"], game.arrays["act1"], game.arrays["state"]
+    try:
+        env.reset(seed=game.seed)
+        for t in range(len(act0)):
+            if not np.allclose(env.state(), states[t], rtol=1e-4, atol=1e-4):
+                raise GridError(
+                    f"game {game.id} does not replay: step {t} leaves the stored states "
+                    f"(was {game.env_id} changed since it was played?)"
+                )
+            yield env.render()
+            env.step({a0: act0[t], a1: act1[t]})
+        yield env.render()
+    finally:
+        env.close()
+
+
+def write_video(game: StoredGame, out: Path, fps: float | None = None) -> Path:
+    """An .mp4 (H.264 through the ffmpeg that imageio-ffmpeg ships) or a .gif."""
+    import imageio.v2 as imageio
+    import imageio.v3 as iio
+
+    from stackarena.envs import env_class
+
+    dt = env_class(game.env_id)(**game.env_options).dt
+    step_fps = 1.0 / dt
+    fps = fps or min(step_fps, 30.0)
+    every = max(1, round(step_fps / fps))  # real time: keep one step in `every`
+    frames = [f for i, f in enumerate(replay_frames(game)) if i % every == 0]
+    if out.suffix.lower() == ".gif":
+        iio.imwrite(out, frames, extension=".gif", duration=1000.0 / fps, loop=0)
+    else:
+        with imageio.get_writer(
+            out, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=8, quality=7
+        ) as writer:
+            for frame in frames:
+                writer.append_data(frame)
     return out

@@ -314,7 +314,7 @@ def _play_on_ray(jobs: list[dict], store: Any, request: TournamentRequest) -> No
 
 def tournament_table(url: str) -> list[dict[str, Any]]:
     """Each tournament: kind, settings, games expected and stored, trajectory bytes."""
-    engine = open_store(url)
+    engine = open_store(url, create=False)
     rows = []
     with Session(engine) as session:
         for t in session.scalars(select(Tournament).order_by(Tournament.id)):

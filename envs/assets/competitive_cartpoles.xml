@@ -19,7 +19,11 @@
     <geom contype="0" conaffinity="0" rgba="0.7 0.7 0.7 1"/>
     <joint damping="0"/>
   </default>
+  <visual>
+    <headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6"/>
+  </visual>
   <worldbody>
+    <light name="sun" pos="0 -4 4" dir="0 0.7 -0.7" directional="true"/>
     <geom name="track" type="capsule" fromto="-3 0 0 3 0 0" size="0.02" rgba="0.3 0.3 0.3 1"/>
     <body name="cart_0" pos="0 0 0">
       <joint name="cart_0_slide" type="slide" axis="1 0 0"/>
