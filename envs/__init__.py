@@ -32,6 +32,7 @@ class EnvSpec:
     entry_point: str  # "module:Class"
     description: str
     demo_players: tuple[str, str]  # scripted players of `platform demo` (agents.scripted)
+    disturbance: str | None = None  # the argument bounding a random disturbance, if any
 
 
 REGISTRY: dict[str, EnvSpec] = {
@@ -50,6 +51,7 @@ REGISTRY: dict[str, EnvSpec] = {
             "stackarena.envs.hopper:HopperAdversaryEnv",
             "Gymnasium's hopper against an adversarial force on its foot",
             ("zero", "random"),
+            disturbance="max_force",
         ),
         EnvSpec(
             "Fencing-v0",

@@ -54,8 +54,10 @@ def _register() -> None:
 
 def main(argv: list[str] | None = None) -> None:
     _register()
+    from stackarena.platform.ray_session import RayStartError
+
     try:
         app(args=argv, standalone_mode=True)
-    except UsageError as error:
+    except (UsageError, RayStartError) as error:
         typer.echo(f"error: {error}", err=True)
         sys.exit(2)

@@ -17,21 +17,33 @@ def register(app: typer.Typer) -> None:
 
 
 def report(
-    sweep: Annotated[str, typer.Argument(help="Sweep to report on.")],
+    sweeps: Annotated[
+        list[str], typer.Argument(help="Sweep(s) to report on; several sweeps of one game pool.")
+    ],
     tournament: Annotated[
         list[int] | None, typer.Option(help="Only these tournament ids (repeatable).")
     ] = None,
-    out: Annotated[Path, typer.Option(help="Folder for the report files.")] = Path("arena/reports"),
+    out: Annotated[
+        Path | None, typer.Option(help="Folder for the report files (default: ROOT/reports).")
+    ] = None,
     format_: Annotated[str, typer.Option("--format", help="html, pdf or html,pdf.")] = "html,pdf",
     unit: Annotated[
-        str, typer.Option(help="Unit of the U tests: game (as the paper) or seed.")
-    ] = "game",
+        str,
+        typer.Option(
+            help="Unit of the headline's verdicts: seed (each trained agent's mean, the "
+            "independent unit) or game (as the paper). Every U table shows both."
+        ),
+    ] = "seed",
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
-    """Score distributions, U-test tables and training curves of a sweep, as HTML and PDF."""
+    """Headline comparisons, U tests at both units, score distributions, training curves
+    and Stackelberg diagnostics of one or more sweeps, as HTML and PDF.
+
+    Example: platform report demo --format html
+    """
     from stackarena.platform.cli import UsageError
-    from stackarena.platform.cli_sweep import _existing_store
+    from stackarena.platform.cli_sweep import _existing_store, check_name
     from stackarena.reports.build import make_report
 
     try:
@@ -40,7 +52,11 @@ def report(
             raise GridError(f"--format: use html, pdf or html,pdf, got {format_!r}")
         if unit not in ("game", "seed"):
             raise GridError(f"--unit: use game or seed, got {unit!r}")
-        paths = make_report(_existing_store(root, db), sweep, out, formats, tournament, unit)
+        for name in sweeps:
+            check_name(name, "SWEEP")
+        paths = make_report(
+            _existing_store(root, db), sweeps, out or root / "reports", formats, tournament, unit
+        )
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
     for path in paths:

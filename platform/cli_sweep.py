@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -10,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.agents.config import ALGORITHMS, SWEEP_LAMBDAS
+from stackarena.agents.config import ALGORITHMS, PPO_ALGORITHMS, SWEEP_LAMBDAS
 from stackarena.envs import UnknownEnvError, make, spec
 from stackarena.platform.grid import (
     Grid,
@@ -21,6 +22,7 @@ from stackarena.platform.grid import (
     runs,
 )
 from stackarena.platform.progress import Progress
+from stackarena.platform.ray_session import RayStartError, check_address
 from stackarena.platform.store import StoreError, can_create_in, check_url, default_url
 
 RootOption = Annotated[
@@ -36,6 +38,32 @@ def register(app: typer.Typer) -> None:
     app.command("sweep")(sweep)
     app.command("runs")(list_runs)
     app.command("pretrain")(pretrain)
+
+
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
+
+
+def check_name(name: str, what: str = "--name") -> str:
+    """Refuse a name that could leave the root or be no file name: letters, digits,
+    '.', '_' and '-', at most 100 characters, not starting with a punctuation mark."""
+    if not NAME.fullmatch(name):
+        shown = name if len(name) <= 40 else name[:40] + "…"
+        raise GridError(
+            f"{what}: {shown!r} is not a valid name (letters, digits, '.', '_', '-'; "
+            "at most 100 characters; starting with a letter or digit)"
+        )
+    return name
+
+
+def check_device(device: str) -> None:
+    """Refuse a device that is not cpu or cuda[:N], or CUDA where torch sees none."""
+    if device != "cpu" and device != "cuda" and not device.startswith("cuda:"):
+        raise GridError(f"--device must be cpu or cuda, got {device!r}")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise GridError(f"--device {device}: no CUDA device is visible here")
 
 
 def check_root(root: Path) -> None:
@@ -92,11 +120,18 @@ def sweep(
     init: Annotated[
         str | None, typer.Option(help="Start every run from this pre-training's final pair.")
     ] = None,
+    no_ray: Annotated[
+        bool,
+        typer.Option("--no-ray", help="Train in this process, one run after another (no Ray)."),
+    ] = False,
 ) -> None:
     """Train seeded agent pairs for MADDPG and each ST-MADDPG leader × λ on Ray.
 
     Rerunning the same command resumes: finished runs are skipped, interrupted runs
-    continue from their last checkpoint, failed runs are retried.
+    continue from their last checkpoint, failed runs are retried. Every stored metric
+    is mirrored to TensorBoard: tensorboard --logdir ROOT/tensorboard.
+
+    Example: platform sweep cartpoles --seeds 2 --steps 2000 --set hidden=32,32 --no-ray
     """
     from stackarena.platform.cli import UsageError
     from stackarena.platform.sweep import SweepRequest, run_sweep
@@ -118,15 +153,18 @@ def sweep(
             raise GridError(f"--steps must be ≥ 1, got {steps}")
         if workers < 1:
             raise GridError(f"--workers must be ≥ 1, got {workers}")
-        if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-            raise GridError(f"--device must be cpu or cuda, got {device!r}")
-        overrides = parse_overrides(set_ or [])
+        check_device(device)
+        overrides = parse_overrides(set_ or [], algos)
         options = parse_env_options(env_option or [])
         try:
             make(env_spec.id, **options)
         except (TypeError, ValueError) as error:
             raise GridError(f"--env-option: {error}") from None
+        if not no_ray:
+            check_address(address)
         url = None
+        if init is not None and any(a in PPO_ALGORITHMS for a in algos):
+            raise GridError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
         if init is not None:  # the pair every run starts from, with no random warm-up
             from stackarena.platform.pretrain import pretrained_pair
 
@@ -134,13 +172,13 @@ def sweep(
             path, sha = pretrained_pair(url, init, env_spec.id)
             overrides = {"warmup_steps": 0, **overrides, "init": path, "init_sha256": sha}
         grid = Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options)
-        sweep_name = name or env_spec.short_name
+        sweep_name = check_name(name if name is not None else env_spec.short_name)
         specs = runs(grid, sweep_name, device)
         if dry_run:
             print_grid(sweep_name, grid, specs)
             return
         url = url or resolve_store(root, db)
-    except (GridError, StoreError, UnknownEnvError) as error:
+    except (GridError, StoreError, UnknownEnvError, RayStartError) as error:
         raise UsageError(str(error)) from None
 
     command = shlex.join(["platform", *sys.argv[1:]])
@@ -151,8 +189,8 @@ def sweep(
         err=True,
     )
     try:
-        outcome = run_sweep(request, Progress())
-    except (GridError, StoreError) as error:
+        outcome = run_sweep(request, Progress(), use_ray=not no_ray)
+    except (GridError, StoreError, RayStartError) as error:
         raise UsageError(str(error)) from None
     typer.echo(
         f"sweep {sweep_name}: {outcome.done} runs trained, {outcome.skipped} already done, "
@@ -170,9 +208,10 @@ def print_grid(name: str, grid: Grid, specs: list) -> None:
         typer.echo(f"  every run starts from {grid.overrides['init']}")
     for s in specs:
         c = s.config
+        batch = getattr(c, "batch_size", None) or getattr(c, "rollout_steps", None)
         typer.echo(
             f"  {s.setting.name:32s} seed[{s.seed_index}]={c.seed:<11d} lr={c.lr:g} "
-            f"batch={c.batch_size} key={s.key[:12]}"
+            f"batch={batch} key={s.key[:12]}"
         )
 
 
@@ -180,29 +219,33 @@ def list_runs(
     sweep_name: Annotated[str | None, typer.Argument(help="Sweep to list (default: all).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
     export: Annotated[
-        Path | None, typer.Option(help="Write the runs to FILE (.csv or .parquet) via pandas.")
+        Path | None,
+        typer.Option(help="Write the runs to FILE (.csv or .parquet), one column per metric."),
     ] = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
-    """List sweeps and their runs: setting, leader, λ, seed, status, steps, last metrics."""
+    """List runs: id, setting, seed, status, steps reported, the mean score of the last
+    10 training episodes, and the final actors file (done) or the failure reason."""
     from stackarena.platform.cli import UsageError
-    from stackarena.platform.queries import run_table
+    from stackarena.platform.queries import flat_rows, run_table
 
     try:
+        if export is not None and export.suffix not in (".csv", ".parquet"):
+            raise GridError(f"--export: use a .csv or .parquet file, got {export}")
         rows = run_table(_existing_store(root, db), sweep_name)
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
     if export is not None:
         import pandas as pd
 
-        frame = pd.DataFrame(rows)
+        frame = pd.DataFrame(flat_rows(rows))
+        export.parent.mkdir(parents=True, exist_ok=True)
         if export.suffix == ".parquet":
-            frame.to_parquet(export)
-        elif export.suffix == ".csv":
-            frame.to_csv(export, index=False)
+            frame.to_parquet(export, index=False)
         else:
-            raise UsageError(f"--export: use a .csv or .parquet file, got {export}")
+            frame.to_csv(export, index=False)
+        typer.echo(f"wrote {len(frame)} runs to {export}", err=True)
     if as_json:
         typer.echo(json.dumps(rows, indent=2, default=str))
         return
@@ -213,32 +256,30 @@ def _print_runs(rows: list[dict[str, Any]]) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from stackarena.platform.queries import SCORE_EPISODES
+
     table = Table(show_edge=False)
-    for col in [
-        "sweep",
-        "setting",
-        "leader",
-        "lam",
-        "seed",
-        "status",
-        "steps",
-        "score",
-        "critic_loss",
-    ]:
+    score = f"score_last{SCORE_EPISODES}"
+    for col in ["id", "sweep", "setting", "seed", "status", "steps", score, "critic_loss"]:
         table.add_column(col)
+    table.add_column("actors (done) / reason (failed)", overflow="fold")
     for r in rows:
         table.add_row(
+            str(r["run_id"]),
             r["sweep"],
             r["setting"],
-            "-" if r["leader"] is None else str(r["leader"]),
-            "-" if r["lam"] is None else f"{r['lam']:g}",
             str(r["seed_index"]),
             r["status"],
             f"{r['steps_done']}/{r['steps']}",
-            _fmt(r["last_metrics"].get("episode/score")),
+            _fmt(r[score]),
             _fmt(r["last_metrics"].get("update/critic_loss")),
+            r["actors"] or r["error"] or "",
         )
-    Console(width=None if sys.stdout.isatty() else 160).print(table)
+    Console(width=None if sys.stdout.isatty() else 200).print(table)
+    typer.echo(
+        f"{score}: mean score of each run's last {SCORE_EPISODES} training episodes "
+        "(player 0's return); steps: as last reported by the run"
+    )
 
 
 def _fmt(value: float | None) -> str:
@@ -271,11 +312,11 @@ def pretrain(
             raise GridError(f"--rounds must be ≥ 1, got {rounds}")
         if steps < 1:
             raise GridError(f"--steps must be ≥ 1, got {steps}")
-        overrides = parse_overrides(set_ or [])
+        overrides = parse_overrides(set_ or [], ("maddpg",))
         command = shlex.join(["platform", *sys.argv[1:]])
         request = PretrainRequest(
             env_spec.id,
-            name or f"pretrain-{env_spec.short_name}",
+            check_name(name if name is not None else f"pretrain-{env_spec.short_name}"),
             root,
             "",
             rounds,

@@ -31,6 +31,7 @@ Settings = Annotated[
 
 def register(app: typer.Typer) -> None:
     app.add_typer(tournament_app, name="tournament")
+    app.command("games")(list_games)
     app.command("replay")(replay)
 
 
@@ -194,12 +195,56 @@ def list_tournaments(
     if as_json:
         typer.echo(json.dumps(rows, indent=2))
         return
+    if not rows:
+        typer.echo("no tournaments yet (platform tournament round-robin SWEEP)")
+        return
+    typer.echo(
+        f"{'id':>4}  {'kind':13s} {'sweep':16s} {'games':>11}  {'trajectories':>12}  settings"
+    )
     for r in rows:
+        games = f"{r['games_stored']}/{r['games_expected']}"
         typer.echo(
-            f"{r['id']:4d}  {r['kind']:13s} {r['sweep']:16s} games {r['games_stored']}/"
-            f"{r['games_expected']}  trajectories {r['trajectory_bytes'] / 1e6:.2f} MB  "
-            f"settings {', '.join(r['settings'])}"
+            f"{r['id']:4d}  {r['kind']:13s} {r['sweep']:16s} {games:>11}  "
+            f"{r['trajectory_bytes'] / 1e6:9.2f} MB  {', '.join(r['settings'])}"
         )
+
+
+def list_games(
+    tournament: Annotated[
+        int, typer.Argument(help="Tournament id (see `platform tournament list`).")
+    ],
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+    limit: Annotated[int, typer.Option(help="Show at most this many games (0: all).")] = 50,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """A tournament's games: id, pairing, setting, score, length, outcome, and whether a
+    trajectory is stored (those can be replayed: platform replay GAME --out game.mp4)."""
+    from stackarena.platform.cli import UsageError
+    from stackarena.tournaments.run import game_table
+
+    try:
+        if limit < 0:
+            raise GridError(f"--limit must be ≥ 0, got {limit}")
+        rows = game_table(_existing_store(root, db), tournament)
+    except (GridError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    shown = rows[:limit] if limit else rows
+    if as_json:
+        typer.echo(json.dumps(shown, indent=2))
+        return
+    typer.echo(
+        f"{'game':>6}  {'player 0':16s} {'player 1':24s} {'setting':28s} {'#':>3} "
+        f"{'score':>9} {'length':>6}  {'outcome':10s} trajectory"
+    )
+    for r in shown:
+        typer.echo(
+            f"{r['id']:6d}  {r['p0']:16s} {r['p1']:24s} {r['setting']:28s} {r['game_index']:3d} "
+            f"{r['score']:+9.1f} {r['length']:6d}  {r['outcome']:10s} "
+            f"{'yes' if r['trajectory'] else '-'}"
+        )
+    if len(shown) < len(rows):
+        typer.echo(f"… {len(rows) - len(shown)} more (--limit 0 shows all)")
 
 
 def replay(

@@ -16,7 +16,13 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-from stackarena.agents.config import CONFIG_FIELDS, MADDPGConfig, PPOConfig, default_config
+from stackarena.agents.config import (
+    CONFIG_FIELDS,
+    MADDPGConfig,
+    PPOConfig,
+    config_class,
+    default_config,
+)
 
 # Fields the grid itself sets; `--set` may change every other config field.
 MANAGED = {"algo", "leader", "lam", "seed", "device", "env_options", "steps"}
@@ -62,14 +68,24 @@ def _field_types() -> dict[str, Any]:
     return {**typing.get_type_hints(PPOConfig), **typing.get_type_hints(MADDPGConfig)}
 
 
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """`--set KEY=VALUE` pairs into typed config values."""
+def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, Any]:
+    """`--set KEY=VALUE` pairs into typed config values.
+
+    With `algos`, a key that none of their configs has is refused, not dropped."""
     types = _field_types()
+    fields_of = {a: {f.name for f in dataclasses.fields(config_class(a))} for a in algos}
+    settable = set().union(*fields_of.values()) - MANAGED if algos else CONFIG_FIELDS - MANAGED
     out: dict[str, Any] = {}
     for key, raw in parse_assignments(pairs, "--set").items():
-        if key not in CONFIG_FIELDS or key in MANAGED:
-            allowed = ", ".join(sorted(CONFIG_FIELDS - MANAGED))
-            raise GridError(f"--set: unknown key {key!r}; settable: {allowed}")
+        if key in CONFIG_FIELDS and key not in MANAGED and key not in settable:
+            raise GridError(
+                f"--set: {key!r} does not apply to {', '.join(algos)}; settable: "
+                f"{', '.join(sorted(settable))}"
+            )
+        if key not in settable:
+            raise GridError(f"--set: unknown key {key!r}; settable: {', '.join(sorted(settable))}")
+        if not raw:
+            raise GridError(f"--set {key}: empty value")
         out[key] = _coerce(key, raw, types[key])
     return out
 

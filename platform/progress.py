@@ -33,6 +33,7 @@ class Progress:
         self.first = dict.fromkeys(keys, -1)
         self.active: set[str] = set()
         self.start = time.monotonic()
+        self.first_report: float | None = None  # rates count from here, not Ray's start-up
         self.last_line = 0.0
         if self.quiet:
             return
@@ -46,6 +47,8 @@ class Progress:
             self._line(force=True)
 
     def step(self, key: str, step: int) -> None:
+        if self.first_report is None:
+            self.first_report = time.monotonic()
         if self.first.get(key, 0) < 0:
             self.first[key] = step
         self.steps[key] = step
@@ -72,11 +75,13 @@ class Progress:
 
     # ---------------------------------------------------------------------------------
     def summary(self) -> str:
-        elapsed = time.monotonic() - self.start
+        now = time.monotonic()
+        elapsed = now - self.start
         new_steps = sum(
             s - max(self.first[k], 0) for k, s in self.steps.items() if self.first[k] >= 0
         )
-        rate = new_steps / elapsed if elapsed > 0 else 0.0
+        training = now - self.first_report if self.first_report is not None else 0.0
+        rate = new_steps / training if training > 0 else 0.0
         left = sum(self.steps_per_run - s for s in self.steps.values())
         eta = _duration(left / rate) if rate > 0 and left > 0 else "-"
         # Runs report their step every `log_every` steps: none yet, no rate to show.

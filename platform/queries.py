@@ -8,11 +8,15 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from stackarena.platform.grid import GridError
-from stackarena.platform.store import Metric, Sweep, open_store
+from stackarena.platform.store import Checkpoint, Metric, Sweep, open_store
+
+SCORE_EPISODES = 10  # `runs` shows the mean score of each run's last this many episodes
 
 
 def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
-    """One dict per run, with its sweep, setting, status and last value of each metric."""
+    """One dict per run: sweep, setting, status, steps, time, the mean score of its last
+    `SCORE_EPISODES` training episodes, the last value of each metric, its failure
+    reason and its final actors file."""
     engine = open_store(url, create=False)
     with Session(engine) as session:
         query = select(Sweep).order_by(Sweep.id)
@@ -20,7 +24,8 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
             query = query.where(Sweep.name == sweep_name)
         sweeps = session.scalars(query).all()
         if sweep_name is not None and not sweeps:
-            raise GridError(f"no sweep named {sweep_name!r}")
+            known = ", ".join(session.scalars(select(Sweep.name))) or "none"
+            raise GridError(f"no sweep named {sweep_name!r} (sweeps: {known})")
         last_step = (
             select(Metric.run_id, Metric.name, func.max(Metric.step).label("step"))
             .group_by(Metric.run_id, Metric.name)
@@ -39,6 +44,18 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
         rows = []
         for sweep in sweeps:
             for run in sweep.runs:
+                scores = session.scalars(
+                    select(Metric.value)
+                    .where(Metric.run_id == run.id, Metric.name == "episode/score")
+                    .order_by(Metric.step.desc(), Metric.id.desc())
+                    .limit(SCORE_EPISODES)
+                ).all()
+                final = session.scalar(
+                    select(Checkpoint.path)
+                    .where(Checkpoint.run_id == run.id)
+                    .order_by(Checkpoint.step.desc())
+                    .limit(1)
+                )
                 rows.append(
                     {
                         "sweep": sweep.name,
@@ -55,9 +72,33 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
                         "steps_done": run.steps_done,
                         "steps": run.config["steps"],
                         "attempts": run.attempts,
-                        "error": (run.error or "").strip().splitlines()[-1] if run.error else None,
+                        "seconds": run.seconds,
+                        "steps_per_s": run.steps_done / run.seconds if run.seconds else None,
+                        f"score_last{SCORE_EPISODES}": (
+                            sum(scores) / len(scores) if scores else None
+                        ),
+                        "error": _reason(run.error),
+                        "actors": final if run.status == "done" else None,
                         "last_metrics": latest.get(run.id, {}),
                     }
                 )
     engine.dispose()
     return rows
+
+
+def _reason(error: str | None) -> str | None:
+    """The last line of a stored traceback: the exception and its message."""
+    if not error:
+        return None
+    lines = [line for line in error.strip().splitlines() if line.strip()]
+    return lines[-1].strip() if lines else None
+
+
+def flat_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """`run_table` rows with each last metric as its own column (`last/<name>`)."""
+    out = []
+    for row in rows:
+        flat = {k: v for k, v in row.items() if k != "last_metrics"}
+        flat.update({f"last/{name}": value for name, value in sorted(row["last_metrics"].items())})
+        out.append(flat)
+    return out

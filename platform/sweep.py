@@ -77,6 +77,7 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
     root = Path(job["root"])
     pending: list[tuple[int, str, float]] = []
     last_progress = [0.0]
+    last_checkpoint = [time.perf_counter()]  # wall time is stored per checkpoint
 
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
         pending.extend((step, name, float(value)) for name, value in metrics.items())
@@ -93,7 +94,9 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
             "sha256": sha256,
             "metrics": list(pending),
             "roles": list(env.possible_agents),
+            "seconds": time.perf_counter() - last_checkpoint[0],
         }
+        last_checkpoint[0] = time.perf_counter()
         pending.clear()
         confirmed = report("checkpoint", record)
         return (job["resume_step"] or 0) if confirmed is None else confirmed
@@ -165,21 +168,57 @@ def describe(grid: dict[str, Any]) -> str:
     )
 
 
+class TensorBoardMirror:
+    """Every metric the driver stores, also written as TensorBoard event files:
+    `<dir>/<setting>/seed<k>`, one run per seed grouped by setting, so that
+    `tensorboard --logdir ROOT/tensorboard` shows a running sweep's curves."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.writers: dict[str, Any] = {}
+
+    def add(self, key: str, run: Run, metrics: list[tuple[int, str, float]]) -> None:
+        if key not in self.writers:
+            from torch.utils.tensorboard import SummaryWriter
+
+            logdir = self.folder / run.setting / f"seed{run.seed_index}"
+            self.writers[key] = SummaryWriter(log_dir=str(logdir), max_queue=1000)
+        writer = self.writers[key]
+        for step, name, value in metrics:
+            writer.add_scalar(name, value, step)
+        writer.flush()
+
+    def close(self, key: str | None = None) -> None:
+        for k in [key] if key is not None else list(self.writers):
+            writer = self.writers.pop(k, None)
+            if writer is not None:
+                writer.close()
+
+
 class Driver:
     """The single writer of the store during a sweep."""
 
-    def __init__(self, engine: Engine, sweep_id: int, progress: Progress) -> None:
+    def __init__(
+        self,
+        engine: Engine,
+        sweep_id: int,
+        progress: Progress,
+        tensorboard: TensorBoardMirror | None = None,
+    ) -> None:
         self.engine = engine
         self.sweep_id = sweep_id
         self.progress = progress
+        self.tensorboard = tensorboard
         self.run_ids: dict[str, int] = {}
 
     def handle(self, kind: str, record: dict[str, Any]) -> int | None:
         """Write one worker record; return the checkpoint step now stored."""
-        if kind == "progress":
+        run_id = self.run_ids[record["key"]]
+        if kind == "progress":  # the step a run reports between checkpoints, for `runs`
+            with Session(self.engine) as session, session.begin():
+                session.get_one(Run, run_id).steps_done = record["step"]
             self.progress.step(record["key"], record["step"])
             return None
-        run_id = self.run_ids[record["key"]]
         with Session(self.engine) as session, session.begin():
             run = session.get_one(Run, run_id)
             session.add(
@@ -195,6 +234,9 @@ class Driver:
                 Metric(run_id=run_id, step=s, name=n, value=v) for s, n, v in record["metrics"]
             )
             run.steps_done = record["step"]
+            run.seconds += float(record.get("seconds", 0.0))  # every attempt's time counts
+            if self.tensorboard is not None:
+                self.tensorboard.add(record["key"], run, record["metrics"])
         self.progress.step(record["key"], record["step"])
         return int(record["step"])
 
@@ -226,9 +268,10 @@ class Driver:
             run.finished = utcnow()
             if error is None and result is not None:
                 run.status, run.error = "done", None
-                run.seconds += result["seconds"]
             else:
                 run.status, run.error = "failed", error
+        if self.tensorboard is not None:
+            self.tensorboard.close(key)
         self.progress.finish(key, ok=error is None)
 
 
@@ -253,7 +296,8 @@ def run_sweep(
         steps_per_run=request.grid.steps,
         keys=[key for _, key in todo],
     )
-    driver = Driver(engine, sweep_id, progress)
+    mirror = TensorBoardMirror(request.root / "tensorboard" / request.name)
+    driver = Driver(engine, sweep_id, progress, mirror)
     start = time.perf_counter()
 
     def job_of(run_id: int) -> dict[str, Any]:
@@ -277,6 +321,7 @@ def run_sweep(
                 failures[job["key"]] = _one_line(error)
                 driver.finish(job["key"], None, traceback.format_exc())
     progress.end()
+    mirror.close()
     engine.dispose()
     return SweepOutcome(
         sweep_id,

@@ -20,13 +20,12 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.figure import Figure
 
 from stackarena.platform.store import open_store
 from stackarena.reports import figures
-from stackarena.reports.data import ReportData, TournamentData, load
-from stackarena.reports.stats import comparisons, per_seed, summarize, u_table
+from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, load_many
+from stackarena.reports.stats import UTest, comparisons, per_seed, summarize, u_table
 
 PACKAGES = [
     "stackarena",
@@ -73,7 +72,91 @@ def package_versions() -> str:
     return ", ".join(out)
 
 
-def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> Section:
+@dataclass(frozen=True)
+class Finding:
+    """One comparison of the headline: a against b, at both units of analysis."""
+
+    tournament: str  # e.g. "1 (round-robin)"
+    a: str
+    b: str
+    per_game: UTest
+    per_seed: UTest | None
+
+    def row(self, unit: str, alpha: float = 0.05) -> dict[str, object]:
+        """Oriented so that the first setting is the one scoring higher (at `unit`)."""
+        g, s = self.per_game, self.per_seed
+        head = s if unit == "seed" and s is not None else g
+        flip = head.mean_difference < 0
+        higher, lower = (self.b, self.a) if flip else (self.a, self.b)
+        low, high = (-head.ci_high, -head.ci_low) if flip else (head.ci_low, head.ci_high)
+        out: dict[str, object] = {
+            "tournament": self.tournament,
+            "higher": higher,
+            "than": lower,
+            "by (mean)": abs(head.mean_difference),
+            "95% CI": f"{_num(low)} to {_num(high)}",
+            "A12": 1 - head.a12 if flip else head.a12,
+        }
+        for name, t in (("per seed", s), ("per game", g)):
+            if t is None:
+                out[f"{name}: p (Holm)"] = "–"
+                out[f"{name}: verdict"] = "–"
+                continue
+            out[f"{name}: p (Holm)"] = f"{_num(t.p)} ({_num(t.p_holm)})"
+            verdict = "significant" if t.p_holm < alpha else "not significant"
+            if not t.can_reach:
+                verdict += " (cannot reach 0.05)"
+            out[f"{name}: verdict"] = verdict
+        return out
+
+    @property
+    def units_disagree(self) -> bool:
+        s, g = self.per_seed, self.per_game
+        return s is not None and (s.p_holm < 0.05) != (g.p_holm < 0.05)
+
+
+def _num(value: float) -> str:
+    return "–" if value is None or np.isnan(value) else _fmt(float(value))
+
+
+def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
+    """Both units side by side, one row per comparison."""
+    seed = {(t.a, t.b): t for t in per_seed}
+    rows = []
+    for g in per_game:
+        s = seed.get((g.a, g.b))
+        row = {
+            "a": g.a,
+            "b": g.b,
+            "mean_a": g.mean_a,
+            "mean_b": g.mean_b,
+            "diff": g.mean_difference,
+            "A12": g.a12,
+            "cliffs_delta": g.cliffs_delta,
+            "game: n": f"{g.n_a}/{g.n_b}",
+            "game: U": g.u,
+            "game: p": g.p,
+            "game: p_holm": g.p_holm,
+            "game: ci95": f"{_num(g.ci_low)} to {_num(g.ci_high)}",
+            "game: method": g.method,
+        }
+        if s is not None:
+            row |= {
+                "seed: n": f"{s.n_a}/{s.n_b}",
+                "seed: U": s.u,
+                "seed: p": s.p,
+                "seed: p_holm": s.p_holm,
+                "seed: ci95": f"{_num(s.ci_low)} to {_num(s.ci_high)}",
+                "seed: method": s.method,
+                "seed: can reach 0.05": "yes" if s.can_reach else "no",
+            }
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def tournament_section(
+    t: TournamentData, agents: dict[str, int], baseline: str
+) -> tuple[Section, list[Finding]]:
     role = t.trained_role
     sign = -1.0 if role == 1 else 1.0  # scores of the trained player
     opponent = f" against {t.config.get('opponent')}" if t.kind == "heuristic" else ""
@@ -82,7 +165,7 @@ def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> 
     stored = len(t.games)
     if stored == 0:
         section.notes.append(f"No games stored yet (0 of {t.games_expected}): nothing to report.")
-        return section
+        return section, []
     if stored < t.games_expected:
         section.notes.append(
             f"Half-finished: {stored} of {t.games_expected} games stored; "
@@ -90,7 +173,7 @@ def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> 
         )
     games = t.games.assign(score=sign * t.games["score"])
     who = "player 1's" if role == 1 else "player 0's"
-    section.notes.append(f"Scores are the trained agents' ({who} return; zero-sum).")
+    section.notes.append(f"Scores are the trained agents' ({who} return per game; zero-sum).")
     levels: dict[str, float] = {}
     if t.kind == "disturbance":  # one group per setting and strength, as the paper's table
         force = games["stats"].map(lambda s: float(_json_dict(s).get("max_force", 0.0)))
@@ -108,60 +191,44 @@ def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> 
     )
     section.tables.append(("Score per game, by setting", summary, t.query))
     agent = "p1" if role == 1 else "p0"
-    if unit == "seed":
-        units = per_seed(games, agent)
-        unit_note = "per seed (each agent's mean score over its games)"
-    else:
-        units = games
-        unit_note = "per game, as the paper (games of one agent are not independent)"
-    groups = {s: g["score"].to_numpy() for s, g in units.groupby("setting")}
+    by_game = {s: g["score"].to_numpy() for s, g in games.groupby("setting")}
+    by_seed = {s: g["score"].to_numpy() for s, g in per_seed(games, agent).groupby("setting")}
     if levels:  # compare settings at the same strength only
         pairs = [
             p
             for f in sorted(set(levels.values()))
             for p in comparisons(
-                sorted(s for s in groups if levels[s] == f), baseline=f"maddpg @ {f:g} N"
+                sorted(s for s in by_game if levels[s] == f), baseline=f"{baseline} @ {f:g} N"
             )
         ]
     else:
-        pairs = comparisons(sorted(groups))
-    tests = u_table(groups, pairs)
-    if tests:
-        frame = pd.DataFrame(
-            [
-                {
-                    "a": x.a,
-                    "b": x.b,
-                    "n_a": x.n_a,
-                    "n_b": x.n_b,
-                    "mean_a": x.mean_a,
-                    "mean_b": x.mean_b,
-                    "U": x.u,
-                    "p": x.p,
-                    "method": x.method,
-                    "p_holm": x.p_holm,
-                    "A12": x.a12,
-                    "cliffs_delta": x.cliffs_delta,
-                    "ci95_low": x.ci_low,
-                    "ci95_high": x.ci_high,
-                }
-                for x in tests
-            ]
-        )
+        pairs = comparisons(sorted(by_game), baseline=baseline)
+    game_tests = u_table(by_game, pairs)
+    seed_tests = u_table(by_seed, pairs) if t.kind != "cross-setting" else []
+    findings = []
+    if game_tests:
         section.tables.append(
             (
-                f"Mann-Whitney U tests, two-sided, unit: {unit_note}; Holm over "
-                "the table; bootstrap 95% CI of the mean difference",
-                frame,
+                "Mann-Whitney U tests, two-sided, at both units: per game (as the paper; the "
+                "games of one agent are not independent) and per seed (each trained agent's "
+                "mean score: the independent unit). Holm over each unit's column; bootstrap "
+                "95% CI of the mean difference; A12 = P(a > b) + ½P(a = b) per game",
+                _u_frame(game_tests, seed_tests),
                 t.query,
             )
         )
-        for x in tests:
+        seed_of = {(x.a, x.b): x for x in seed_tests}
+        label = f"{t.id} ({t.kind}{opponent})"
+        findings = [Finding(label, g.a, g.b, g, seed_of.get((g.a, g.b))) for g in game_tests]
+        for x in seed_tests:
             if not x.can_reach:
                 section.notes.append(
-                    f"Warning: {x.a} ({x.n_a}) vs {x.b} ({x.n_b}): groups this "
-                    "small cannot reach p < 0.05 with the exact test."
+                    f"Per seed, {x.a} ({x.n_a}) vs {x.b} ({x.n_b}): groups this small cannot "
+                    "reach p < 0.05 with any data (the exact test's smallest p); add seeds."
                 )
+        for x in game_tests + seed_tests:
+            if x.note:
+                section.notes.append(f"{x.a} vs {x.b}: {x.note}.")
     else:
         section.notes.append("One setting only: no comparison to test.")
     attacks = games["stats"].map(lambda s: _json_dict(s).get("attacks"))
@@ -186,10 +253,12 @@ def tournament_section(t: TournamentData, unit: str, agents: dict[str, int]) -> 
     section.figures.append(
         (
             f"Score distributions, tournament {t.id} ({stored} games)",
-            figures.score_distributions(games, f"{t.kind}{opponent}: trained player's score"),
+            figures.score_distributions(
+                games, f"Tournament {t.id}, {t.kind}{opponent}: the trained player's score"
+            ),
         )
     )
-    return section
+    return section, findings
 
 
 def _json_dict(value: object) -> dict:
@@ -204,7 +273,7 @@ def disturbance_layout(games: pd.DataFrame, force: pd.Series) -> pd.DataFrame:
     frame = pd.DataFrame({"setting": base, "force": force, "score": games["score"]})
     cells = frame.groupby(["setting", "force"])["score"].agg(["mean", "std"]).reset_index()
     cells["cell"] = [
-        f"{m:.1f} ± {0.0 if np.isnan(s) else s:.1f}"
+        f"{m:.1f} ± {'–' if np.isnan(s) else f'{s:.1f}'}"
         for m, s in zip(cells["mean"], cells["std"], strict=True)
     ]
     table = cells.pivot(index="setting", columns="force", values="cell")
@@ -212,7 +281,145 @@ def disturbance_layout(games: pd.DataFrame, force: pd.Series) -> pd.DataFrame:
     return table.reset_index()
 
 
-def build(data: ReportData, unit: str = "game") -> list[Section]:
+# Thresholds above which the report says in words that the Stackelberg term was truncated.
+RESIDUAL_WARNING = 0.1  # the median final relative CG residual of a setting's runs
+NONPOSITIVE_WARNING = 0.05  # the share of leader updates whose CG met pᵀAp ≤ 0
+
+
+def stackelberg_diagnostics(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
+    """Per ST-MADDPG setting: the share of leader updates whose CG met non-positive
+    curvature, the median over runs of the final relative residual and of the mean
+    implicit/direct norm ratio; and a sentence for each setting past a threshold."""
+    rows, warnings = [], []
+    part = metrics[
+        metrics["name"].str.startswith("update/cg_") | (metrics["name"] == "update/implicit_ratio")
+    ]
+    for setting, frame in part.groupby("setting"):
+        by = {n: f for n, f in frame.groupby("name")}
+        if "update/cg_residual" not in by:
+            continue
+        residual = by["update/cg_residual"].sort_values("step").groupby("run_id")["value"].last()
+        last_step = int(by["update/cg_residual"]["step"].max())
+        share = (
+            float(by["update/cg_nonpositive"]["value"].mean())
+            if "update/cg_nonpositive" in by
+            else np.nan
+        )
+        ratio = (
+            by["update/implicit_ratio"].groupby("run_id")["value"].mean().median()
+            if "update/implicit_ratio" in by
+            else np.nan
+        )
+        rows.append(
+            {
+                "setting": setting,
+                "runs": int(residual.size),
+                "non-positive curvature (share of updates)": share,
+                "final CG residual (median over runs)": float(residual.median()),
+                "implicit/direct ratio (median over runs)": float(ratio),
+                "last step": last_step,
+            }
+        )
+        problems = []
+        if share > NONPOSITIVE_WARNING:
+            problems.append(
+                f"CG met non-positive curvature in {share:.1%} of leader updates (the solve "
+                "stops there and keeps the partial solution)"
+            )
+        if residual.median() > RESIDUAL_WARNING:
+            problems.append(
+                f"CG ended with relative residual {residual.median():.2g} at step {last_step} "
+                "(median over runs)"
+            )
+        if problems:
+            warnings.append(
+                f"Warning, {setting}: {'; '.join(problems)}. The implicit term was mostly "
+                "truncated: the leader's update is closer to the plain gradient than to the "
+                "total derivative (more cg_iters or a larger λ helps)."
+            )
+    return pd.DataFrame(rows), warnings
+
+
+def build(data: ReportData, unit: str = "seed") -> list[Section]:
+    """The report's sections: headline, runs and diagnostics, tournaments, provenance.
+
+    `unit` is the unit of the headline's verdict (seed: the independent unit; game:
+    the paper's). Every U table shows both."""
+    headline = Section("Headline")
+    runs = Section("Runs")
+    status = data.runs.groupby(["setting", "status"]).size().unstack(fill_value=0).reset_index()
+    runs.tables.append(("Runs by setting and status", status, data.queries["runs"]))
+    for names, title, caption in (
+        (
+            ["episode/score", "update/critic_loss"],
+            "Training: player 0's episode return and the critic's TD loss",
+            "Training curves (mean over a setting's runs; band: min–max)",
+        ),
+        (
+            ["update/cg_residual", "update/implicit_ratio"],
+            "Stackelberg diagnostics: CG residual and implicit/direct norm ratio",
+            "Stackelberg diagnostics of the ST-MADDPG runs",
+        ),
+    ):
+        curves = figures.training_curves(data.metrics, names, title)
+        if curves is not None:
+            runs.figures.append((caption, curves))
+    if data.metrics.empty:
+        runs.notes.append("No metrics stored yet.")
+    diagnostics, warnings = stackelberg_diagnostics(data.metrics)
+    if not diagnostics.empty:
+        runs.tables.append(
+            (
+                "The Stackelberg term, measured (ST-MADDPG settings)",
+                diagnostics,
+                data.queries["metrics"],
+            )
+        )
+    tournaments: list[Section] = []
+    findings: list[Finding] = []
+    for t in data.tournaments:
+        section, found = tournament_section(t, data.agents, data.baseline)
+        tournaments.append(section)
+        findings += found
+    if not data.tournaments:
+        tournaments.append(
+            Section(
+                "Tournaments",
+                [
+                    "No tournament of this sweep has been played yet "
+                    "(platform tournament round-robin SWEEP)."
+                ],
+            )
+        )
+    unit_word = "per seed (each trained agent's mean score)" if unit == "seed" else "per game"
+    if findings:
+        headline.tables.append(
+            (
+                f"Who scores higher, by how much ({unit_word}; A12 = P(higher > lower) + ½P(=)),"
+                " and whether it is significant at each unit (two-sided Mann-Whitney U, "
+                "Holm-corrected, α = 0.05)",
+                pd.DataFrame([f.row(unit) for f in findings]),
+                GAMES_SQL,
+            )
+        )
+        disagree = [f for f in findings if f.units_disagree]
+        if disagree:
+            headline.notes.append(
+                f"The two units disagree in {len(disagree)} of {len(findings)} comparisons "
+                f"({'; '.join(f'{x.a} vs {x.b}' for x in disagree)}): the per-game test counts "
+                "every game as independent, but the games of one trained agent are not; the "
+                "per-seed test (one value per agent) is the one to trust."
+            )
+    else:
+        headline.notes.append("No comparison yet: play a tournament with two or more settings.")
+    headline.notes += warnings
+    if not warnings and not diagnostics.empty:
+        headline.notes.append(
+            "Stackelberg diagnostics: no setting's CG was truncated past the thresholds "
+            f"(final residual {RESIDUAL_WARNING}, non-positive curvature in "
+            f"{NONPOSITIVE_WARNING:.0%} of updates)."
+        )
+
     sweep = data.sweep
     grid = sweep["grid"]
     prov = Section("Provenance")
@@ -224,45 +431,12 @@ def build(data: ReportData, unit: str = "game") -> list[Section]:
         f"λ {', '.join(f'{x:g}' for x in grid['lambdas'])}; "
         f"{grid['seeds']} seeds; {grid['steps']} steps; overrides {grid['overrides'] or '-'}",
         f"Sweep command: {sweep['command'] or '-'}",
+        *data.extra_provenance,
         f"Report made {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC} by {code_version()}",
         f"Packages: {package_versions()}",
     ]
     prov.notes += [f"Query {name}: {sql}" for name, sql in data.queries.items()]
-    sections = [prov]
-
-    runs = Section("Runs")
-    status = data.runs.groupby(["setting", "status"]).size().unstack(fill_value=0).reset_index()
-    runs.tables.append(("Runs by setting and status", status, data.queries["runs"]))
-    for names, title, caption in (
-        (
-            ["episode/score", "update/critic_loss"],
-            "Training: player 0's episode score and critic loss",
-            "Training curves (mean over a setting's runs; band: min–max)",
-        ),
-        (
-            ["update/cg_residual", "update/implicit_ratio"],
-            "Stackelberg diagnostics: CG residual, implicit/direct norm",
-            "Stackelberg diagnostics of the ST-MADDPG runs",
-        ),
-    ):
-        curves = figures.training_curves(data.metrics, names, title)
-        if curves is not None:
-            runs.figures.append((caption, curves))
-    if data.metrics.empty:
-        runs.notes.append("No metrics stored yet.")
-    sections.append(runs)
-    if not data.tournaments:
-        sections.append(
-            Section(
-                "Tournaments",
-                [
-                    "No tournament of this sweep has been played yet "
-                    "(platform tournament round-robin SWEEP)."
-                ],
-            )
-        )
-    sections += [tournament_section(t, unit, data.agents) for t in data.tournaments]
-    return sections
+    return [headline, runs, *tournaments, prov]
 
 
 # Rendering ----------------------------------------------------------------------------
@@ -284,13 +458,21 @@ def _png(fig: Figure) -> str:
 
 
 CSS = """
-body{font-family:system-ui,-apple-system,sans-serif;margin:0 auto;max-width:1100px;padding:12px;
-color:#222;line-height:1.4} h1{font-size:1.5em} h2{font-size:1.2em;border-bottom:1px solid #ccc}
-.scroll{overflow-x:auto} table{border-collapse:collapse;font-size:.85em;margin:.5em 0}
-td,th{border:1px solid #ddd;padding:3px 6px;text-align:right} th{background:#f3f3f3}
-td:first-child,th:first-child{text-align:left} img{max-width:100%;height:auto}
-.note{margin:.2em 0} .sql{font-family:monospace;font-size:.75em;color:#555}
-figcaption{font-size:.85em;color:#444}
+body{font-family:system-ui,-apple-system,'DejaVu Sans',sans-serif;margin:0 auto;max-width:1100px;
+padding:12px;color:#222;line-height:1.4} h1{font-size:1.5em} h2{font-size:1.2em;
+border-bottom:1px solid #ccc} .scroll{overflow-x:auto} table{border-collapse:collapse;
+font-size:.85em;margin:.5em 0} td,th{border:1px solid #ddd;padding:3px 6px;text-align:right}
+th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
+img{max-width:100%;height:auto} .note{margin:.2em 0} .warning{margin:.3em 0;padding:.3em .5em;
+background:#fff4e5;border-left:4px solid #e69500} .headline .note{font-size:1.05em}
+.sql{font-family:monospace;font-size:.75em;color:#555;word-break:break-all}
+figcaption{font-size:.85em;color:#444} figure{margin:.5em 0}
+@page{size:A4 portrait;margin:14mm 12mm;@bottom-right{content:counter(page) " / " counter(pages);
+font-size:8pt;color:#666}}
+@media print{body{max-width:none;padding:0;font-size:9.5pt} .scroll{overflow:visible}
+table{font-size:6.5pt;width:100%} td,th{padding:1px 3px} h2{break-after:avoid}
+figure,tr{break-inside:avoid} img{max-height:120mm;width:auto;max-width:100%}
+.sql{font-size:6pt}}
 """
 
 
@@ -301,8 +483,11 @@ def to_html(title: str, sections: list[Section]) -> str:
         f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>"
     ]
     for s in sections:
-        parts.append(f"<h2>{html.escape(s.title)}</h2>")
-        parts += [f"<p class='note'>{html.escape(n)}</p>" for n in s.notes]
+        css = s.title.lower().split()[0]
+        parts.append(f"<section class='{html.escape(css)}'><h2>{html.escape(s.title)}</h2>")
+        for n in s.notes:
+            kind = "warning" if n.startswith("Warning") else "note"
+            parts.append(f"<p class='{kind}'>{html.escape(n)}</p>")
         for caption, frame, sql in s.tables:
             head = "".join(f"<th>{html.escape(str(c))}</th>" for c in frame.columns)
             body = "".join(
@@ -320,63 +505,52 @@ def to_html(title: str, sections: list[Section]) -> str:
                 f"src='data:image/png;base64,{_png(fig)}'><figcaption>"
                 f"{html.escape(caption)}</figcaption></figure>"
             )
+        parts.append("</section>")
     parts.append("</body></html>")
     return "\n".join(parts)
 
 
-def to_pdf(path: Path, title: str, sections: list[Section]) -> None:
-    import textwrap
+def to_pdf(path: Path, page: str) -> None:
+    """The HTML page laid out by WeasyPrint: A4 portrait, tables as tables, figures
+    scaled to the page, page numbers."""
+    import logging
 
-    with PdfPages(path) as pdf:
-        for s in sections:
-            lines = [s.title, ""] + [w for n in s.notes for w in textwrap.wrap(n, 150) or [""]]
-            for caption, frame, sql in s.tables:
-                lines += ["", caption, *textwrap.wrap(f"from: {sql}", 150)]
-                table = frame.map(_fmt).to_string(index=False)
-                lines += table.splitlines()
-            for start in range(0, len(lines), 48):  # A4 landscape: wide tables fit
-                fig = plt.figure(figsize=(11.69, 8.27))
-                if start == 0 and s is sections[0]:
-                    fig.text(0.04, 0.97, title, fontsize=13, weight="bold", va="top")
-                fig.text(
-                    0.04,
-                    0.93,
-                    "\n".join(lines[start : start + 48]),
-                    fontsize=7,
-                    family="monospace",
-                    va="top",
-                )
-                pdf.savefig(fig)
-                plt.close(fig)
-            for caption, fig in s.figures:
-                fig.text(0.01, 0.005, caption, fontsize=7)
-                pdf.savefig(fig)
+    import weasyprint
+
+    logging.getLogger("fontTools").setLevel(logging.WARNING)
+    weasyprint.HTML(string=page).write_pdf(path)
 
 
 def make_report(
     url: str,
-    sweep: str,
+    sweeps: str | list[str],
     out: Path,
     formats: tuple[str, ...] = ("html", "pdf"),
     tournaments: list[int] | None = None,
-    unit: str = "game",
+    unit: str = "seed",
 ) -> list[Path]:
+    """Write the report of one sweep, or of several sweeps of one game (an ablation:
+    their settings are named `<sweep>:<setting>`), as HTML and/or PDF under `out`."""
+    names = [sweeps] if isinstance(sweeps, str) else list(sweeps)
     engine = open_store(url, create=False)
     try:
-        data = load(engine, sweep, tournaments)
+        data = load_many(engine, names, tournaments)
     finally:
         engine.dispose()
     sections = build(data, unit)
-    title = f"StackArena report: sweep {sweep} ({data.sweep['env_id']})"
+    label = names[0] if len(names) == 1 else "+".join(names)
+    what = f"sweep {names[0]}" if len(names) == 1 else f"sweeps {', '.join(names)}"
+    title = f"StackArena report: {what} ({data.sweep['env_id']})"
     out.mkdir(parents=True, exist_ok=True)
     written = []
+    page = to_html(title, sections)
     if "html" in formats:
-        path = out / f"report-{sweep}.html"
-        path.write_text(to_html(title, sections), encoding="utf-8")
+        path = out / f"report-{label}.html"
+        path.write_text(page, encoding="utf-8")
         written.append(path)
     if "pdf" in formats:
-        path = out / f"report-{sweep}.pdf"
-        to_pdf(path, title, sections)
+        path = out / f"report-{label}.pdf"
+        to_pdf(path, page)
         written.append(path)
     for s in sections:
         for _, fig in s.figures:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import pandas as pd
@@ -21,7 +22,7 @@ METRICS_SQL = (
     "SELECT m.run_id, r.setting, r.seed_index, m.step, m.name, m.value FROM metrics m "
     "JOIN runs r ON r.id = m.run_id WHERE r.sweep_id = :sweep_id AND m.name IN "
     "('episode/score', 'update/critic_loss', 'update/cg_residual', "
-    "'update/implicit_ratio')"
+    "'update/implicit_ratio', 'update/cg_nonpositive')"
 )
 AGENTS_SQL = (
     "SELECT c.id, r.setting, r.seed_index FROM checkpoints c JOIN runs r ON r.id = c.run_id "
@@ -61,11 +62,23 @@ class ReportData:
     tournaments: list[TournamentData] = field(default_factory=list)
     queries: dict[str, str] = field(default_factory=dict)
     agents: dict[str, int] = field(default_factory=dict)  # checkpoint label → seed index
+    baseline: str = "maddpg"  # the setting every other is compared with first
+    extra_provenance: list[str] = field(default_factory=list)
+
+
+# The plain (non-Stackelberg) algorithm of each family, in the order a report looks for
+# one as its baseline.
+BASELINES = ("maddpg", "ppo")
+
+
+def baseline_of(settings: set[str], prefix: str = "") -> str:
+    for name in BASELINES:
+        if prefix + name in settings:
+            return prefix + name
+    return prefix + BASELINES[0]
 
 
 def _json(value):
-    import json
-
     return json.loads(value) if isinstance(value, str) else value
 
 
@@ -107,3 +120,67 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         "agents": AGENTS_SQL,
     }
     return ReportData(sweep_row, runs, metrics, tournaments, queries, agents)
+
+
+def load_many(
+    engine: Engine, sweeps: list[str], tournament_ids: list[int] | None = None
+) -> ReportData:
+    """One sweep's data, or several sweeps' of one game merged, each setting renamed
+    `<sweep>:<setting>` so that an ablation's settings stay apart."""
+    if len(sweeps) == 1:
+        data = load(engine, sweeps[0], tournament_ids)
+        data.baseline = baseline_of(set(data.runs["setting"]))
+        return data
+    if len(set(sweeps)) != len(sweeps):
+        raise GridError(f"a sweep is named twice in {', '.join(sweeps)}")
+    parts = []
+    for name in sweeps:
+        try:
+            parts.append(load(engine, name, None))
+        except GridError:
+            raise GridError(f"no sweep named {name!r}") from None
+    games = {p.sweep["env_id"] for p in parts}
+    if len(games) > 1:
+        raise GridError(
+            f"sweeps of different games cannot share a report: {', '.join(sorted(games))}"
+        )
+    known = {t.id for p in parts for t in p.tournaments}
+    missing = set(tournament_ids or []) - known
+    if missing:
+        raise GridError(f"--tournament: no tournament {sorted(missing)} of these sweeps")
+    first = parts[0]
+    for p in parts:
+        prefix = p.sweep["name"] + ":"
+        p.runs["setting"] = prefix + p.runs["setting"]
+        p.metrics["setting"] = prefix + p.metrics["setting"]
+        for t in p.tournaments:
+            t.games["setting"] = prefix + t.games["setting"]
+    # Tournaments of the same kind and parameters in several sweeps pool their games,
+    # so that the sweeps' settings are compared with each other.
+    pooled: dict[str, TournamentData] = {}
+    for t in (t for p in parts for t in p.tournaments):
+        if tournament_ids and t.id not in tournament_ids:
+            continue
+        key = json.dumps({k: v for k, v in t.config.items() if k != "sweep"}, sort_keys=True)
+        if key not in pooled:
+            pooled[key] = t
+            continue
+        into = pooled[key]
+        into.name += f" + {t.name}"
+        into.command += f" ; {t.command}"
+        into.games_expected += t.games_expected
+        into.games = pd.concat([into.games, t.games], ignore_index=True)
+    tournaments = list(pooled.values())
+    settings = set(first.runs["setting"])
+    return ReportData(
+        sweep=first.sweep,
+        runs=pd.concat([p.runs for p in parts], ignore_index=True),
+        metrics=pd.concat([p.metrics for p in parts], ignore_index=True),
+        tournaments=tournaments,
+        queries=first.queries,
+        agents={k: v for p in parts for k, v in p.agents.items()},
+        baseline=baseline_of(settings, first.sweep["name"] + ":"),
+        extra_provenance=[
+            f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
+        ],
+    )

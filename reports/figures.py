@@ -34,7 +34,8 @@ def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> F
     low, high = ax.get_ylim()
     ax.set_ylim(low, high + 0.18 * (high - low))  # room for the labels above the tallest box
     ax.set_xticks(range(len(settings)), settings, rotation=20, ha="right", fontsize=8)
-    ax.set_ylabel("score of the trained player")
+    ax.set_xlabel("setting")
+    ax.set_ylabel("trained player's score (return per game)")
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return fig
@@ -67,11 +68,21 @@ def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
     )
     ax.axhline(0, color="grey", lw=0.6)
     ax.set_xlabel("aggressiveness: attacks per game")
-    ax.set_ylabel("average score against the opponent")
+    ax.set_ylabel("average score against the opponent (return per game)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+# What each stored metric is, as a quantity with its unit, for axis labels.
+QUANTITIES = {
+    "episode/score": ("player 0's episode return", "return per episode"),
+    "update/critic_loss": ("critic TD loss", "mean squared TD error"),
+    "update/cg_residual": ("CG relative residual", "‖r‖ / ‖b‖"),
+    "update/implicit_ratio": ("implicit / direct part", "norm ratio"),
+    "update/cg_nonpositive": ("non-positive curvature", "share of updates"),
+}
 
 
 def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figure | None:
@@ -91,8 +102,10 @@ def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figu
             stats = frame.groupby("step")["value"].agg(["mean", "min", "max"])
             ax.plot(stats.index, stats["mean"], label=setting, lw=1.2)
             ax.fill_between(stats.index, stats["min"], stats["max"], alpha=0.15)
-        ax.set_title(name, fontsize=9)
+        quantity, unit = QUANTITIES.get(name, (name, ""))
+        ax.set_title(quantity, fontsize=9)
         ax.set_xlabel("env steps")
+        ax.set_ylabel(unit or quantity, fontsize=8)
         if name in ("update/cg_residual", "update/critic_loss") and (part["value"] > 0).all():
             ax.set_yscale("log")
     axes[0][-1].legend(fontsize=7)

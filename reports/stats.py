@@ -1,6 +1,8 @@
 """Statistics of tournament scores: summaries and Mann-Whitney U tables.
 
 Everything takes plain arrays or a pandas frame of games; nothing reads the store.
+Where a number cannot be known (a group of one has no spread, an empty group no test),
+it is NaN with a note, never a number that looks certain.
 """
 
 from __future__ import annotations
@@ -12,9 +14,15 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+NAN = float("nan")
+# Up to this many ways to split the two groups, a test with ties enumerates them all
+# (exact permutation distribution) instead of using the normal approximation.
+EXACT_PERMUTATIONS = 50_000
+
 
 def summarize(scores: np.ndarray) -> dict[str, float]:
-    """n, mean, std, median, IQR, min, max and win/draw/loss rates of player 0's scores."""
+    """n, mean, std, median, IQR, min, max and win/draw/loss rates of the scores
+    (std is NaN for one score: a single value has no spread)."""
     x = np.asarray(scores, dtype=float)
     if len(x) == 0:
         return {"n": 0}
@@ -22,7 +30,7 @@ def summarize(scores: np.ndarray) -> dict[str, float]:
     return {
         "n": len(x),
         "mean": float(x.mean()),
-        "std": float(x.std(ddof=1)) if len(x) > 1 else 0.0,
+        "std": float(x.std(ddof=1)) if len(x) > 1 else NAN,
         "median": float(np.median(x)),
         "iqr": float(q3 - q1),
         "min": float(x.min()),
@@ -41,6 +49,8 @@ def scipy_method(x: np.ndarray, y: np.ndarray) -> str:
 
 def min_two_sided_p(n: int, m: int) -> float:
     """The smallest two-sided p the exact U test can give for group sizes n and m."""
+    if n == 0 or m == 0:
+        return 1.0
     return min(1.0, 2.0 / math.comb(n + m, n))
 
 
@@ -54,13 +64,18 @@ class UTest:
     mean_b: float
     u: float  # U statistic of a
     p: float  # two-sided
-    method: str  # exact or asymptotic, as scipy ran it
+    method: str  # how p was computed: exact, permutation (exact, with ties) or asymptotic
     a12: float  # Vargha–Delaney A = U / (n·m): P(a > b) + ½ P(a = b)
     cliffs_delta: float  # 2A − 1
-    ci_low: float  # bootstrap CI of mean(a) − mean(b)
+    ci_low: float  # bootstrap CI of mean(a) − mean(b); NaN where a group has one value
     ci_high: float
-    p_holm: float = float("nan")
+    p_holm: float = NAN
     can_reach: bool = True  # whether the group sizes can reach p < alpha at all
+    note: str = ""  # why a number is NaN or approximate
+
+    @property
+    def mean_difference(self) -> float:
+        return self.mean_a - self.mean_b
 
 
 def u_test(
@@ -72,17 +87,38 @@ def u_test(
     seed: int = 0,
     resamples: int = 2000,
 ) -> UTest:
+    """Two-sided Mann-Whitney U test of x against y, with effect sizes and a CI.
+
+    Without ties, p is scipy's (exact for small groups, asymptotic for large ones). With
+    ties in small groups, where scipy falls back on the normal approximation (which can
+    print p < 0.05 where no split of the data could), p is the exact permutation p of
+    the same statistic, enumerating every split."""
     x, y = np.asarray(x, float), np.asarray(y, float)
+    n, m = len(x), len(y)
+    if n == 0 or m == 0:
+        return UTest(
+            a, b, n, m, _mean(x), _mean(y), NAN, NAN, "none", NAN, NAN, NAN, NAN,
+            can_reach=False, note="an empty group: no test",
+        )  # fmt: skip
     method = scipy_method(x, y)
-    result = stats.mannwhitneyu(x, y, alternative="two-sided", method=method)
+    note = ""
+    if method == "asymptotic" and math.comb(n + m, n) <= EXACT_PERMUTATIONS:
+        result = stats.mannwhitneyu(
+            x, y, alternative="two-sided", method=stats.PermutationMethod(n_resamples=np.inf)
+        )
+        method = "permutation"
+    else:
+        result = stats.mannwhitneyu(x, y, alternative="two-sided", method=method)
     u = float(result.statistic)
-    a12 = u / (len(x) * len(y))
+    a12 = u / (n * m)
     low, high = bootstrap_mean_difference(x, y, seed=seed, resamples=resamples)
+    if n < 2 or m < 2:
+        note = "a group of one: no confidence interval"
     return UTest(
         a,
         b,
-        len(x),
-        len(y),
+        n,
+        m,
         float(x.mean()),
         float(y.mean()),
         u,
@@ -92,14 +128,22 @@ def u_test(
         2 * a12 - 1,
         low,
         high,
-        can_reach=min_two_sided_p(len(x), len(y)) < alpha,
+        can_reach=min_two_sided_p(n, m) < alpha,
+        note=note,
     )
+
+
+def _mean(x: np.ndarray) -> float:
+    return float(x.mean()) if len(x) else NAN
 
 
 def bootstrap_mean_difference(
     x: np.ndarray, y: np.ndarray, seed: int = 0, resamples: int = 2000, level: float = 0.95
 ) -> tuple[float, float]:
-    """Percentile bootstrap CI of mean(x) − mean(y), resampling each group."""
+    """Percentile bootstrap CI of mean(x) − mean(y), resampling each group; NaN where a
+    group has fewer than two values (resampling one value says nothing of its spread)."""
+    if len(x) < 2 or len(y) < 2:
+        return NAN, NAN
     rng = np.random.default_rng(seed)
     bx = rng.choice(x, (resamples, len(x))).mean(axis=1)
     by = rng.choice(y, (resamples, len(y))).mean(axis=1)
@@ -109,13 +153,16 @@ def bootstrap_mean_difference(
 
 
 def holm(pvalues: list[float]) -> list[float]:
-    """Holm–Bonferroni adjusted p-values, in the input order."""
-    m = len(pvalues)
-    order = np.argsort(pvalues, kind="stable")
-    adjusted = np.empty(m)
+    """Holm–Bonferroni adjusted p-values, in the input order; a NaN p stays NaN and is
+    not counted among the tests."""
+    p = np.asarray(pvalues, dtype=float)
+    adjusted = np.full(len(p), np.nan)
+    valid = np.flatnonzero(~np.isnan(p))
+    m = len(valid)
+    order = valid[np.argsort(p[valid], kind="stable")]
     running = 0.0
     for rank, index in enumerate(order):
-        running = max(running, (m - rank) * pvalues[index])
+        running = max(running, (m - rank) * p[index])
         adjusted[index] = min(1.0, running)
     return adjusted.tolist()
 

@@ -34,34 +34,84 @@ def reported(trained: Path, tmp_path_factory) -> Path:
     return root
 
 
-def sections_of(root: Path, unit: str = "game"):
+def sections_of(root: Path, unit: str = "seed"):
     engine = open_store(default_url(root))
     data = load(engine, "tiny")
     engine.dispose()
     return data, build(data, unit)
 
 
+def u_table_of(section):
+    (found,) = [(c, t, q) for c, t, q in section.tables if c.startswith("Mann-Whitney")]
+    return found
+
+
 def test_u_table_numbers_equal_scipy_on_the_stored_rows(reported: Path) -> None:
     _, sections = sections_of(reported)
     (tournament,) = [s for s in sections if s.title.startswith("Tournament")]
-    caption, table, sql = tournament.tables[1]
-    assert caption.startswith("Mann-Whitney") and "FROM games" in sql
+    caption, table, sql = u_table_of(tournament)
+    assert "per game" in caption and "per seed" in caption and "FROM games" in sql
     with sqlite3.connect(reported / "arena.db") as c:
-        rows = c.execute("select setting, score from games").fetchall()
-    scores = {s: np.array([v for k, v in rows if k == s]) for s in {k for k, _ in rows}}
-    for row in table.itertuples():
-        ref = stats.mannwhitneyu(scores[row.a], scores[row.b], alternative="two-sided")
-        assert ref.statistic == row.U and row.p == pytest.approx(ref.pvalue, rel=1e-12)
-        assert pytest.approx(ref.statistic / (len(scores[row.a]) * len(scores[row.b]))) == row.A12
-        assert row.n_a == len(scores[row.a]) == 2 * 2 * 5
+        rows = c.execute("select setting, p0, score from games").fetchall()
+    scores = {s: np.array([v for k, _, v in rows if k == s]) for s in {k for k, _, _ in rows}}
+    seeds = {
+        s: np.array([np.mean([v for k, a, v in rows if k == s and a == agent]) for agent in agents])
+        for s in scores
+        for agents in [sorted({a for k, a, _ in rows if k == s})]
+    }
+    for row in table.to_dict("records"):
+        a, b = row["a"], row["b"]
+        ref = stats.mannwhitneyu(scores[a], scores[b], alternative="two-sided")
+        assert ref.statistic == row["game: U"] and row["game: p"] == pytest.approx(ref.pvalue)
+        assert pytest.approx(ref.statistic / (len(scores[a]) * len(scores[b]))) == row["A12"]
+        assert row["game: n"] == f"{2 * 2 * 5}/{2 * 2 * 5}"
+        # per seed: one mean per agent, 2 vs 2 without ties: scipy's exact test
+        ref = stats.mannwhitneyu(seeds[a], seeds[b], alternative="two-sided", method="exact")
+        assert ref.statistic == row["seed: U"] and row["seed: p"] == pytest.approx(ref.pvalue)
+        assert row["seed: n"] == "2/2" and row["seed: can reach 0.05"] == "no"
+
+
+def test_headline_comes_first_and_judges_per_seed(reported: Path) -> None:
+    _, sections = sections_of(reported)
+    assert [s.title for s in sections][0] == "Headline"
+    assert sections[-1].title == "Provenance"
+    (caption, table, _) = sections[0].tables[0]
+    (row,) = table.to_dict("records")
+    assert row["higher"] in ("maddpg", "st-maddpg-leader0-lam1") and row["by (mean)"] >= 0
+    assert row["per seed: verdict"] == "not significant (cannot reach 0.05)"
+    assert "per seed" in caption
 
 
 def test_per_seed_unit_has_one_value_per_agent_and_warns(reported: Path) -> None:
     _, sections = sections_of(reported, unit="seed")
     (tournament,) = [s for s in sections if s.title.startswith("Tournament")]
-    table = tournament.tables[1][1]
-    assert list(table["n_a"]) == [2] and "per seed" in tournament.tables[1][0]
+    table = u_table_of(tournament)[1]
+    assert list(table["seed: n"]) == ["2/2"]
     assert any("cannot reach p < 0.05" in n for n in tournament.notes)
+
+
+def test_diagnostics_are_flagged_in_words_past_a_threshold(reported: Path) -> None:
+    import pandas as pd
+
+    from stackarena.reports.build import stackelberg_diagnostics
+
+    rows = [
+        (1, "st-a", 0, 1000, "update/cg_residual", 0.01),
+        (1, "st-a", 0, 2000, "update/cg_residual", 0.49),
+        (1, "st-a", 0, 1000, "update/cg_nonpositive", 0.2),
+        (1, "st-a", 0, 2000, "update/cg_nonpositive", 0.1),
+        (2, "st-b", 0, 2000, "update/cg_residual", 1e-6),
+        (2, "st-b", 0, 2000, "update/cg_nonpositive", 0.0),
+    ]
+    metrics = pd.DataFrame(
+        rows, columns=["run_id", "setting", "seed_index", "step", "name", "value"]
+    )
+    table, warnings = stackelberg_diagnostics(metrics)
+    assert list(table["setting"]) == ["st-a", "st-b"]
+    assert table["non-positive curvature (share of updates)"].tolist() == pytest.approx([0.15, 0])
+    (warning,) = warnings
+    assert warning.startswith("Warning, st-a:") and "15.0% of leader updates" in warning
+    assert "relative residual 0.49 at step 2000" in warning and "truncated" in warning
 
 
 def test_empty_and_half_finished_tournaments_say_so(reported: Path, tmp_path: Path) -> None:
@@ -116,7 +166,7 @@ def test_html_report_renders_in_headless_chromium(reported: Path, tmp_path: Path
             "--disable-sync",
             "--no-first-run",
             f"--user-data-dir={tmp_path / 'profile'}",
-            "--window-size=1000,3000",
+            "--window-size=1000,8000",
             f"--screenshot={shot}",
             html.as_uri(),
         ],
@@ -126,9 +176,9 @@ def test_html_report_renders_in_headless_chromium(reported: Path, tmp_path: Path
     import matplotlib.image
 
     pixels = matplotlib.image.imread(shot)
-    assert pixels.shape[:2] == (3000, 1000)
+    assert pixels.shape[:2] == (8000, 1000)
     colored = (pixels[..., :3].max(axis=2) - pixels[..., :3].min(axis=2)) > 0.3
-    assert colored.mean() > 0.002  # the plots' colored lines and dots are on the page
+    assert colored.sum() > 3000  # the plots' colored lines and dots are on the page
 
 
 @pytest.mark.skipif(PDFTOPPM is None, reason="poppler-utils is not installed (.ci/run installs it)")
@@ -136,7 +186,13 @@ def test_pdf_report_turns_into_png_pages(reported: Path, tmp_path: Path) -> None
     (pdf,) = make_report(default_url(reported), "tiny", tmp_path, ("pdf",))
     subprocess.run([PDFTOPPM, "-r", "30", "-png", str(pdf), str(tmp_path / "page")], check=True)
     pages = sorted(tmp_path.glob("page-*.png"))
-    assert len(pages) >= 5  # provenance, runs, 2 figure pages, tournament tables, distribution
+    assert len(pages) >= 2  # laid out from the HTML: headline and runs, then the rest
+    import matplotlib.image
+
+    height, width = matplotlib.image.imread(pages[0]).shape[:2]
+    assert height / width == pytest.approx(297 / 210, rel=0.02)  # A4 portrait
+    text = subprocess.run(["pdftotext", str(pdf), "-"], capture_output=True, text=True).stdout
+    assert text.index("Headline") < text.index("Runs") < text.index("Provenance")
 
 
 def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) -> None:

@@ -57,3 +57,47 @@ def test_table_and_summaries() -> None:
     assert (s["n"], s["mean"], s["median"], s["min"], s["max"]) == (5, 1.2, 0.0, -2.0, 5.0)
     assert (s["win"], s["draw"], s["loss"]) == (0.4, 0.4, 0.2)
     assert summarize(np.array([])) == {"n": 0}
+
+
+def _brute_force_two_sided_p(x: np.ndarray, y: np.ndarray) -> float:
+    """The exact permutation p of U by enumerating every split (independent of scipy)."""
+    from itertools import combinations
+
+    pooled = np.concatenate([x, y])
+    n = len(x)
+
+    def u(a: np.ndarray, b: np.ndarray) -> float:
+        return float((a[:, None] > b[None, :]).sum() + 0.5 * (a[:, None] == b[None, :]).sum())
+
+    mean = n * len(y) / 2
+    observed = abs(u(x, y) - mean)
+    splits = list(combinations(range(len(pooled)), n))
+    extreme = 0
+    for idx in splits:
+        mask = np.zeros(len(pooled), bool)
+        mask[list(idx)] = True
+        extreme += abs(u(pooled[mask], pooled[~mask]) - mean) >= observed - 1e-12
+    return extreme / len(splits)
+
+
+def test_small_groups_with_ties_use_the_exact_permutation_p() -> None:
+    x, y = np.array([5.0, 6, 6]), np.array([1.0, 1, 3])
+    t = u_test("a", x, "b", y)
+    # scipy's default falls back on the normal approximation here: p = 0.072 < 0.1, a p
+    # that no split of six values can give; the permutation p is the true one.
+    assert stats.mannwhitneyu(x, y).pvalue < min_two_sided_p(3, 3)
+    assert t.method == "permutation" and t.p == pytest.approx(_brute_force_two_sided_p(x, y))
+    assert t.p >= min_two_sided_p(3, 3) and not t.can_reach
+    x, y = np.array([1.0, 2, 2, 3, 5]), np.array([2.0, 3, 3, 4, 4, 6])
+    assert u_test("a", x, "b", y).p == pytest.approx(_brute_force_two_sided_p(x, y))
+
+
+def test_edge_cases_give_nan_and_a_note_not_false_certainty() -> None:
+    one = u_test("a", np.array([1.0]), "b", np.array([2.0, 3.0, 4.0]))
+    assert np.isnan(one.ci_low) and np.isnan(one.ci_high) and "group of one" in one.note
+    empty = u_test("a", np.array([]), "b", np.array([2.0, 3.0]))
+    assert np.isnan(empty.p) and np.isnan(empty.u) and "empty group" in empty.note
+    adjusted = holm([0.01, float("nan"), 0.03])
+    assert np.isnan(adjusted[1]) and adjusted[0] == pytest.approx(0.02)
+    assert adjusted[2] == pytest.approx(0.03)  # two tests, not three
+    assert np.isnan(summarize(np.array([4.0]))["std"])

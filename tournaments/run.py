@@ -139,16 +139,23 @@ def plan(request: TournamentRequest, session: Session) -> tuple[Sweep, list[sche
             name, chosen, request.opponent, request.role, request.games
         )
     elif request.kind == "disturbance":
+        from stackarena.envs import make, spec
+
+        if spec(sweep.env_id).disturbance is None:
+            raise GridError(
+                f"{sweep.env_id} has no disturbance force: disturbance tournaments are for "
+                "the hopper"
+            )
         if not request.forces:
             raise GridError("--forces: give at least one strength, e.g. --forces 0,0.1,10")
         if request.max_steps < 1:
             raise GridError(f"--max-steps must be ≥ 1, got {request.max_steps}")
-        try:
-            from stackarena.envs import make
-
-            make(sweep.env_id, max_force=max(request.forces), max_steps=request.max_steps)
-        except TypeError:
-            raise GridError(f"{sweep.env_id} has no disturbance force (try the hopper)") from None
+        env_options = dict(sweep.grid.get("env_options", {}))
+        for force in request.forces:  # every game the schedule will make, made once here
+            try:
+                make(sweep.env_id, **env_options, max_force=force, max_steps=request.max_steps)
+            except ValueError as error:
+                raise GridError(f"--forces: {error}") from None
         chosen = [a for a in agents if not request.settings or a.setting in request.settings]
         matches = sched.disturbance(name, chosen, request.forces, request.games, request.max_steps)
     else:
@@ -228,25 +235,17 @@ def run_tournament(
 ) -> TournamentOutcome:
     engine = open_store(request.db_url)
     start = time.perf_counter()
-    with Session(engine) as session, session.begin():
+    with Session(engine) as session:
         sweep, matches, files = plan(request, session)
         name = tournament_name(request)
         tournament = session.scalar(select(Tournament).where(Tournament.name == name))
-        if tournament is None:
-            tournament = Tournament(
-                sweep_id=sweep.id,
-                name=name,
-                kind=request.kind,
-                config=request.identity(),
-                env_id=sweep.env_id,
-                games_expected=len(matches),
-                command=request.command,
-            )
-            session.add(tournament)
-            session.flush()
-        tournament_id, env_id = tournament.id, sweep.env_id
+        # The tournament's row is written with its first games, so a tournament that
+        # never got to play (Ray would not start, a file was bad) leaves nothing behind.
+        tournament_id = tournament.id if tournament is not None else None
+        sweep_id, env_id = sweep.id, sweep.env_id
         env_options = dict(sweep.grid.get("env_options", {}))
-        stored = stored_keys(session, tournament_id)
+        stored = stored_keys(session, tournament_id) if tournament_id is not None else set()
+    trajectory_dir = f"tournaments/{name.replace('/', '-')}"
     todo = [c for c in chunks(matches) if any(m.key not in stored for m in c)]
     skipped = len(matches) - sum(len(c) for c in todo)
     jobs = []
@@ -259,7 +258,7 @@ def run_tournament(
                 "matches": chunk,
                 "record": _record_flags(chunk, request.trajectories),
                 "root": str(request.root),
-                "trajectory_dir": f"tournaments/{tournament_id}",
+                "trajectory_dir": trajectory_dir,
                 "device": request.device,
                 "files": {k: v for k, v in files.items() if k in labels},
             }
@@ -268,7 +267,21 @@ def run_tournament(
         progress.begin(total=len(matches), done=skipped)
 
     def store(rows: list[dict[str, Any]]) -> None:
+        nonlocal tournament_id
         with Session(engine) as session, session.begin():
+            if tournament_id is None:
+                tournament = Tournament(
+                    sweep_id=sweep_id,
+                    name=name,
+                    kind=request.kind,
+                    config=request.identity(),
+                    env_id=env_id,
+                    games_expected=len(matches),
+                    command=request.command,
+                )
+                session.add(tournament)
+                session.flush()
+                tournament_id = tournament.id
             have = stored_keys(session, tournament_id)
             for row in rows:
                 if (row["p0"], row["p1"], row["game_index"]) in have:
@@ -286,6 +299,8 @@ def run_tournament(
     if progress is not None:
         progress.end()
     engine.dispose()
+    if tournament_id is None:  # nothing was left to play and nothing stored: an empty plan
+        tournament_id = -1
     return TournamentOutcome(
         tournament_id,
         name,
@@ -346,5 +361,36 @@ def tournament_table(url: str) -> list[dict[str, Any]]:
                     "created": t.created.isoformat(),
                 }
             )
+    engine.dispose()
+    return rows
+
+
+def game_table(url: str, tournament_id: int) -> list[dict[str, Any]]:
+    """The games of one tournament, in the order they were stored."""
+    engine = open_store(url, create=False)
+    with Session(engine) as session:
+        if session.get(Tournament, tournament_id) is None:
+            known = (
+                ", ".join(map(str, session.scalars(select(Tournament.id).order_by(Tournament.id))))
+                or "none"
+            )
+            raise GridError(f"no tournament {tournament_id} (tournaments: {known})")
+        rows = [
+            {
+                "id": g.id,
+                "p0": g.p0,
+                "p1": g.p1,
+                "setting": g.setting,
+                "game_index": g.game_index,
+                "seed": g.seed,
+                "score": g.score,
+                "length": g.length,
+                "outcome": g.outcome,
+                "trajectory": g.trajectory,
+            }
+            for g in session.scalars(
+                select(Game).where(Game.tournament_id == tournament_id).order_by(Game.id)
+            )
+        ]
     engine.dispose()
     return rows
