@@ -131,7 +131,7 @@ def sweep(
     continue from their last checkpoint, failed runs are retried. Every stored metric
     is mirrored to TensorBoard: tensorboard --logdir ROOT/tensorboard.
 
-    Example: platform sweep cartpoles --seeds 2 --steps 2000 --set hidden=32,32 --no-ray
+    Example: platform sweep cartpoles --seeds 2 --steps 2000 --set hidden=32,32 --no-ray --name quick
     """
     from stackarena.platform.cli import UsageError
     from stackarena.platform.sweep import SweepRequest, run_sweep

@@ -27,6 +27,9 @@ Trajectories = Annotated[
 Settings = Annotated[
     list[str] | None, typer.Option("--setting", help="Only these settings (repeatable).")
 ]
+NoRay = Annotated[
+    bool, typer.Option("--no-ray", help="Play in this process, one chunk after another (no Ray).")
+]
 
 
 def register(app: typer.Typer) -> None:
@@ -35,9 +38,10 @@ def register(app: typer.Typer) -> None:
     app.command("replay")(replay)
 
 
-def _run(kind: str, sweep: str, root: Path, db: str | None, **options) -> None:
+def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **options) -> None:
     from stackarena.platform.cli import UsageError
     from stackarena.platform.progress import CountProgress
+    from stackarena.platform.ray_session import RayStartError, check_address
     from stackarena.tournaments.run import TournamentRequest, parse_trajectories, run_tournament
 
     try:
@@ -45,6 +49,8 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, **options) -> None:
             raise GridError(f"--workers must be ≥ 1, got {options['workers']}")
         options["trajectories"] = parse_trajectories(options["trajectories"])
         url = _existing_store(root, db)
+        if not no_ray:
+            check_address(options["address"])
         request = TournamentRequest(
             sweep=sweep,
             kind=kind,
@@ -53,8 +59,8 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, **options) -> None:
             command=shlex.join(["platform", *sys.argv[1:]]),
             **options,
         )
-        outcome = run_tournament(request, CountProgress())
-    except (GridError, StoreError) as error:
+        outcome = run_tournament(request, CountProgress(), use_ray=not no_ray)
+    except (GridError, StoreError, RayStartError) as error:
         raise UsageError(str(error)) from None
     typer.echo(
         f"tournament {outcome.tournament_id} ({outcome.name}): {outcome.played} games "
@@ -71,6 +77,7 @@ def round_robin(
     trajectories: Trajectories = "1",
     workers: Workers = 2,
     address: Address = None,
+    no_ray: NoRay = False,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -81,6 +88,7 @@ def round_robin(
         sweep,
         root,
         db,
+        no_ray,
         games=games,
         settings=tuple(setting or ()),
         trajectories=trajectories,
@@ -99,6 +107,7 @@ def heuristic(
     trajectories: Trajectories = "1",
     workers: Workers = 2,
     address: Address = None,
+    no_ray: NoRay = False,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -108,6 +117,7 @@ def heuristic(
         sweep,
         root,
         db,
+        no_ray,
         games=games,
         opponent=opponent,
         role=role,
@@ -128,6 +138,7 @@ def disturbance(
     trajectories: Trajectories = "none",
     workers: Workers = 2,
     address: Address = None,
+    no_ray: NoRay = False,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -145,6 +156,7 @@ def disturbance(
         sweep,
         root,
         db,
+        no_ray,
         games=trials,
         forces=strengths,
         max_steps=max_steps,
@@ -162,6 +174,7 @@ def cross_setting(
     trajectories: Trajectories = "1",
     workers: Workers = 2,
     address: Address = None,
+    no_ray: NoRay = False,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -171,6 +184,7 @@ def cross_setting(
         sweep,
         root,
         db,
+        no_ray,
         games=games,
         trajectories=trajectories,
         workers=workers,

@@ -102,7 +102,7 @@ def u_test(
         )  # fmt: skip
     method = scipy_method(x, y)
     note = ""
-    if method == "asymptotic" and math.comb(n + m, n) <= EXACT_PERMUTATIONS:
+    if method == "asymptotic" and min(n, m) >= 2 and math.comb(n + m, n) <= EXACT_PERMUTATIONS:
         result = stats.mannwhitneyu(
             x, y, alternative="two-sided", method=stats.PermutationMethod(n_resamples=np.inf)
         )

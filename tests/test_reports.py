@@ -73,7 +73,7 @@ def test_u_table_numbers_equal_scipy_on_the_stored_rows(reported: Path) -> None:
 
 def test_headline_comes_first_and_judges_per_seed(reported: Path) -> None:
     _, sections = sections_of(reported)
-    assert [s.title for s in sections][0] == "Headline"
+    assert sections[0].title == "Headline"
     assert sections[-1].title == "Provenance"
     (caption, table, _) = sections[0].tables[0]
     (row,) = table.to_dict("records")

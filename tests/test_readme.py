@@ -1,0 +1,135 @@
+"""Every `platform` line of the README and of the commands' help examples runs.
+
+The lines run in the README's order, through the real CLI in a subprocess, on a store
+that holds a tiny sweep named `demo` (what `make demo` makes, at test size). Lines that
+would train or play for long run with tiny overrides (fewer steps, seeds and games;
+small networks; in-process instead of Ray); lines marked `# refused` must exit 2 with
+exactly one line on stderr and change nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+TINY_SET = {
+    "hidden": "16,16",
+    "warmup_steps": "50",
+    "update_after": "50",
+    "batch_size": "16",
+    "buffer_size": "5000",
+    "log_every": "100",
+    "checkpoint_every": "300",
+    "rollout_steps": "150",
+    "pi_iters": "5",
+    "v_iters": "5",
+}
+TINY_VALUES = {"--steps": "300", "--seeds": "1", "--games": "2", "--trials": "2",
+               "--max-steps": "40", "--rounds": "1"}  # fmt: skip
+PPO_ONLY = {"rollout_steps", "pi_iters", "v_iters"}
+
+
+def readme_lines() -> list[str]:
+    """The `platform` lines of the README's bash blocks, in order."""
+    lines, inside = [], False
+    for line in README.read_text().splitlines():
+        if line.startswith("```"):
+            inside = line.strip() == "```bash" and not inside
+            continue
+        if inside and line.strip().startswith("platform "):
+            lines.append(line.strip())
+    return lines
+
+
+def help_examples() -> list[str]:
+    """Each command's `Example: platform ...` lines, from its help text."""
+    from stackarena.platform.cli import _register, app
+
+    _register()
+    docs = [c.callback.__doc__ or "" for c in app.registered_commands]
+    for group in app.registered_groups:
+        docs += [c.callback.__doc__ or "" for c in group.typer_instance.registered_commands]
+    return [m.group(1).strip() for d in docs for m in re.finditer(r"Example: (platform .+)", d)]
+
+
+def tiny(argv: list[str]) -> list[str]:
+    """The same command at test size."""
+    command = argv[1] if len(argv) > 1 else ""
+    trains = command in ("sweep", "pretrain") and "--dry-run" not in argv
+    plays = command == "tournament" or command == "demo"
+    out = list(argv)
+    if trains or plays:
+        for i, word in enumerate(out[:-1]):
+            if word in TINY_VALUES:
+                out[i + 1] = TINY_VALUES[word]
+    if trains:
+        if command == "sweep" and "--steps" not in out:
+            out += ["--steps", "300"]
+        if command == "sweep" and "--seeds" not in out:
+            out += ["--seeds", "1"]
+        given = {out[i + 1].split("=")[0] for i, w in enumerate(out[:-1]) if w == "--set"}
+        algos = out[out.index("--algo") + 1] if "--algo" in out else "maddpg"
+        for key, value in TINY_SET.items():
+            if key in given or (key in PPO_ONLY and "ppo" not in algos):
+                continue
+            out += ["--set", f"{key}={value}"]
+        if command == "sweep" and "--no-ray" not in out:
+            out.append("--no-ray")
+    if command == "tournament" and argv[2] != "list" and "--no-ray" not in out:
+        out.append("--no-ray")
+    return out
+
+
+def with_root(argv: list[str], root: Path) -> list[str]:
+    if argv[1:2] in (["--help"], ["demo"]) or "--help" in argv:
+        return argv
+    return [*argv, "--root", str(root)]
+
+
+def tree_digest(root: Path) -> str:
+    """The file tree and every file's bytes, for 'nothing written'."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        digest.update(str(path.relative_to(root)).encode())
+        if path.suffix not in (".db-wal", ".db-shm"):
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+@pytest.mark.slow
+def test_every_documented_command_line_runs(tmp_path: Path) -> None:
+    root = tmp_path / "arena"
+    make_demo = (
+        "platform sweep cartpoles --name demo --lambda 1 --seeds 2 --steps 300 --no-ray "
+        + " ".join(f"--set {k}={v}" for k, v in TINY_SET.items() if k not in PPO_ONLY)
+    )
+    lines = [make_demo, *readme_lines(), *help_examples()]
+    assert len(lines) > 40 and len(help_examples()) >= 3
+    failures = []
+    for line in lines:
+        text, _, comment = line.partition("#")
+        refused = comment.strip().startswith("refused")
+        argv = with_root(tiny(shlex.split(text)), root)
+        before = tree_digest(root) if refused else None
+        done = subprocess.run(
+            [*PLATFORM, *argv[1:]], capture_output=True, text=True, cwd=tmp_path, timeout=600
+        )
+        stderr = [s for s in done.stderr.splitlines() if s.strip()]
+        if refused:
+            ok = done.returncode == 2 and len(stderr) == 1 and tree_digest(root) == before
+        else:
+            ok = done.returncode == 0
+        if not ok:
+            failures.append(f"{line}\n  → exit {done.returncode}: {done.stderr.strip()[-800:]}")
+    (tmp_path / "failures.txt").write_text("\n".join(failures))
+    assert not failures, "\n".join(failures)
+    assert (tmp_path / "game.mp4").stat().st_size > 1000
+    assert (tmp_path / "runs.parquet").exists() and (root / "reports" / "report-demo.pdf").exists()
