@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import io
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from stackarena.agents.failpoints import failpoint
 
 FORMAT = 1
 
@@ -17,21 +21,35 @@ class CorruptCheckpointError(ValueError):
     pass
 
 
+class NoSpaceError(OSError):
+    """The disk filled up while a checkpoint was written (nothing was replaced)."""
+
+
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> str:
-    """Write `payload` to `path` (temp file, fsync, os.replace); return its sha256."""
+    """Write `payload` to `path` (serialized in memory, then temp file, fsync,
+    os.replace); return its sha256. A full disk is a `NoSpaceError` that says so, and
+    leaves any older file at `path` as it was."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    buffer = io.BytesIO()
+    torch.save({"format": FORMAT, **payload}, buffer)
+    data = buffer.getbuffer()
+    tmp: str | None = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as f:
-            torch.save({"format": FORMAT, **payload}, f)
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        failpoint("checkpoint:written")  # the temp file is whole, the old file still there
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as error:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(error, OSError) and error.errno == errno.ENOSPC:
+            raise NoSpaceError(errno.ENOSPC, f"no space left on device writing {path}") from None
         raise
-    return sha256_file(path)
+    return hashlib.sha256(data).hexdigest()
 
 
 def load_checkpoint(path: str | Path, sha256: str | None = None) -> dict[str, Any]:

@@ -5,9 +5,18 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any
 
 PPO_ALGORITHMS = ("ppo", "st-ppo")
+# The activations `agents.networks` builds (kept here so that checking a config imports
+# no torch; a test holds the two lists equal).
+ACTIVATION_NAMES = ("silu", "tanh", "elu", "softplus", "relu")
+
+
+def _check_activation(name: str, value: object) -> None:
+    if value not in ACTIVATION_NAMES:
+        raise ValueError(f"{name} must be one of {', '.join(ACTIVATION_NAMES)}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -49,6 +58,9 @@ class PPOConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+        _check_activation("activation", self.activation)
+        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
 
     @property
     def stackelberg(self) -> bool:
@@ -155,6 +167,10 @@ def check_config(c: MADDPGConfig) -> None:
         raise ValueError("tau must lie in (0, 1] and gamma in [0, 1]")
     if not c.hidden or any(not isinstance(h, int) or h < 1 for h in c.hidden):
         raise ValueError(f"hidden must be positive layer sizes, got {c.hidden!r}")
+    _check_activation("activation", c.activation)
+    _check_activation("critic_activation", c.critic_activation)
+    if c.init and (Path(c.init).is_absolute() or ".." in Path(c.init).parts):
+        raise ValueError(f"init must be a file under the run root, got {c.init!r}")
 
 
 ALGORITHMS = MADDPG_ALGORITHMS + PPO_ALGORITHMS

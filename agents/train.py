@@ -33,9 +33,10 @@ from stackarena.agents.ppo import PPO, PPOConfig, gae
 from stackarena.agents.replay import ReplayBuffer
 
 MetricsCallback = Callable[[int, dict[str, float]], None]
-# Called after each checkpoint; may return the oldest step whose state must be kept
-# (e.g. the last one a store has recorded); None keeps the last KEEP_STATES states.
-CheckpointCallback = Callable[[int, Path, str], "int | None"]
+# Called after each checkpoint with (step, actors file, its sha256, the state file's
+# sha256); may return the oldest step whose state must be kept (e.g. the last one a
+# store has recorded); None keeps the last KEEP_STATES states.
+CheckpointCallback = Callable[[int, Path, str, str], "int | None"]
 KEEP_STATES = 2
 
 
@@ -119,7 +120,7 @@ def _write_checkpoint(
             "learner": {"actors": [a.state_dict() for a in learner.actors]},
         },
     )
-    save_checkpoint(
+    state_sha = save_checkpoint(
         run_dir / f"state-{step:09d}.pt",
         {
             "step": step,
@@ -129,7 +130,11 @@ def _write_checkpoint(
             **resume_state,
         },
     )
-    keep = on_checkpoint(step, run_dir / actors_file, sha) if on_checkpoint is not None else None
+    keep = (
+        on_checkpoint(step, run_dir / actors_file, sha, state_sha)
+        if on_checkpoint is not None
+        else None
+    )
     _prune_states(run_dir, keep)
     return run_dir / actors_file
 
@@ -143,11 +148,17 @@ def train(
     on_checkpoint: CheckpointCallback | None = None,
     resume: int | str | None = "latest",
     init_root: Path | None = None,
+    resume_sha256: str | None = None,
+    checkpoint_seconds: float | None = None,
 ) -> TrainResult:
     """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps.
 
     A fresh MADDPG run with `config.init` starts both actors from that stored file
-    (a path under `init_root`, the run root)."""
+    (a path under `init_root`, the run root). `resume_sha256` is the state file's
+    expected hash (a mismatch raises CorruptCheckpointError). `checkpoint_seconds` also
+    checkpoints whenever that much wall time has passed since the last checkpoint; a run
+    resumed from any checkpoint continues with the same numbers, so this changes which
+    steps are checkpointed, never the results."""
     if isinstance(config, PPOConfig):
         return train_ppo(
             config,
@@ -156,6 +167,8 @@ def train(
             on_metrics=on_metrics,
             on_checkpoint=on_checkpoint,
             resume=resume,
+            resume_sha256=resume_sha256,
+            checkpoint_seconds=checkpoint_seconds,
         )
     c = config
     spec = GameSpec.from_env(env)
@@ -172,11 +185,15 @@ def train(
     step, episodes = 0, 0
     episode_return, episode_length = 0.0, 0
     last_checkpoint: Path | None = None
+    sums: dict[str, float] = defaultdict(float)  # the averaged update metrics so far
+    count = 0
     state_path = _state_to_resume(run_dir, resume)
     if state_path is not None:
-        saved = load_checkpoint(state_path)
+        saved = load_checkpoint(state_path, resume_sha256)
         learner.load_state_dict(saved["learner"])
         buffer.load_state_dict(saved["buffer"])
+        sums.update(saved.get("metric_sums", {}))
+        count = int(saved.get("metric_count", 0))
         explore_rng.bit_generator.state = saved["rng"]["explore"]
         replay_rng.bit_generator.state = saved["rng"]["replay"]
         torch.set_rng_state(saved["rng"]["torch"])
@@ -210,14 +227,15 @@ def train(
                     "torch": torch.get_rng_state(),
                 },
                 "env": env.snapshot(),
+                "metric_sums": dict(sums),
+                "metric_count": count,
             },
             on_checkpoint,
         )
 
-    sums: dict[str, float] = defaultdict(float)
-    count = 0
     final: dict[str, float] = {}
     start = time.perf_counter()
+    last_save = start
     start_step = step
     device = learner.device
     state = env.state()
@@ -272,8 +290,12 @@ def train(
             final.update(logged)
             sums.clear()
             count = 0
-        if (c.checkpoint_every and step % c.checkpoint_every == 0) or step == c.steps:
+        due = bool(c.checkpoint_every) and step % c.checkpoint_every == 0
+        if not due and checkpoint_seconds is not None and step % 100 == 0:
+            due = time.perf_counter() - last_save >= checkpoint_seconds
+        if due or step == c.steps:
             checkpoint()
+            last_save = time.perf_counter()
     return TrainResult(step, episodes, time.perf_counter() - start, last_checkpoint, final)
 
 
@@ -285,8 +307,11 @@ def train_ppo(
     on_metrics: MetricsCallback | None = None,
     on_checkpoint: CheckpointCallback | None = None,
     resume: int | str | None = "latest",
+    resume_sha256: str | None = None,
+    checkpoint_seconds: float | None = None,
 ) -> TrainResult:
-    """PPO / ST-PPO on a two-player game: checkpoints (same files as MADDPG's) at epoch ends."""
+    """PPO / ST-PPO on a two-player game: checkpoints (same files as MADDPG's) at epoch
+    ends, every `checkpoint_every` steps and after `checkpoint_seconds` of wall time."""
     c = config
     spec = GameSpec.from_env(env)
     _, _, env_seed = seed_everything(c.seed)
@@ -300,7 +325,7 @@ def train_ppo(
     last_checkpoint: Path | None = None
     state_path = _state_to_resume(run_dir, resume)
     if state_path is not None:
-        saved = load_checkpoint(state_path)
+        saved = load_checkpoint(state_path, resume_sha256)
         learner.load_state_dict(saved["learner"])
         sampler.set_state(saved["rng"]["sampler"])
         torch.set_rng_state(saved["rng"]["torch"])
@@ -320,6 +345,7 @@ def train_ppo(
         (step // c.checkpoint_every + 1) * c.checkpoint_every if c.checkpoint_every else None
     )
     device = learner.device
+    last_save = time.perf_counter()
     while step < c.steps:
         n = min(c.rollout_steps, c.steps - step)
         rows: list[list[tuple]] = [[], []]  # per player: (obs, act, logp, value, reward)
@@ -376,9 +402,13 @@ def train_ppo(
         logged["perf/steps_per_s"] = (step - start_step) / max(time.perf_counter() - start, 1e-9)
         emit(step, logged)
         final.update(logged)
+        late = checkpoint_seconds is not None and (
+            time.perf_counter() - last_save >= checkpoint_seconds
+        )
         if run_dir is not None and (
-            step >= c.steps or (next_checkpoint and step >= next_checkpoint)
+            step >= c.steps or (next_checkpoint and step >= next_checkpoint) or late
         ):
+            last_save = time.perf_counter()
             last_checkpoint = _write_checkpoint(
                 run_dir,
                 step,

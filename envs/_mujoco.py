@@ -9,6 +9,7 @@ PettingZoo contract, seeding, action validation) lives here once.
 from __future__ import annotations
 
 import math
+import os
 from importlib import resources
 from typing import Any, ClassVar
 
@@ -149,6 +150,15 @@ class MujocoParallelEnv(ParallelEnv):
             self._viewer.sync()
             return None
         if self._renderer is None:
+            from mujoco import gl_context
+
+            backend = gl_context.GLContext.__module__.rsplit(".", 1)[-1]
+            if backend == "glfw" and not os.environ.get("DISPLAY"):
+                raise RuntimeError(
+                    "no display for MuJoCo's GLFW renderer: set MUJOCO_GL=egl (or osmesa) "
+                    "before mujoco is first imported (stackarena.envs does so when imported "
+                    "first)"
+                )
             self._renderer = mujoco.Renderer(self.model, self.height, self.width)
             self._camera = mujoco.MjvCamera()
             mujoco.mjv_defaultFreeCamera(self.model, self._camera)

@@ -43,7 +43,13 @@ def root(
     """StackArena: Stackelberg learning for competitive multi-agent RL."""
 
 
+_registered: list[bool] = []
+
+
 def _register() -> None:
+    if _registered:  # main() may run many times in one process (the tests do)
+        return
+    _registered.append(True)
     from stackarena.platform import cli_demo, cli_report, cli_sweep, cli_tournament
 
     cli_demo.register(app)
@@ -54,10 +60,27 @@ def _register() -> None:
 
 def main(argv: list[str] | None = None) -> None:
     _register()
+    try:  # Typer ≥ 0.24 carries its own copy of Click
+        from typer._click import exceptions as click_errors
+    except ImportError:  # pragma: no cover - older Typer on the real Click
+        from click import exceptions as click_errors  # type: ignore[no-redef]
+
+    from stackarena.agents.checkpoint import NoSpaceError
     from stackarena.platform.ray_session import RayStartError
 
     try:
-        app(args=argv, standalone_mode=True)
+        code = app(args=argv, standalone_mode=False)
     except (UsageError, RayStartError) as error:
         typer.echo(f"error: {error}", err=True)
         sys.exit(2)
+    except click_errors.UsageError as error:  # a mistyped command line: one line, not Click's box
+        where = f"{error.ctx.command_path}: " if error.ctx is not None else ""
+        typer.echo(f"error: {where}{error.format_message()}", err=True)
+        sys.exit(2)
+    except typer.Abort:
+        typer.echo("error: interrupted", err=True)
+        sys.exit(130)
+    except NoSpaceError as error:
+        typer.echo(f"error: {error.strerror}; free some space and rerun to resume", err=True)
+        sys.exit(1)
+    sys.exit(code if isinstance(code, int) else 0)

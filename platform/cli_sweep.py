@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shlex
@@ -82,10 +83,29 @@ def _existing_store(root: Path, db: str | None) -> str:
 
 
 def resolve_store(root: Path, db: str | None) -> str:
+    """The store's URL, once the root can be written and the database reached."""
     check_root(root)
     url = db or default_url(root)
-    check_url(url)
+    check_url(url, must_exist=db is not None)
+    probe_root(root)
     return url
+
+
+def probe_root(root: Path) -> None:
+    """Make the root and write a file in it (then remove it): a root that cannot hold a
+    run's files is refused here, in one line, before the store is touched."""
+    import tempfile
+
+    made = not root.exists()
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=root):
+            pass
+    except OSError as error:
+        if made:
+            with contextlib.suppress(OSError):
+                root.rmdir()
+        raise GridError(f"--root {root}: cannot write there ({error.strerror or error})") from None
 
 
 def sweep(
@@ -124,6 +144,13 @@ def sweep(
         bool,
         typer.Option("--no-ray", help="Train in this process, one run after another (no Ray)."),
     ] = False,
+    checkpoint_minutes: Annotated[
+        float,
+        typer.Option(
+            help="Also checkpoint a run after this many minutes of wall time (0: only every "
+            "checkpoint_every steps); bounds the work a crash can lose, never the results."
+        ),
+    ] = 5.0,
 ) -> None:
     """Train seeded agent pairs for MADDPG and each ST-MADDPG leader × λ on Ray.
 
@@ -131,7 +158,7 @@ def sweep(
     continue from their last checkpoint, failed runs are retried. Every stored metric
     is mirrored to TensorBoard: tensorboard --logdir ROOT/tensorboard.
 
-    Example: platform sweep cartpoles --seeds 2 --steps 2000 --set hidden=32,32 --no-ray --name quick
+    Example: platform sweep cartpoles --seeds 2 --steps 2000 --no-ray --name quick
     """
     from stackarena.platform.cli import UsageError
     from stackarena.platform.sweep import SweepRequest, run_sweep
@@ -146,13 +173,15 @@ def sweep(
         if any(x not in (0, 1) for x in leaders):
             raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")
         default_lams = ",".join(f"{x:g}" for x in SWEEP_LAMBDAS.get(env_spec.id, (1.0,)))
-        lams = tuple(parse_number_list(lambdas or default_lams, "--lambda"))
+        lams = tuple(parse_number_list(default_lams if lambdas is None else lambdas, "--lambda"))
         if seeds < 1:
             raise GridError(f"--seeds must be ≥ 1, got {seeds}")
         if steps < 1:
             raise GridError(f"--steps must be ≥ 1, got {steps}")
         if workers < 1:
             raise GridError(f"--workers must be ≥ 1, got {workers}")
+        if not checkpoint_minutes >= 0 or checkpoint_minutes == float("inf"):
+            raise GridError(f"--checkpoint-minutes must be ≥ 0, got {checkpoint_minutes}")
         check_device(device)
         overrides = parse_overrides(set_ or [], algos)
         options = parse_env_options(env_option or [])
@@ -181,8 +210,22 @@ def sweep(
     except (GridError, StoreError, UnknownEnvError, RayStartError) as error:
         raise UsageError(str(error)) from None
 
+    try:
+        check_grid(url, sweep_name, grid)
+    except (GridError, StoreError) as error:
+        raise UsageError(str(error)) from None
     command = shlex.join(["platform", *sys.argv[1:]])
-    request = SweepRequest(grid, sweep_name, root, url, workers, address, device, command)
+    request = SweepRequest(
+        grid,
+        sweep_name,
+        root,
+        url,
+        workers,
+        address,
+        device,
+        command,
+        checkpoint_seconds=checkpoint_minutes * 60 if checkpoint_minutes > 0 else None,
+    )
     typer.echo(
         f"sweep {sweep_name}: {len(specs)} runs ({len(grid.settings())} settings × "
         f"{seeds} seeds) on {env_spec.id}, store {url}",
@@ -200,6 +243,31 @@ def sweep(
         typer.echo(f"  run {key[:12]} failed: {reason}", err=True)
     if outcome.failed:
         raise typer.Exit(1)
+
+
+def check_grid(url: str, name: str, grid: Grid) -> None:
+    """Refuse a sweep name that the store holds with another grid, or that another
+    driver is running (reading only)."""
+    from sqlalchemy import inspect, select
+    from sqlalchemy.orm import Session
+
+    from stackarena.platform.lease import check_free
+    from stackarena.platform.store import Sweep, open_store
+    from stackarena.platform.sweep import grid_conflict
+
+    try:
+        engine = open_store(url, create=False)
+    except StoreError:
+        return  # a new store: no sweep yet
+    try:
+        with Session(engine) as session:
+            stored = session.scalar(select(Sweep.grid).where(Sweep.name == name))
+        if "leases" in inspect(engine).get_table_names():
+            check_free(engine, f"sweep:{name}", f"sweep {name!r}")
+    finally:
+        engine.dispose()
+    if stored is not None and stored != grid.to_json():
+        raise GridError(grid_conflict(name, stored))
 
 
 def print_grid(name: str, grid: Grid, specs: list) -> None:

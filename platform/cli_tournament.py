@@ -62,11 +62,21 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **opti
         outcome = run_tournament(request, CountProgress(), use_ray=not no_ray)
     except (GridError, StoreError, RayStartError) as error:
         raise UsageError(str(error)) from None
+    if outcome.unfinished_runs:
+        typer.echo(
+            f"note: {outcome.unfinished_runs} runs of sweep {sweep!r} are not done; this "
+            "tournament covers the finished ones (rerun it once they are for one that covers all)",
+            err=True,
+        )
     typer.echo(
         f"tournament {outcome.tournament_id} ({outcome.name}): {outcome.played} games "
         f"played, {outcome.skipped} already stored, {outcome.expected} in all, "
         f"{outcome.seconds:.1f}s"
     )
+    for problem in outcome.problems:
+        typer.echo(f"error: {problem}", err=True)
+    if outcome.problems:
+        raise typer.Exit(1)
 
 
 @tournament_app.command("round-robin")

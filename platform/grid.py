@@ -24,8 +24,18 @@ from stackarena.agents.config import (
     default_config,
 )
 
-# Fields the grid itself sets; `--set` may change every other config field.
-MANAGED = {"algo", "leader", "lam", "seed", "device", "env_options", "steps"}
+# Fields the grid itself sets (or `--init` does); `--set` may change every other field.
+MANAGED = {
+    "algo",
+    "leader",
+    "lam",
+    "seed",
+    "device",
+    "env_options",
+    "steps",
+    "init",
+    "init_sha256",
+}
 _NUMBER = re.compile(r"[0-9]+(\.[0-9]*)?([eE][+-]?[0-9]+)?|\.[0-9]+([eE][+-]?[0-9]+)?")
 
 
@@ -77,6 +87,10 @@ def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, 
     settable = set().union(*fields_of.values()) - MANAGED if algos else CONFIG_FIELDS - MANAGED
     out: dict[str, Any] = {}
     for key, raw in parse_assignments(pairs, "--set").items():
+        if key in ("init", "init_sha256"):
+            raise GridError(
+                "--set init: a starting pair is chosen with --init NAME (a pre-training)"
+            )
         if key in CONFIG_FIELDS and key not in MANAGED and key not in settable:
             raise GridError(
                 f"--set: {key!r} does not apply to {', '.join(algos)}; settable: "
@@ -87,7 +101,25 @@ def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, 
         if not raw:
             raise GridError(f"--set {key}: empty value")
         out[key] = _coerce(key, raw, types[key])
+    _check_values(out, algos)
     return out
+
+
+def _check_values(values: dict[str, Any], algos: tuple[str, ...]) -> None:
+    """Each value as its config checks it (choices, ranges), before anything is written."""
+    for algo in algos or ("maddpg", "ppo"):
+        cls = config_class(algo)
+        own = {f.name for f in dataclasses.fields(cls)}
+        for key, value in values.items():
+            if key not in own:
+                continue
+            fields: dict[str, Any] = {"algo": algo, key: value}
+            if algo.startswith("st-"):
+                fields["leader"] = 0
+            try:
+                cls(**fields)
+            except ValueError as error:
+                raise GridError(f"--set {key}={value}: {error}") from None
 
 
 def _coerce(key: str, raw: str, kind: Any) -> Any:

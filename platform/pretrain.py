@@ -15,11 +15,13 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from stackarena.agents.config import default_config
 from stackarena.envs import make
 from stackarena.platform.grid import GridError, RunSpec, Setting, derive_seed
+from stackarena.platform.lease import lease
 from stackarena.platform.progress import Progress
 from stackarena.platform.store import Checkpoint, Run, Sweep, open_store
 from stackarena.platform.sweep import Driver, execute_run, register_sweep, run_dir_of
@@ -103,6 +105,16 @@ def run_pretrain(request: PretrainRequest, progress: Progress | None = None) -> 
     specs = stage_specs(request)
     request.root.mkdir(parents=True, exist_ok=True)
     engine = open_store(request.db_url)
+    try:
+        with lease(engine, f"sweep:{request.name}", f"pre-training {request.name!r}"):
+            return _drive_pretrain(request, engine, specs, progress)
+    finally:
+        engine.dispose()
+
+
+def _drive_pretrain(
+    request: PretrainRequest, engine: Engine, specs: list[RunSpec], progress: Progress | None
+) -> tuple[str, str]:
     from stackarena.platform.sweep import SweepRequest
 
     as_sweep = SweepRequest(
@@ -129,7 +141,7 @@ def run_pretrain(request: PretrainRequest, progress: Progress | None = None) -> 
                 previous_sha = _last_checkpoint(session, run.id)[1]
                 progress.finish(spec.key, ok=True)
                 continue
-            job = driver.start(run)
+            job = driver.start(run, run_dir_of(request.root, request.name, spec.key))
         if getattr(spec.config, "init", ""):
             job["config"] = {**job["config"], "init_sha256": previous_sha}
         job["run_dir"] = str(run_dir_of(request.root, request.name, spec.key))
@@ -149,7 +161,6 @@ def run_pretrain(request: PretrainRequest, progress: Progress | None = None) -> 
         assert last_run is not None
         path, sha = _last_checkpoint(session, last_run.id)
     progress.end()
-    engine.dispose()
     return path, sha
 
 

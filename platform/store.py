@@ -31,7 +31,9 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
-SCHEMA_VERSION = 2  # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games
+# 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
+# 3: + checkpoints.state_sha256, leases
+SCHEMA_VERSION = 3
 
 
 def utcnow() -> dt.datetime:
@@ -92,6 +94,7 @@ class Checkpoint(Base):
     step: Mapped[int]
     path: Mapped[str] = mapped_column(Text)  # relative to the run root
     sha256: Mapped[str] = mapped_column(String(64))
+    state_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)  # resumable state
     roles: Mapped[list[Any]]  # the agent of each player index in the file
 
 
@@ -142,6 +145,19 @@ class Game(Base):
     tournament: Mapped[Tournament] = relationship()
 
 
+class Lease(Base):
+    """Who drives a sweep or tournament now: one driver per resource (`sweep:<name>`,
+    `tournament:<name>`), kept alive by a heartbeat; a dead or silent owner's lease is
+    taken over."""
+
+    __tablename__ = "leases"
+    resource: Mapped[str] = mapped_column(String(250), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(250))  # host:pid:random
+    host: Mapped[str] = mapped_column(String(200))
+    pid: Mapped[int]
+    heartbeat: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+
+
 class StoreError(Exception):
     """The store cannot be opened or used (one line for the user)."""
 
@@ -177,13 +193,17 @@ def can_create_in(path: Path) -> bool:
     return existing.is_dir() and os.access(existing, os.W_OK | os.X_OK)
 
 
-def check_url(url: str) -> None:
-    """Refuse a URL that cannot be opened, before anything is written."""
+def check_url(url: str, must_exist: bool = False) -> None:
+    """Refuse a URL that cannot be opened, before anything is written. With
+    `must_exist`, a SQLite file's folder must exist already (a URL given by hand is
+    never a reason to create folders)."""
     parsed = make_url(normalize_url(url))
     if parsed.get_backend_name() == "sqlite":
         database = parsed.database
         if database and database != ":memory:":
             parent = Path(database).resolve().parent
+            if must_exist and not parent.is_dir():
+                raise StoreError(f"--db: the folder {parent} of the SQLite database does not exist")
             if not can_create_in(parent):
                 raise StoreError(f"cannot write the SQLite database under {parent}")
         return
@@ -239,7 +259,8 @@ def open_store(url: str, create: bool = True) -> Engine:
                     f"the store has schema version {version}, newer than this StackArena's "
                     f"{SCHEMA_VERSION}; upgrade StackArena"
                 )
-        Base.metadata.create_all(engine)  # new tables of this version; no column changes yet
+        Base.metadata.create_all(engine)  # new tables of this version
+        _add_missing_columns(engine)
         with Session(engine) as session, session.begin():
             info = session.get(SchemaInfo, 1)
             if info is None:
@@ -249,3 +270,17 @@ def open_store(url: str, create: bool = True) -> Engine:
     except OperationalError as error:
         raise StoreError(f"cannot open the store {parsed.render_as_string()}: {error}") from None
     return engine
+
+
+# Columns added after a table first shipped, by the schema version that added them.
+ADDED_COLUMNS = [(3, "checkpoints", "state_sha256", "VARCHAR(64)")]
+
+
+def _add_missing_columns(engine: Engine) -> None:
+    """Upgrade a store made by an earlier release: add the columns it lacks."""
+    inspector = inspect(engine)
+    for _, table, column, kind in ADDED_COLUMNS:
+        have = {c["name"] for c in inspector.get_columns(table)}
+        if column not in have:
+            with engine.begin() as connection:
+                connection.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")

@@ -21,7 +21,9 @@ from sqlalchemy import delete, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
+from stackarena.agents.failpoints import failpoint
 from stackarena.platform.grid import Grid, GridError, RunSpec, runs
+from stackarena.platform.lease import lease
 from stackarena.platform.progress import Progress
 from stackarena.platform.ray_session import ray_session
 from stackarena.platform.store import Checkpoint, Metric, Run, Sweep, open_store, utcnow
@@ -37,6 +39,7 @@ class SweepRequest:
     address: str | None = None
     device: str = "cpu"
     command: str = ""
+    checkpoint_seconds: float | None = 300.0  # also checkpoint after this much wall time
 
 
 @dataclass
@@ -80,18 +83,20 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
     last_checkpoint = [time.perf_counter()]  # wall time is stored per checkpoint
 
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
+        failpoint("train:metrics")
         pending.extend((step, name, float(value)) for name, value in metrics.items())
         now = time.monotonic()
         if now - last_progress[0] > 1.0:
             last_progress[0] = now
             report("progress", {"key": job["key"], "step": step})
 
-    def on_checkpoint(step: int, path: Path, sha256: str) -> int:
+    def on_checkpoint(step: int, path: Path, sha256: str, state_sha256: str) -> int:
         record = {
             "key": job["key"],
             "step": step,
             "path": str(path.relative_to(root)),
             "sha256": sha256,
+            "state_sha256": state_sha256,
             "metrics": list(pending),
             "roles": list(env.possible_agents),
             "seconds": time.perf_counter() - last_checkpoint[0],
@@ -111,6 +116,8 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
         on_checkpoint=on_checkpoint,
         resume=job["resume_step"],
         init_root=root,
+        resume_sha256=job.get("resume_sha256"),
+        checkpoint_seconds=job.get("checkpoint_seconds"),
     )
     return {"key": job["key"], "steps": result.steps, "seconds": result.seconds}
 
@@ -133,11 +140,7 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
         session.add(sweep)
         session.flush()
     elif sweep.grid != grid_json:
-        raise GridError(
-            f"sweep {request.name!r} exists with another grid ({describe(sweep.grid)}); rerun it "
-            f"with that grid to resume it, or give the new grid a new name with --name "
-            f"(e.g. --name {request.name}-2)"
-        )
+        raise GridError(grid_conflict(request.name, sweep.grid))
     known = {run.key for run in sweep.runs}
     for spec in specs:
         if spec.key not in known:
@@ -157,6 +160,14 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
             )
     session.flush()
     return sweep
+
+
+def grid_conflict(name: str, stored: dict[str, Any]) -> str:
+    return (
+        f"sweep {name!r} exists with another grid ({describe(stored)}); rerun it with that "
+        f"grid to resume it, or give the new grid a new name with --name (e.g. --name "
+        f"{name}-2)"
+    )
 
 
 def describe(grid: dict[str, Any]) -> str:
@@ -227,6 +238,7 @@ class Driver:
                     step=record["step"],
                     path=record["path"],
                     sha256=record["sha256"],
+                    state_sha256=record.get("state_sha256"),
                     roles=record["roles"],
                 )
             )
@@ -237,30 +249,70 @@ class Driver:
             run.seconds += float(record.get("seconds", 0.0))  # every attempt's time counts
             if self.tensorboard is not None:
                 self.tensorboard.add(record["key"], run, record["metrics"])
+        failpoint("sweep:committed")
         self.progress.step(record["key"], record["step"])
         return int(record["step"])
 
-    def start(self, run: Run) -> dict[str, Any]:
-        """Mark `run` running and return its job; drop records past its last checkpoint."""
+    def start(self, run: Run, run_dir: Path | None = None) -> dict[str, Any]:
+        """Mark `run` running and return its job; drop records past its last checkpoint.
+
+        The state file of that checkpoint is checked against its stored sha256 (when
+        `run_dir` is given): a corrupt one fails the run (CorruptStateError) and drops
+        the checkpoints from it on, so that a rerun resumes from the last good state,
+        or from the start."""
         with Session(self.engine) as session, session.begin():
             run = session.get_one(Run, run.id)
-            last = session.scalar(
-                select(Checkpoint.step)
+            self.run_ids[run.key] = run.id
+            checkpoints = session.scalars(
+                select(Checkpoint)
                 .where(Checkpoint.run_id == run.id)
                 .order_by(Checkpoint.step.desc())
-                .limit(1)
-            )
-            cutoff = last if last is not None else -1
-            session.execute(delete(Metric).where(Metric.run_id == run.id, Metric.step > cutoff))
-            run.status, run.started, run.steps_done = "running", utcnow(), max(cutoff, 0)
-            run.attempts += 1
-            self.run_ids[run.key] = run.id
-            return {
-                "key": run.key,
-                "config": run.config,
-                "resume_step": last,
-                "env_id": run.sweep.env_id,
-            }
+            ).all()
+            last = checkpoints[0] if checkpoints else None
+            corrupt: str | None = None
+            if last is not None and last.state_sha256 and run_dir is not None:
+                problem = _state_problem(run_dir, last.step, last.state_sha256)
+                if problem is not None:
+                    good = next(
+                        (
+                            c
+                            for c in checkpoints[1:]
+                            if c.state_sha256
+                            and _state_problem(run_dir, c.step, c.state_sha256) is None
+                        ),
+                        None,
+                    )
+                    keep = good.step if good is not None else -1
+                    for c in checkpoints:
+                        if c.step > keep:
+                            session.delete(c)
+                    session.execute(
+                        delete(Metric).where(Metric.run_id == run.id, Metric.step > keep)
+                    )
+                    reason = (
+                        f"{problem}; the run is marked failed and a rerun resumes it from "
+                        f"step {max(keep, 0)}"
+                        + (" (the last good state)" if good is not None else " (the start)")
+                    )
+                    run.status, run.error, run.steps_done = "failed", reason, max(keep, 0)
+                    corrupt = reason  # raised once this transaction has committed
+            if corrupt is None:
+                return self._begin(session, run, last)
+        raise CorruptStateError(corrupt)
+
+    def _begin(self, session: Session, run: Run, last: Checkpoint | None) -> dict[str, Any]:
+        """Drop metrics past the last checkpoint; the job that resumes from it."""
+        cutoff = last.step if last is not None else -1
+        session.execute(delete(Metric).where(Metric.run_id == run.id, Metric.step > cutoff))
+        run.status, run.started, run.steps_done = "running", utcnow(), max(cutoff, 0)
+        run.attempts += 1
+        return {
+            "key": run.key,
+            "config": run.config,
+            "resume_step": last.step if last is not None else None,
+            "resume_sha256": last.state_sha256 if last is not None else None,
+            "env_id": run.sweep.env_id,
+        }
 
     def finish(self, key: str, result: dict | None, error: str | None) -> None:
         with Session(self.engine) as session, session.begin():
@@ -275,6 +327,21 @@ class Driver:
         self.progress.finish(key, ok=error is None)
 
 
+class CorruptStateError(RuntimeError):
+    """A run's last stored state file does not match its sha256 (one line)."""
+
+
+def _state_problem(run_dir: Path, step: int, sha256: str) -> str | None:
+    from stackarena.agents.checkpoint import sha256_file
+
+    path = run_dir / f"state-{step:09d}.pt"
+    if not path.is_file():
+        return f"{path} is missing"
+    if sha256_file(path) != sha256:
+        return f"{path} does not match its sha256 (corrupt)"
+    return None
+
+
 def run_sweep(
     request: SweepRequest, progress: Progress | None = None, use_ray: bool = True
 ) -> SweepOutcome:
@@ -282,8 +349,25 @@ def run_sweep(
     specs = runs(request.grid, request.name, request.device)
     request.root.mkdir(parents=True, exist_ok=True)
     engine = open_store(request.db_url)
+    try:
+        with lease(engine, f"sweep:{request.name}", f"sweep {request.name!r}"):
+            return _drive_sweep(request, engine, specs, progress, use_ray)
+    finally:
+        engine.dispose()
+
+
+def _drive_sweep(
+    request: SweepRequest,
+    engine: Engine,
+    specs: list[RunSpec],
+    progress: Progress | None,
+    use_ray: bool,
+) -> SweepOutcome:
+    """The driver's loop over the runs to train, holding the sweep's lease."""
     with Session(engine) as session, session.begin():
         sweep_id = register_sweep(session, request, specs).id
+    failpoint("sweep:registered")
+    with Session(engine) as session, session.begin():
         keys = {spec.key for spec in specs}
         all_runs = session.scalars(select(Run).where(Run.sweep_id == sweep_id).order_by(Run.id))
         grid_runs = [r for r in all_runs if r.key in keys]
@@ -300,20 +384,31 @@ def run_sweep(
     driver = Driver(engine, sweep_id, progress, mirror)
     start = time.perf_counter()
 
-    def job_of(run_id: int) -> dict[str, Any]:
-        with Session(engine) as session:
-            job = driver.start(session.get_one(Run, run_id))
-        job["run_dir"] = str(run_dir_of(request.root, request.name, job["key"]))
-        job["root"] = str(request.root)
-        return job
-
     ids = [run_id for run_id, _ in todo]
     failures: dict[str, str] = {}
+    key_of = dict(todo)
+
+    def job_of(run_id: int) -> dict[str, Any] | None:
+        run_dir = run_dir_of(request.root, request.name, key_of[run_id])
+        try:
+            with Session(engine) as session:
+                job = driver.start(session.get_one(Run, run_id), run_dir)
+        except CorruptStateError as error:
+            failures[key_of[run_id]] = str(error)
+            progress.finish(key_of[run_id], ok=False)
+            return None
+        job["run_dir"] = str(run_dir)
+        job["root"] = str(request.root)
+        job["checkpoint_seconds"] = request.checkpoint_seconds
+        return job
+
     if use_ray:
         _run_on_ray(ids, job_of, driver, request, failures)
     else:
         for run_id in ids:
             job = job_of(run_id)
+            if job is None:
+                continue
             try:
                 result = execute_run(job, driver.handle)
                 driver.finish(job["key"], result, None)
@@ -322,7 +417,7 @@ def run_sweep(
                 driver.finish(job["key"], None, traceback.format_exc())
     progress.end()
     mirror.close()
-    engine.dispose()
+    failpoint("sweep:end")
     return SweepOutcome(
         sweep_id,
         len(ids) - len(failures),
@@ -340,7 +435,7 @@ def _one_line(error: BaseException) -> str:
 
 def _run_on_ray(
     ids: list[int],
-    job_of: Callable[[int], dict[str, Any]],
+    job_of: Callable[[int], dict[str, Any] | None],
     driver: Driver,
     request: SweepRequest,
     failures: dict,
@@ -358,7 +453,8 @@ def _run_on_ray(
         while waiting or running:
             while waiting and len(running) < request.workers:
                 job = job_of(waiting.pop(0))
-                running[train_task.remote(job, board)] = job
+                if job is not None:
+                    running[train_task.remote(job, board)] = job
             ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
             drain(board, driver)
             for ref in ready:

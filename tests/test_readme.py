@@ -81,7 +81,7 @@ def tiny(argv: list[str]) -> list[str]:
             if key in given or (key in PPO_ONLY and "ppo" not in algos):
                 continue
             out += ["--set", f"{key}={value}"]
-        if command == "sweep" and "--no-ray" not in out:
+        if command == "sweep" and "--no-ray" not in out and "--address" not in out:
             out.append("--no-ray")
     if command == "tournament" and argv[2] != "list" and "--no-ray" not in out:
         out.append("--no-ray")

@@ -145,9 +145,10 @@ def write_video(game: StoredGame, out: Path, fps: float | None = None) -> Path:
     if out.suffix.lower() == ".gif":
         iio.imwrite(out, frames, extension=".gif", duration=1000.0 / fps, loop=0)
     else:
-        with imageio.get_writer(
+        writer: Any = imageio.get_writer(  # the ffmpeg writer (typed as its base class)
             out, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=8, quality=7
-        ) as writer:
+        )
+        with writer:
             for frame in frames:
                 writer.append_data(frame)
     return out

@@ -11,15 +11,18 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy import func, select
+from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
+from stackarena.agents.failpoints import failpoint
 from stackarena.agents.scripted import scripted_names
 from stackarena.platform.grid import GridError
+from stackarena.platform.lease import lease
 from stackarena.platform.ray_session import ray_session
 from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
 from stackarena.tournaments import schedule as sched
@@ -68,6 +71,8 @@ class TournamentOutcome:
     played: int
     skipped: int
     seconds: float
+    problems: list[str] = field(default_factory=list)  # one line per unplayed part
+    unfinished_runs: int = 0  # runs of the sweep not done: the tournament leaves them out
 
 
 def parse_trajectories(text: str) -> str:
@@ -96,14 +101,17 @@ def trained_agents(session: Session, sweep: Sweep) -> tuple[list[sched.TrainedAg
         )
         if last is None:
             continue
-        agent = sched.TrainedAgent(last.id, run.setting, run.seed_index)
+        agent = sched.TrainedAgent(last.id, run.setting, run.seed_index, f"{run.key}@{last.step}")
         agents.append(agent)
         files[agent.ref().label] = (last.path, last.sha256)
     return agents, files
 
 
-def plan(request: TournamentRequest, session: Session) -> tuple[Sweep, list[sched.Match], dict]:
-    """Check the request against the store and return the sweep, matches and files."""
+def plan(
+    request: TournamentRequest, session: Session
+) -> tuple[Sweep, str, list[sched.Match], dict]:
+    """Check the request against the store; return the sweep, the tournament's name (its
+    parameters and the agents it covers), its matches and the agents' files."""
     if request.kind not in KINDS:
         raise GridError(f"unknown tournament kind {request.kind!r}; known: {', '.join(KINDS)}")
     if request.games < 1:
@@ -122,7 +130,10 @@ def plan(request: TournamentRequest, session: Session) -> tuple[Sweep, list[sche
                 f"--setting: {s!r} is not a finished setting of the sweep; "
                 f"known: {', '.join(known_settings)}"
             )
-    name = tournament_name(request)
+    covered = sorted(
+        a.identity for a in agents if not request.settings or a.setting in request.settings
+    )
+    name = tournament_name(request, covered)
     if request.kind == "round-robin":
         matches = sched.cross_seed_round_robin(name, agents, request.games, request.settings)
     elif request.kind == "heuristic":
@@ -160,7 +171,7 @@ def plan(request: TournamentRequest, session: Session) -> tuple[Sweep, list[sche
         matches = sched.disturbance(name, chosen, request.forces, request.games, request.max_steps)
     else:
         matches = sched.cross_setting_matrix(name, agents, request.games)
-    return sweep, matches, files
+    return sweep, name, matches, files
 
 
 def stored_keys(session: Session, tournament_id: int) -> set[tuple[str, str, int]]:
@@ -168,8 +179,11 @@ def stored_keys(session: Session, tournament_id: int) -> set[tuple[str, str, int
     return {(p0, p1, g) for p0, p1, g in session.execute(query)}
 
 
-def tournament_name(request: TournamentRequest) -> str:
-    text = json.dumps(request.identity(), sort_keys=True)
+def tournament_name(request: TournamentRequest, agents: list[str]) -> str:
+    """`<sweep>/<kind>/<hash>`: the hash covers the parameters and the checkpoints that
+    play, so a tournament's games are fixed once it exists (a sweep that finished more
+    runs since makes a new tournament, never more games than expected in an old one)."""
+    text = json.dumps({**request.identity(), "agents": agents}, sort_keys=True)
     return f"{request.sweep}/{request.kind}/{hashlib.sha256(text.encode()).hexdigest()[:10]}"
 
 
@@ -230,14 +244,43 @@ def _result_dict(r: GameResult) -> dict[str, Any]:
     }
 
 
+def check_files(root: Path, files: dict[str, tuple[str, str]]) -> dict[str, str]:
+    """{label: reason} for every actors file that is missing, does not match its sha256
+    or is no checkpoint that loads without executing code."""
+    from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
+
+    bad = {}
+    for label, (path, sha) in files.items():
+        try:
+            load_checkpoint(root / path, sha)
+        except FileNotFoundError:
+            bad[label] = f"{path}: missing"
+        except CorruptCheckpointError as error:
+            reason = "does not match its sha256" if "sha256" in str(error) else "unreadable"
+            bad[label] = f"{path}: {reason}"
+    return bad
+
+
 def run_tournament(
     request: TournamentRequest, progress: Any = None, use_ray: bool = True
 ) -> TournamentOutcome:
+    """Play the tournament's games not stored yet, holding its lease."""
     engine = open_store(request.db_url)
+    try:
+        with Session(engine) as session:
+            name = plan(request, session)[1]
+        with lease(engine, f"tournament:{name}", f"tournament {name!r}"):
+            return _drive_tournament(request, engine, progress, use_ray)
+    finally:
+        engine.dispose()
+
+
+def _drive_tournament(
+    request: TournamentRequest, engine: Engine, progress: Any, use_ray: bool
+) -> TournamentOutcome:
     start = time.perf_counter()
     with Session(engine) as session:
-        sweep, matches, files = plan(request, session)
-        name = tournament_name(request)
+        sweep, name, matches, files = plan(request, session)
         tournament = session.scalar(select(Tournament).where(Tournament.name == name))
         # The tournament's row is written with its first games, so a tournament that
         # never got to play (Ray would not start, a file was bad) leaves nothing behind.
@@ -245,9 +288,23 @@ def run_tournament(
         sweep_id, env_id = sweep.id, sweep.env_id
         env_options = dict(sweep.grid.get("env_options", {}))
         stored = stored_keys(session, tournament_id) if tournament_id is not None else set()
+        unfinished = session.scalar(
+            select(func.count(Run.id)).where(Run.sweep_id == sweep_id, Run.status != "done")
+        )
+    problems: list[str] = []
+    bad = check_files(request.root, files)
+    for label, reason in sorted(bad.items()):
+        lost = [m for m in matches if m.key not in stored and label in (m.p0.label, m.p1.label)]
+        pairings = len({(m.p0.label, m.p1_label) for m in lost})
+        problems.append(f"{label} ({reason}): {pairings} pairings, {len(lost)} games not played")
     trajectory_dir = f"tournaments/{name.replace('/', '-')}"
-    todo = [c for c in chunks(matches) if any(m.key not in stored for m in c)]
-    skipped = len(matches) - sum(len(c) for c in todo)
+    # Chunks come from the whole schedule (so they are the same on every rerun); the
+    # games of an agent whose file is bad are taken out of them, the rest played.
+    playable = [
+        [m for m in c if m.p0.label not in bad and m.p1.label not in bad] for c in chunks(matches)
+    ]
+    todo = [c for c in playable if any(m.key not in stored for m in c)]
+    skipped = sum(m.key in stored for m in matches)
     jobs = []
     for chunk in todo:
         labels = {m.p0.label for m in chunk} | {m.p1.label for m in chunk}
@@ -265,9 +322,10 @@ def run_tournament(
         )
     if progress is not None:
         progress.begin(total=len(matches), done=skipped)
+    played = 0
 
     def store(rows: list[dict[str, Any]]) -> None:
-        nonlocal tournament_id
+        nonlocal tournament_id, played
         with Session(engine) as session, session.begin():
             if tournament_id is None:
                 tournament = Tournament(
@@ -288,43 +346,67 @@ def run_tournament(
                     continue
                 size = (request.root / row["trajectory"]).stat().st_size if row["trajectory"] else 0
                 session.add(Game(tournament_id=tournament_id, env_id=env_id, bytes=size, **row))
+                played += 1
+        failpoint("tournament:stored")
         if progress is not None:
             progress.advance(len(rows))
 
+    def failed(job: dict[str, Any], error: BaseException) -> None:
+        first = job["matches"][0]
+        lines = str(error).strip().splitlines()
+        problems.append(
+            f"chunk of {first.setting} ({first.p0.label} vs {first.p1_label}, "
+            f"{len(job['matches'])} games) failed: {type(error).__name__}: "
+            f"{lines[0] if lines else ''}"
+        )
+
     if use_ray and jobs:
-        _play_on_ray(jobs, store, request)
+        _play_on_ray(jobs, store, failed, request)
     else:
         for job in jobs:
-            store(play_job(job))
+            try:
+                rows = play_job(job)
+            except Exception as error:
+                failed(job, error)
+                continue
+            store(rows)
     if progress is not None:
         progress.end()
-    engine.dispose()
     if tournament_id is None:  # nothing was left to play and nothing stored: an empty plan
         tournament_id = -1
     return TournamentOutcome(
         tournament_id,
         name,
         len(matches),
-        len(matches) - skipped,
+        played,
         skipped,
         time.perf_counter() - start,
+        problems,
+        int(unfinished or 0),
     )
 
 
-def _play_on_ray(jobs: list[dict], store: Any, request: TournamentRequest) -> None:
+def _play_on_ray(jobs: list[dict], store: Any, failed: Any, request: TournamentRequest) -> None:
     import ray
 
     from stackarena.tournaments.ray_tasks import play_task
 
     with ray_session(request.address, request.workers):
         waiting: list[dict] = list(jobs)
-        running: list[Any] = []
+        running: dict[Any, dict] = {}
         while waiting or running:
             while waiting and len(running) < request.workers:
-                running.append(play_task.remote(waiting.pop(0)))
-            ready, running = ray.wait(running, num_returns=1)
+                job = waiting.pop(0)
+                running[play_task.remote(job)] = job
+            ready, _ = ray.wait(list(running), num_returns=1)
             for ref in ready:
-                store(ray.get(ref))
+                job = running.pop(ref)
+                try:
+                    rows = ray.get(ref)
+                except Exception as error:  # the chunk raised, or its worker died
+                    failed(job, getattr(error, "cause", None) or error)
+                    continue
+                store(rows)
 
 
 def tournament_table(url: str) -> list[dict[str, Any]]:

@@ -21,6 +21,12 @@ class AgentRef:
     name: str  # checkpoint id, or the scripted opponent's name
     setting: str = ""  # the sweep setting a checkpoint comes from
     seed_index: int = -1
+    identity: str = ""  # what game seeds derive from: `<run key>@<step>` for a checkpoint
+
+    @property
+    def seed_name(self) -> str:
+        """Stable across stores (a row id is not: it depends on the store's history)."""
+        return self.identity or self.label
 
     @property
     def label(self) -> str:
@@ -34,9 +40,12 @@ class TrainedAgent:
     checkpoint_id: int
     setting: str
     seed_index: int
+    identity: str = ""  # `<run key>@<step>`
 
     def ref(self) -> AgentRef:
-        return AgentRef("checkpoint", str(self.checkpoint_id), self.setting, self.seed_index)
+        return AgentRef(
+            "checkpoint", str(self.checkpoint_id), self.setting, self.seed_index, self.identity
+        )
 
 
 @dataclass(frozen=True)
@@ -60,7 +69,7 @@ class Match:
 
 
 def match_seed(tournament: str, p0: AgentRef, p1: AgentRef, game_index: int) -> int:
-    text = f"{tournament}/{p0.label}/{p1.label}/{game_index}"
+    text = f"{tournament}/{p0.seed_name}/{p1.seed_name}/{game_index}"
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little") & 0x7FFFFFFF
 
 

@@ -1,0 +1,24 @@
+"""Fail points: named places where a test can kill this process, to prove resumption.
+
+`STACKARENA_FAILPOINT=NAME` (or `NAME@N`, the N-th time it is reached) makes the
+process SIGKILL itself at `failpoint(NAME)`, exactly as a crash or an `kill -9` would.
+Unset (always, outside the fault tests), a fail point is one dictionary lookup.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+_SPEC = os.environ.get("STACKARENA_FAILPOINT", "")
+_NAME, _, _AT = _SPEC.partition("@")
+_COUNT = int(_AT) if _AT.isdigit() else 1
+_hits = {"n": 0}
+
+
+def failpoint(name: str) -> None:
+    if not _SPEC or name != _NAME:
+        return
+    _hits["n"] += 1
+    if _hits["n"] >= _COUNT:
+        os.kill(os.getpid(), signal.SIGKILL)

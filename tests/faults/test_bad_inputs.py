@@ -1,0 +1,165 @@
+"""The bad-input table: each command line exits 2 with exactly one line on stderr and
+changes nothing (the files under the root and every table's row count).
+
+They run through `platform`'s entry point, `main(argv)`, in this process (the console
+script calls the same function), on a copy of a store that holds a finished sweep
+`tiny` (cartpoles) and one round-robin tournament.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from stackarena.platform.cli import main
+from stackarena.platform.store import default_url
+from stackarena.tournaments.run import TournamentRequest, run_tournament
+
+S = ["sweep", "cartpoles", "--dry-run"]  # a sweep that would only print, if accepted
+W = ["sweep", "cartpoles"]  # one that would train, if accepted
+
+CASES: list[list[str]] = [
+    ["sweep", "cartpole"],
+    [*S, "--lambda", "50,,x"],
+    [*S, "--lambda", "50,x"],
+    [*S, "--lambda", "-1"],
+    [*S, "--lambda", "inf"],
+    [*S, "--lambda", "１０"],
+    [*S, "--lambda", ""],
+    [*S, "--lambda", "1,1"],
+    [*S, "--leader", "2"],
+    [*S, "--leader", "0.5"],
+    [*S, "--leader", ""],
+    [*S, "--seeds", "0"],
+    [*S, "--seeds", "abc"],
+    [*S, "--steps", "0"],
+    [*S, "--workers", "0"],
+    [*S, "--algo", "bogus"],
+    [*S, "--algo", ""],
+    [*S, "--set", "bogus=1"],
+    [*S, "--set", "batch_size=x"],
+    [*S, "--set", "batch_size="],
+    [*S, "--set", "activation=bogus"],
+    [*S, "--set", "critic_activation=bogus"],
+    [*S, "--set", "init=/etc/passwd"],
+    [*S, "--set", "tau=0"],
+    [*S, "--set", "gamma=2"],
+    [*S, "--set", "hidden=0"],
+    [*S, "--set", "hidden=a,b"],
+    [*S, "--set", "lr=nan"],
+    [*S, "--set", "noequals"],
+    [*S, "--set", "steps=5"],
+    [*S, "--algo", "ppo", "--set", "batch_size=7"],
+    [*S, "--algo", "ppo", "--init", "pretrain-cartpoles"],
+    [*S, "--env-option", "force_ratio=0"],
+    [*S, "--env-option", "bogus=1"],
+    [*S, "--env-option", "noequals"],
+    [*S, "--device", "tpu"],
+    [*S, "--device", "cuda"],
+    [*S, "--name", "../../x"],
+    [*S, "--name", ""],
+    [*S, "--name", "x" * 10_000],
+    [*S, "--name", "a/b"],
+    [*S, "--bogus-flag"],
+    ["sweep"],
+    [*W, "--db", "nosuchdriver://x"],
+    [*W, "--db", "postgresql://u:p@127.0.0.1:1/x"],
+    [*W, "--db", "sqlite:////nonexistent/dir/x.db"],
+    [*W, "--address", "127.0.0.1:1"],
+    [*W, "--address", "notaport"],
+    [*W, "--checkpoint-minutes", "-1"],
+    [*W, "--init", "nosuch"],
+    [*W, "--name", "tiny", "--seeds", "5"],
+    ["pretrain", "cartpole"],
+    ["pretrain", "fencing", "--rounds", "0"],
+    ["pretrain", "fencing", "--steps", "0"],
+    ["pretrain", "fencing", "--name", "../x"],
+    ["pretrain", "fencing", "--set", "bogus=1"],
+    ["tournament", "round-robin", "nosuch"],
+    ["tournament", "round-robin", "tiny", "--games", "0"],
+    ["tournament", "round-robin", "tiny", "--setting", "nosuch"],
+    ["tournament", "round-robin", "tiny", "--trajectories", "lots"],
+    ["tournament", "round-robin", "tiny", "--workers", "0"],
+    ["tournament", "round-robin", "tiny", "--address", "127.0.0.1:1"],
+    ["tournament", "heuristic", "tiny", "--opponent", "nosuch"],
+    ["tournament", "heuristic", "tiny", "--opponent", "balancer", "--role", "2"],
+    ["tournament", "heuristic", "tiny"],
+    ["tournament", "disturbance", "tiny", "--forces", "1"],
+    ["tournament", "disturbance", "tiny", "--forces", ""],
+    ["tournament", "disturbance", "tiny", "--forces", "1,x"],
+    ["tournament", "bogus", "tiny"],
+    ["runs", "nosuch"],
+    ["runs", "tiny", "--export", "runs.xlsx"],
+    ["report", "nosuch"],
+    ["report", "tiny", "--format", "docx"],
+    ["report", "tiny", "--unit", "team"],
+    ["report", "../x"],
+    ["report", "tiny", "--tournament", "99"],
+    ["report", "tiny", "tiny"],
+    ["games", "99"],
+    ["games", "1", "--limit", "-1"],
+    ["replay", "999", "--out", "x.png"],
+    ["replay", "1", "--out", "x.avi"],
+    ["replay", "1", "--out", "x.png", "--fps", "0"],
+    ["demo", "cartpole"],
+    ["demo", "cartpoles", "--env-option", "bogus=1"],
+    ["demo", "cartpoles", "--games", "0"],
+]
+
+
+@pytest.fixture(scope="module")
+def store(trained: Path, tmp_path_factory) -> Path:
+    root = Path(shutil.copytree(trained, tmp_path_factory.mktemp("bad") / "arena"))
+    request = TournamentRequest("tiny", "round-robin", root, default_url(root), games=2)
+    run_tournament(request, use_ray=False)
+    return root
+
+
+def snapshot(root: Path) -> tuple[str, dict[str, int]]:
+    """Every file but the database (its bytes move when SQLite checkpoints its WAL),
+    and every table's row count."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        if path.name.startswith("arena.db"):
+            continue
+        digest.update(str(path.relative_to(root)).encode() + path.read_bytes())
+    with sqlite3.connect(root / "arena.db") as c:
+        tables = [t for (t,) in c.execute("select name from sqlite_master where type='table'")]
+        counts = {t: c.execute(f"select count(*) from {t}").fetchone()[0] for t in tables}
+    return digest.hexdigest(), counts
+
+
+def test_the_table_is_large() -> None:
+    assert len(CASES) >= 60
+
+
+@pytest.mark.parametrize("argv", CASES, ids=lambda a: " ".join(a)[:60])
+def test_bad_input_is_refused_in_one_line_and_changes_nothing(
+    argv: list[str], store: Path, tmp_path: Path, monkeypatch, capsys
+) -> None:
+    monkeypatch.chdir(tmp_path)  # relative outputs (runs.xlsx, x.png) would land here
+    before = snapshot(store)
+    uses_root = argv[0] != "demo"
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--root", str(store)] if uses_root else argv)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert exit_info.value.code == 2, err
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert snapshot(store) == before
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_readers_never_create_a_store(tmp_path: Path, capsys) -> None:
+    fresh = tmp_path / "fresh.db"
+    for argv in (["report", "tiny"], ["runs"], ["tournament", "list"], ["games", "1"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--db", f"sqlite:///{fresh}", "--root", str(tmp_path / "r")])
+        assert exit_info.value.code == 2
+        err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert len(err) == 1 and "no StackArena store" in err[0], err
+    with sqlite3.connect(fresh) as c:  # SQLite made an empty file at most: no tables
+        assert c.execute("select count(*) from sqlite_master").fetchone()[0] == 0
