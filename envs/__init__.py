@@ -33,6 +33,7 @@ class EnvSpec:
     description: str
     demo_players: tuple[str, str]  # scripted players of `platform demo` (agents.scripted)
     disturbance: str | None = None  # the argument bounding a random disturbance, if any
+    symmetric_roles: bool = False  # whether both players play the same part (one rating pool)
 
 
 REGISTRY: dict[str, EnvSpec] = {
@@ -44,6 +45,7 @@ REGISTRY: dict[str, EnvSpec] = {
             "stackarena.envs.cartpoles:CompetitiveCartpolesEnv",
             "two cartpoles joined by a spring",
             ("random", "balancer"),
+            symmetric_roles=True,
         ),
         EnvSpec(
             "HopperAdversary-v0",

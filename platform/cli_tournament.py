@@ -202,6 +202,65 @@ def cross_setting(
     )
 
 
+@tournament_app.command("all-pairs")
+def all_pairs(
+    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
+    games: Annotated[int, typer.Option(help="Games per pairing.")] = 20,
+    trajectories: Trajectories = "1",
+    workers: Workers = 2,
+    address: Address = None,
+    no_ray: NoRay = False,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """The full cross-play matrix: every player 0 of every setting and seed against every
+    player 1 (the report draws it as a heat map)."""
+    _run(
+        "all-pairs",
+        sweep,
+        root,
+        db,
+        no_ray,
+        games=games,
+        trajectories=trajectories,
+        workers=workers,
+        address=address,
+    )
+
+
+@tournament_app.command("ladder")
+def ladder(
+    sweep: Annotated[str, typer.Argument(help="Sweep whose runs' checkpoints play.")],
+    every: Annotated[
+        int,
+        typer.Option(help="Checkpoints at multiples of this many steps (0: all), and the last."),
+    ] = 0,
+    games: Annotated[int, typer.Option(help="Games per pair of checkpoints.")] = 10,
+    setting: Settings = None,
+    trajectories: Trajectories = "none",
+    workers: Workers = 2,
+    address: Address = None,
+    no_ray: NoRay = False,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Across training time: within each run, player 0 at checkpoint i against player 1
+    at checkpoint j, for all i and j (does the curriculum progress or cycle?)."""
+    _run(
+        "ladder",
+        sweep,
+        root,
+        db,
+        no_ray,
+        games=games,
+        every=every,
+        settings=tuple(setting or ()),
+        trajectories=trajectories,
+        workers=workers,
+        address=address,
+    )
+
+
 @tournament_app.command("list")
 def list_tournaments(
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,

@@ -155,8 +155,9 @@ def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
 
 
 def tournament_section(
-    t: TournamentData, agents: dict[str, int], baseline: str
+    t: TournamentData, agents: dict[str, int], baseline: str, checkpoints: dict | None = None
 ) -> tuple[Section, list[Finding]]:
+    checkpoints = checkpoints or {}
     role = t.trained_role
     sign = -1.0 if role == 1 else 1.0  # scores of the trained player
     opponent = f" against {t.config.get('opponent')}" if t.kind == "heuristic" else ""
@@ -220,17 +221,31 @@ def tournament_section(
         seed_of = {(x.a, x.b): x for x in seed_tests}
         label = f"{t.id} ({t.kind}{opponent})"
         findings = [Finding(label, g.a, g.b, g, seed_of.get((g.a, g.b))) for g in game_tests]
-        for x in seed_tests:
-            if not x.can_reach:
-                section.notes.append(
-                    f"Per seed, {x.a} ({x.n_a}) vs {x.b} ({x.n_b}): groups this small cannot "
-                    "reach p < 0.05 with any data (the exact test's smallest p); add seeds."
-                )
+        small = [x for x in seed_tests if not x.can_reach]
+        if small:
+            sizes = sorted({f"{x.n_a} vs {x.n_b}" for x in small})
+            which = (
+                f"{small[0].a} ({small[0].n_a}) vs {small[0].b} ({small[0].n_b})"
+                if len(small) == 1
+                else f"{len(small)} of {len(seed_tests)} comparisons ({', '.join(sizes)} agents)"
+            )
+            section.notes.append(
+                f"Per seed, {which}: groups this small cannot reach p < 0.05 with any data "
+                "(the exact test's smallest p); add seeds."
+            )
         for x in game_tests + seed_tests:
             if x.note:
                 section.notes.append(f"{x.a} vs {x.b}: {x.note}.")
     else:
         section.notes.append("One setting only: no comparison to test.")
+    if t.kind == "all-pairs":
+        section.figures.append(
+            (f"Cross-play matrix, tournament {t.id}", cross_play_figure(t, checkpoints))
+        )
+    if t.kind == "ladder":
+        notes, figs = ladder_findings(t, checkpoints)
+        section.notes += notes
+        section.figures += [(f"Ladder matrix, tournament {t.id}", f) for f in figs]
     attacks = games["stats"].map(lambda s: _json_dict(s).get("attacks"))
     if t.kind == "heuristic" and attacks.notna().all():
         per_agent = (
@@ -279,6 +294,160 @@ def disturbance_layout(games: pd.DataFrame, force: pd.Series) -> pd.DataFrame:
     table = cells.pivot(index="setting", columns="force", values="cell")
     table.columns = [f"{f:g} N" for f in table.columns]
     return table.reset_index()
+
+
+def agent_label(
+    label: str, checkpoints: dict[str, tuple[str, int, int]], step: bool = False
+) -> str:
+    if label in checkpoints:
+        setting, seed, at = checkpoints[label]
+        return f"{setting} #{seed}" + (f" @{at}" if step else "")
+    return label.removeprefix("scripted:")
+
+
+def cross_play_figure(t: TournamentData, checkpoints: dict) -> Figure:
+    """All-pairs: player 0's mean score for every (player 0, player 1) agent pair."""
+    g = t.games.assign(
+        row=t.games["p0"].map(lambda p: agent_label(p, checkpoints)),
+        col=t.games["p1"].map(lambda p: agent_label(p, checkpoints)),
+    )
+    table = g.pivot_table(index="row", columns="col", values="score", aggfunc="mean")
+    return figures.matrix(
+        table,
+        f"Tournament {t.id}, all pairs: player 0's mean score",
+        "player 1 (setting #seed)",
+        "player 0 (setting #seed)",
+        "player 0's mean score per game",
+    )
+
+
+def ladder_findings(t: TournamentData, checkpoints: dict) -> tuple[list[str], list[Figure]]:
+    """Per setting: the mean i × j matrix over its runs, and whether later checkpoints
+    of player 0 beat earlier ones of player 1 (Spearman ρ of score against i − j)."""
+    from scipy import stats
+
+    g = t.games.copy()
+    g["i"] = g["p0"].map(lambda p: checkpoints[p][2])
+    g["j"] = g["p1"].map(lambda p: checkpoints[p][2])
+    notes, figs = [], []
+    for setting, part in g.groupby("setting"):
+        cells = part.groupby(["i", "j"], as_index=False)["score"].mean()
+        table = cells.pivot(index="i", columns="j", values="score")
+        figs.append(
+            figures.matrix(
+                table,
+                f"Tournament {t.id}, ladder of {setting}\n(mean over its runs)",
+                "player 1's checkpoint (env steps)",
+                "player 0's checkpoint (env steps)",
+                "player 0's mean score per game",
+            )
+        )
+        gap = cells["i"] - cells["j"]
+        if gap.nunique() < 3:
+            notes.append(f"Ladder, {setting}: too few checkpoints to judge progress.")
+            continue
+        rho, p = stats.spearmanr(gap, cells["score"])
+        if p < 0.05 and rho > 0:
+            verdict = "later checkpoints of player 0 beat earlier ones of player 1: progress"
+        elif p < 0.05 and rho < 0:
+            verdict = "earlier checkpoints of player 0 do better against later ones: regress"
+        else:
+            verdict = "no trend with training time (the curriculum cycles or stalls)"
+        notes.append(
+            f"Ladder, {setting}: Spearman ρ = {rho:.2f} (p = {_num(float(p))}) between player "
+            f"0's score and its lead in training steps (i − j): {verdict}."
+        )
+    return notes, figs
+
+
+def ratings_section(data: ReportData) -> Section | None:
+    if data.rated is None or data.rated.empty:
+        return None
+    from stackarena.reports.ratings import ratings
+
+    table = ratings(data.rated, data.pools)
+    parts = table["agent"].str.extract(r"^(?P<setting>\S+) #(?P<seed>\d+) p(?P<role>\d) @")
+    table = pd.concat([table, parts], axis=1)
+    section = Section("Ratings")
+    section.notes.append(
+        f"Bradley–Terry strengths with draws as ties (Davidson's model), fitted by maximum "
+        f"likelihood on all {len(data.rated)} rated games (round-robins, heuristic, "
+        "cross-setting, all-pairs and ladder tournaments; not disturbance trials), on the Elo "
+        "scale (400 points: 10:1 odds), with 95% CIs from 200 bootstrap resamples of the "
+        "games. "
+        + (
+            "Roles are centred separately (they are not interchangeable)."
+            if any(data.pools.values())
+            else "Both roles share one scale (a symmetric game)."
+        )
+    )
+    per_setting = (
+        table.dropna(subset=["setting"])
+        .groupby(["pool", "setting"], as_index=False)["rating"]
+        .agg(["count", "mean", "min", "max"])
+    )
+    section.tables.append(
+        ("Mean rating of each setting's agents", per_setting, data.queries["ratings"])
+    )
+    shown = table[["agent", "pool", "games", "rating", "ci95_low", "ci95_high"]]
+    section.tables.append(("Every agent's rating", shown, data.queries["ratings"]))
+    section.figures.append(
+        ("Ratings per setting", figures.ratings_plot(table, "Ratings of the trained agents"))
+    )
+    return section
+
+
+def _exploit_row(t: UTest) -> dict[str, object]:
+    return {
+        "a": t.a,
+        "b": t.b,
+        "n": f"{t.n_a}/{t.n_b}",
+        "mean_a": t.mean_a,
+        "mean_b": t.mean_b,
+        "p": t.p,
+        "p_holm": t.p_holm,
+        "A12": t.a12,
+        "can reach 0.05": "yes" if t.can_reach else "no",
+    }
+
+
+def exploit_section(data: ReportData, baseline: str) -> Section | None:
+    if not data.exploit:
+        return None
+    section = Section("Exploitability")
+    section.notes.append(
+        "Each trained agent, frozen, against a best response trained to beat it (platform "
+        "exploit: MADDPG training only the other role, from the agent's final pair). Its "
+        "exploitability is the best response's mean score: lower is more robust. Settings are "
+        "compared per seed (one value per agent), two-sided Mann-Whitney U, Holm-corrected."
+    )
+    for role, frame in sorted(data.exploit.items()):
+        summary = pd.DataFrame(
+            [
+                {"setting": s, **summarize(g["exploitability"].to_numpy())}
+                for s, g in frame.groupby("setting")
+            ]
+        )
+        source = f"games of kind 'self' in sweep {data.sweep['name']}-exploit{role}"
+        section.tables.append((f"Exploitability of the role-{role} agents", summary, source))
+        groups = {s: g["exploitability"].to_numpy() for s, g in frame.groupby("setting")}
+        tests = u_table(groups, comparisons(sorted(groups), baseline=baseline))
+        if tests:
+            section.tables.append(
+                (
+                    f"Role {role}: U tests of exploitability per seed",
+                    pd.DataFrame([_exploit_row(t) for t in tests]),
+                    source,
+                )
+            )
+            for t in tests:
+                less = t.a if t.mean_a < t.mean_b else t.b
+                verdict = "significant" if t.p_holm < 0.05 else "not significant"
+                section.notes.append(
+                    f"Role {role}: {less} is less exploitable ({t.a} {_num(t.mean_a)} vs "
+                    f"{t.b} {_num(t.mean_b)}; p = {_num(t.p)}, Holm {_num(t.p_holm)}, {verdict})."
+                )
+    return section
 
 
 # Thresholds above which the report says in words that the Stackelberg term was truncated.
@@ -378,7 +547,7 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
     tournaments: list[Section] = []
     findings: list[Finding] = []
     for t in data.tournaments:
-        section, found = tournament_section(t, data.agents, data.baseline)
+        section, found = tournament_section(t, data.agents, data.baseline, data.checkpoints)
         tournaments.append(section)
         findings += found
     if not data.tournaments:
@@ -436,7 +605,8 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
         f"Packages: {package_versions()}",
     ]
     prov.notes += [f"Query {name}: {sql}" for name, sql in data.queries.items()]
-    return [headline, runs, *tournaments, prov]
+    judged = [x for x in (ratings_section(data), exploit_section(data, data.baseline)) if x]
+    return [headline, runs, *tournaments, *judged, prov]
 
 
 # Rendering ----------------------------------------------------------------------------

@@ -64,6 +64,10 @@ class ReportData:
     agents: dict[str, int] = field(default_factory=dict)  # checkpoint label → seed index
     baseline: str = "maddpg"  # the setting every other is compared with first
     extra_provenance: list[str] = field(default_factory=list)
+    rated: pd.DataFrame | None = None  # games that rate agents: first, second, score
+    pools: dict[str, str] = field(default_factory=dict)  # agent → rating pool
+    checkpoints: dict[str, tuple[str, int, int]] = field(default_factory=dict)  # label → …
+    exploit: dict[int, pd.DataFrame] = field(default_factory=dict)  # role → exploitability
 
 
 # The plain (non-Stackelberg) algorithm of each family, in the order a report looks for
@@ -119,7 +123,16 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         "games": GAMES_SQL,
         "agents": AGENTS_SQL,
     }
-    return ReportData(sweep_row, runs, metrics, tournaments, queries, agents)
+    data = ReportData(sweep_row, runs, metrics, tournaments, queries, agents)
+    data.rated, data.pools = rated_games(engine, sweep)
+    with engine.connect() as c:
+        data.checkpoints = agent_names(c, sweep_row["id"])
+    for role in (0, 1):
+        frame = exploitability(engine, sweep, role)
+        if not frame.empty:
+            data.exploit[role] = frame
+    queries["ratings"] = SWEEP_GAMES_SQL
+    return data
 
 
 def load_many(
@@ -184,3 +197,101 @@ def load_many(
             f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
         ],
     )
+
+
+CHECKPOINTS_SQL = (
+    "SELECT c.id, c.step, r.setting, r.seed_index, r.key FROM checkpoints c "
+    "JOIN runs r ON r.id = c.run_id WHERE r.sweep_id = :sweep_id"
+)
+SWEEP_GAMES_SQL = (
+    "SELECT g.p0, g.p1, g.score, t.kind, t.id AS tournament FROM games g JOIN tournaments t "
+    "ON t.id = g.tournament_id WHERE t.sweep_id = :sweep_id AND t.kind NOT IN "
+    "('disturbance', 'self')"
+)
+RATED_KINDS = ("round-robin", "heuristic", "cross-setting", "all-pairs", "ladder")
+
+
+def _sweep_id(c, sweep: str) -> tuple[int, str]:
+    row = c.execute(text("SELECT id, env_id FROM sweeps WHERE name = :n"), {"n": sweep}).first()
+    if row is None:
+        raise GridError(f"no sweep named {sweep!r}")
+    return int(row[0]), str(row[1])
+
+
+def agent_names(c, sweep_id: int) -> dict[str, tuple[str, int, int]]:
+    """{checkpoint label: (setting, seed index, step)}."""
+    return {
+        f"checkpoint:{cid}": (setting, seed, step)
+        for cid, step, setting, seed, _ in c.execute(text(CHECKPOINTS_SQL), {"sweep_id": sweep_id})
+    }
+
+
+def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str]]:
+    """Every game of the sweep's tournaments that rates agents (not disturbance trials,
+    whose opponent is a force, nor best responses), as `first` (player 0's agent),
+    `second`, `score`; and each agent's pool (its role where roles differ)."""
+    from stackarena.envs import spec
+
+    with engine.connect() as c:
+        sweep_id, env_id = _sweep_id(c, sweep)
+        names = agent_names(c, sweep_id)
+        games = pd.read_sql(text(SWEEP_GAMES_SQL), c, params={"sweep_id": sweep_id})
+
+    def name(label: str, role: int) -> str:
+        if label in names:
+            setting, seed, step = names[label]
+            return f"{setting} #{seed} p{role} @{step}"
+        return f"{label.removeprefix('scripted:')} p{role}"
+
+    first = [name(p, 0) for p in games["p0"]]
+    second = [name(p, 1) for p in games["p1"]]
+    frame = pd.DataFrame({"first": first, "second": second, "score": games["score"]})
+    symmetric = spec(env_id).symmetric_roles
+    pools = {a: ("" if symmetric else a.rsplit(" p", 1)[1][:1]) for a in set(first) | set(second)}
+    pools = {a: (f"role {p}" if p else "") for a, p in pools.items()}
+    return frame, pools
+
+
+def sweep_ratings(url: str, sweep: str, resamples: int = 200) -> pd.DataFrame:
+    """Bradley–Terry ratings of every agent in the sweep's stored games."""
+    from stackarena.platform.store import open_store
+    from stackarena.reports.ratings import ratings
+
+    engine = open_store(url, create=False)
+    try:
+        games, pools = rated_games(engine, sweep)
+    finally:
+        engine.dispose()
+    if games.empty:
+        raise GridError(f"sweep {sweep!r} has no rated games yet (play a tournament first)")
+    table = ratings(games, pools, resamples=resamples)
+    parts = table["agent"].str.extract(
+        r"^(?P<setting>\S+) #(?P<seed>\d+) p(?P<role>\d) @(?P<step>\d+)$"
+    )
+    return pd.concat([table, parts], axis=1)
+
+
+def exploitability(engine: Engine, sweep: str, role: int) -> pd.DataFrame:
+    """Per agent of `sweep` in `role`: its best response's mean score against it."""
+    from stackarena.platform.exploit import exploit_name
+
+    with engine.connect() as c:
+        try:
+            sweep_id, _ = _sweep_id(c, exploit_name(sweep, role))
+        except GridError:
+            return pd.DataFrame(columns=["setting", "seed_index", "exploitability", "games"])
+        names = agent_names(c, sweep_id)
+        games = pd.read_sql(
+            text(
+                "SELECT g.p0, g.score FROM games g JOIN tournaments t ON t.id = "
+                "g.tournament_id WHERE t.sweep_id = :s AND t.kind = 'self'"
+            ),
+            c,
+            params={"s": sweep_id},
+        )
+    sign = 1.0 if role == 1 else -1.0  # the best response plays role 1 − role
+    games["score"] = sign * games["score"]
+    games["setting"] = games["p0"].map(lambda p: names[p][0])
+    games["seed_index"] = games["p0"].map(lambda p: names[p][1])
+    out = games.groupby(["setting", "seed_index"], as_index=False)["score"].agg(["mean", "count"])
+    return out.rename(columns={"mean": "exploitability", "count": "games"})

@@ -112,3 +112,62 @@ def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figu
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def ratings_plot(table: pd.DataFrame, title: str) -> Figure:
+    """Each trained agent's rating with its 95% CI, grouped by setting (and pool)."""
+    rows = table.dropna(subset=["setting"]).sort_values(["pool", "setting", "rating"])
+    groups = list(dict.fromkeys(zip(rows["pool"], rows["setting"], strict=True)))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.5 * len(groups)), 4.2))
+    for x, (pool, setting) in enumerate(groups):
+        part = rows[(rows["pool"] == pool) & (rows["setting"] == setting)]
+        offsets = np.linspace(-0.25, 0.25, len(part)) if len(part) > 1 else np.zeros(1)
+        ax.errorbar(
+            x + offsets,
+            part["rating"],
+            yerr=[part["rating"] - part["ci95_low"], part["ci95_high"] - part["rating"]],
+            fmt="o",
+            ms=4,
+            capsize=2,
+            lw=0.8,
+        )
+    labels = [f"{s}\n({p})" if p else s for p, s in groups]
+    ax.set_xticks(range(len(groups)), labels, rotation=20, ha="right", fontsize=8)
+    ax.axhline(1500, color="grey", lw=0.6)
+    ax.set_xlabel("setting (one dot per trained agent)")
+    ax.set_ylabel("rating (Elo scale; bars: bootstrap 95% CI)")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def matrix(
+    values: pd.DataFrame, title: str, xlabel: str, ylabel: str, label: str, diverging: bool = True
+) -> Figure:
+    """A heat map of `values` (rows × columns), each cell annotated when few enough."""
+    n_rows, n_cols = values.shape
+    fig, ax = plt.subplots(figsize=(min(12.0, 2.5 + 0.45 * n_cols), min(11.0, 2.0 + 0.4 * n_rows)))
+    data = values.to_numpy(dtype=float)
+    bound = np.nanmax(np.abs(data)) if np.isfinite(data).any() else 1.0
+    image = ax.imshow(
+        data,
+        cmap="RdBu" if diverging else "viridis",
+        vmin=-bound if diverging else None,
+        vmax=bound if diverging else None,
+        aspect="auto",
+    )
+    ax.set_xticks(
+        range(n_cols), [str(c) for c in values.columns], rotation=45, ha="right", fontsize=7
+    )
+    ax.set_yticks(range(n_rows), [str(r) for r in values.index], fontsize=7)
+    if n_rows * n_cols <= 144:
+        for r in range(n_rows):
+            for c in range(n_cols):
+                if np.isfinite(data[r, c]):
+                    ax.text(c, r, f"{data[r, c]:.0f}", ha="center", va="center", fontsize=6)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    fig.colorbar(image, ax=ax, label=label)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -63,8 +63,8 @@ def help_examples() -> list[str]:
 def tiny(argv: list[str]) -> list[str]:
     """The same command at test size."""
     command = argv[1] if len(argv) > 1 else ""
-    trains = command in ("sweep", "pretrain") and "--dry-run" not in argv
-    plays = command == "tournament" or command == "demo"
+    trains = command in ("sweep", "pretrain", "exploit") and "--dry-run" not in argv
+    plays = command in ("tournament", "demo", "exploit")
     out = list(argv)
     if trains or plays:
         for i, word in enumerate(out[:-1]):
@@ -80,8 +80,10 @@ def tiny(argv: list[str]) -> list[str]:
         for key, value in TINY_SET.items():
             if key in given or (key in PPO_ONLY and "ppo" not in algos):
                 continue
+            if command == "exploit" and key in ("hidden", "activation"):
+                continue  # a best response keeps its agent's architecture
             out += ["--set", f"{key}={value}"]
-        if command == "sweep" and "--no-ray" not in out and "--address" not in out:
+        if command in ("sweep", "exploit") and "--no-ray" not in out and "--address" not in out:
             out.append("--no-ray")
     if command == "tournament" and argv[2] != "list" and "--no-ray" not in out:
         out.append("--no-ray")

@@ -28,7 +28,7 @@ from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, 
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
 
-KINDS = ("round-robin", "heuristic", "disturbance", "cross-setting")
+KINDS = ("round-robin", "heuristic", "disturbance", "cross-setting", "all-pairs", "ladder", "self")
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,7 @@ class TournamentRequest:
     trajectories: str = "1"  # "all", "none" or N: the first N games of each pairing
     forces: tuple[float, ...] = ()  # disturbance strengths (N)
     max_steps: int = 3000  # episode length of a disturbance trial
+    every: int = 0  # ladder: checkpoints whose step is a multiple of this (0: all), and the last
     workers: int = 2
     address: str | None = None
     device: str = "cpu"
@@ -60,6 +61,7 @@ class TournamentRequest:
             "role": self.role,
             "forces": list(self.forces),
             "max_steps": self.max_steps,
+            **({"every": self.every} if self.kind == "ladder" else {}),
         }
 
 
@@ -105,6 +107,32 @@ def trained_agents(session: Session, sweep: Sweep) -> tuple[list[sched.TrainedAg
         agents.append(agent)
         files[agent.ref().label] = (last.path, last.sha256)
     return agents, files
+
+
+def run_checkpoints(
+    session: Session, sweep: Sweep, every: int
+) -> tuple[list[list[sched.TrainedAgent]], dict]:
+    """For each finished run, its checkpoints in step order (those at multiples of
+    `every`, 0: all, and always the last), and {label: (path, sha256)}."""
+    runs, files = [], {}
+    for run in session.scalars(
+        select(Run).where(Run.sweep_id == sweep.id, Run.status == "done").order_by(Run.id)
+    ):
+        rows = session.scalars(
+            select(Checkpoint).where(Checkpoint.run_id == run.id).order_by(Checkpoint.step)
+        ).all()
+        chosen = [
+            c for i, c in enumerate(rows) if i == len(rows) - 1 or not every or c.step % every == 0
+        ]
+        agents = [
+            sched.TrainedAgent(c.id, run.setting, run.seed_index, f"{run.key}@{c.step}")
+            for c in chosen
+        ]
+        for agent, c in zip(agents, chosen, strict=True):
+            files[agent.ref().label] = (c.path, c.sha256)
+        if agents:
+            runs.append(agents)
+    return runs, files
 
 
 def plan(
@@ -169,6 +197,18 @@ def plan(
                 raise GridError(f"--forces: {error}") from None
         chosen = [a for a in agents if not request.settings or a.setting in request.settings]
         matches = sched.disturbance(name, chosen, request.forces, request.games, request.max_steps)
+    elif request.kind == "all-pairs":
+        matches = sched.all_pairs(name, agents, request.games)
+    elif request.kind == "ladder":
+        if request.every < 0:
+            raise GridError(f"--every must be ≥ 0, got {request.every}")
+        ladders, files = run_checkpoints(session, sweep, request.every)
+        ladders = [r for r in ladders if not request.settings or r[0].setting in request.settings]
+        covered = sorted(a.identity for r in ladders for a in r)
+        name = tournament_name(request, covered)
+        matches = sched.ladder(name, ladders, request.games)
+    elif request.kind == "self":
+        matches = sched.self_play(name, agents, request.games)
     else:
         matches = sched.cross_setting_matrix(name, agents, request.games)
     return sweep, name, matches, files

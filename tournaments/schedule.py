@@ -137,3 +137,35 @@ def cross_setting_matrix(
             if a.setting != b.setting and a.seed_index == b.seed_index:
                 out += _games(tournament, a.ref(), b.ref(), games, f"{a.setting} vs {b.setting}")
     return out
+
+
+def all_pairs(tournament: str, agents: Sequence[TrainedAgent], games: int) -> list[Match]:
+    """Every player 0 of every setting and seed against every player 1: the full
+    cross-play matrix (its diagonal blocks are the cross-seed round-robins)."""
+    ordered = sorted(agents, key=lambda a: (a.setting, a.seed_index))
+    out: list[Match] = []
+    for a in ordered:
+        for b in ordered:
+            setting = a.setting if a.setting == b.setting else f"{a.setting} vs {b.setting}"
+            out += _games(tournament, a.ref(), b.ref(), games, setting)
+    return out
+
+
+def ladder(tournament: str, runs: Sequence[Sequence[TrainedAgent]], games: int) -> list[Match]:
+    """Within each run (its checkpoints in step order), player 0 at checkpoint i against
+    player 1 at checkpoint j, for every i and j: does the curriculum progress or cycle?"""
+    out: list[Match] = []
+    for checkpoints in runs:
+        for a in checkpoints:
+            for b in checkpoints:
+                out += _games(tournament, a.ref(), b.ref(), games, a.setting)
+    return out
+
+
+def self_play(tournament: str, agents: Sequence[TrainedAgent], games: int) -> list[Match]:
+    """Each run's own final pair, player 0 against player 1 (for best-response runs:
+    the best response against the frozen agent it was trained to exploit)."""
+    out: list[Match] = []
+    for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
+        out += _games(tournament, agent.ref(), agent.ref(), games, agent.setting)
+    return out
