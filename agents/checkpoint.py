@@ -33,6 +33,31 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> str:
     buffer = io.BytesIO()
     torch.save({"format": FORMAT, **payload}, buffer)
     data = buffer.getbuffer()
+    write_atomic(path, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def load_checkpoint(
+    path: str | Path, sha256: str | None = None, data: bytes | None = None
+) -> dict[str, Any]:
+    """Read a checkpoint with `weights_only=True` from `path`, or from `data` (its bytes,
+    sent from another node; `path` then only names it); check its hash when one is given."""
+    path = Path(path)
+    if data is None:
+        data = path.read_bytes()
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise CorruptCheckpointError(f"checkpoint {path} does not match its sha256")
+    try:
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as error:  # truncated, not a torch file, or holding code
+        raise CorruptCheckpointError(f"cannot read checkpoint {path}: {error}") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CorruptCheckpointError(f"{path} is not a StackArena checkpoint")
+    return payload
+
+
+def write_atomic(path: Path, data: bytes | memoryview) -> None:
+    """Write `data` to `path`: temp file, fsync, os.replace (a full disk: NoSpaceError)."""
     tmp: str | None = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -49,21 +74,6 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> str:
         if isinstance(error, OSError) and error.errno == errno.ENOSPC:
             raise NoSpaceError(errno.ENOSPC, f"no space left on device writing {path}") from None
         raise
-    return hashlib.sha256(data).hexdigest()
-
-
-def load_checkpoint(path: str | Path, sha256: str | None = None) -> dict[str, Any]:
-    """Read a checkpoint with `weights_only=True`; check its hash when one is given."""
-    path = Path(path)
-    if sha256 is not None and sha256_file(path) != sha256:
-        raise CorruptCheckpointError(f"checkpoint {path} does not match its sha256")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # truncated, not a torch file, or holding code
-        raise CorruptCheckpointError(f"cannot read checkpoint {path}: {error}") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise CorruptCheckpointError(f"{path} is not a StackArena checkpoint")
-    return payload
 
 
 def sha256_file(path: str | Path) -> str:

@@ -41,9 +41,14 @@ class ActorPolicy:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path, player: int, sha256: str | None = None, device: str = "cpu"
+        cls,
+        path: str | Path,
+        player: int,
+        sha256: str | None = None,
+        device: str = "cpu",
+        data: bytes | None = None,
     ) -> ActorPolicy:
-        payload = load_checkpoint(path, sha256)
+        payload = load_checkpoint(path, sha256, data)
         arch = payload["actor_arch"][player]
         actor = Actor(
             arch["obs_dim"],

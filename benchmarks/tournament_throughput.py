@@ -87,7 +87,7 @@ def main() -> None:
         start = time.perf_counter()
         batched = []
         for chunk in chunks(matches):
-            results = play_chunk(ENV, OPTIONS, chunk, loader, [False] * len(chunk), None, None)
+            results = play_chunk(ENV, OPTIONS, chunk, loader, [False] * len(chunk), None)
             batched += [r.score for r in results]
         t_batched = time.perf_counter() - start
         start = time.perf_counter()

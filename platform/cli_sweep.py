@@ -17,13 +17,14 @@ from stackarena.envs import UnknownEnvError, make, spec
 from stackarena.platform.grid import (
     Grid,
     GridError,
+    parse_assignments,
     parse_env_options,
     parse_number_list,
     parse_overrides,
     runs,
 )
 from stackarena.platform.progress import Progress
-from stackarena.platform.ray_session import RayStartError, check_address
+from stackarena.platform.ray_session import RayStartError
 from stackarena.platform.store import StoreError, can_create_in, check_url, default_url
 
 RootOption = Annotated[
@@ -56,11 +57,62 @@ def check_name(name: str, what: str = "--name") -> str:
     return name
 
 
-def check_device(device: str) -> None:
-    """Refuse a device that is not cpu or cuda[:N], or CUDA where torch sees none."""
+GpusOption = Annotated[
+    float | None,
+    typer.Option(
+        help="GPU share each task asks Ray for (fractional: 0.25 puts four on a GPU; "
+        "default: 1 with --device cuda, else 0)."
+    ),
+]
+TaskResourceOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--task-resource",
+        help="Custom Ray resource KEY=AMOUNT each task asks for (repeatable), to keep tasks "
+        "on the nodes started with it.",
+    ),
+]
+
+
+def placement_from(gpus: float | None, resources: list[str] | None, device: str) -> Any:
+    """What each task asks Ray for, checked."""
+    import math
+
+    from stackarena.platform.ray_session import Placement
+
+    share = (1.0 if device.startswith("cuda") else 0.0) if gpus is None else gpus
+    if not math.isfinite(share) or share < 0:
+        raise GridError(f"--gpus-per-task must be a number ≥ 0, got {gpus}")
+    amounts = []
+    for key, raw in parse_assignments(resources or [], "--task-resource").items():
+        try:
+            amount = float(raw)
+        except ValueError:
+            amount = float("nan")
+        if not math.isfinite(amount) or amount <= 0:
+            raise GridError(f"--task-resource {key}: {raw!r} is not a positive amount")
+        amounts.append((key, amount))
+    return Placement(share, tuple(amounts))
+
+
+def check_cluster_first(address: str | None, device: str, no_ray: bool) -> None:
+    """Before anything is written: a cluster that can be reached, runs this code on every
+    node and, for --device cuda, has a GPU."""
+    from stackarena.platform.ray_session import check_address, probe_cluster
+
+    if no_ray:
+        return
+    check_address(address)
+    if address is not None:
+        probe_cluster(address, need_gpu=device.startswith("cuda"))
+
+
+def check_device(device: str, address: str | None = None) -> None:
+    """Refuse a device that is not cpu or cuda[:N], or CUDA where torch sees none (on a
+    cluster, Ray's GPUs are checked instead: the driver itself may have none)."""
     if device != "cpu" and device != "cuda" and not device.startswith("cuda:"):
         raise GridError(f"--device must be cpu or cuda, got {device!r}")
-    if device.startswith("cuda"):
+    if device.startswith("cuda") and address is None:
         import torch
 
         if not torch.cuda.is_available():
@@ -151,6 +203,8 @@ def sweep(
             "checkpoint_every steps); bounds the work a crash can lose, never the results."
         ),
     ] = 5.0,
+    gpus_per_task: GpusOption = None,
+    task_resource: TaskResourceOption = None,
 ) -> None:
     """Train seeded agent pairs for MADDPG and each ST-MADDPG leader × λ on Ray.
 
@@ -182,15 +236,15 @@ def sweep(
             raise GridError(f"--workers must be ≥ 1, got {workers}")
         if not checkpoint_minutes >= 0 or checkpoint_minutes == float("inf"):
             raise GridError(f"--checkpoint-minutes must be ≥ 0, got {checkpoint_minutes}")
-        check_device(device)
+        check_device(device, None if no_ray else address)
+        placement = placement_from(gpus_per_task, task_resource, device)
         overrides = parse_overrides(set_ or [], algos)
         options = parse_env_options(env_option or [])
         try:
             make(env_spec.id, **options)
         except (TypeError, ValueError) as error:
             raise GridError(f"--env-option: {error}") from None
-        if not no_ray:
-            check_address(address)
+        check_cluster_first(address, device, no_ray)
         url = None
         if init is not None and any(a in PPO_ALGORITHMS for a in algos):
             raise GridError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
@@ -225,6 +279,7 @@ def sweep(
         device,
         command,
         checkpoint_seconds=checkpoint_minutes * 60 if checkpoint_minutes > 0 else None,
+        placement=placement,
     )
     typer.echo(
         f"sweep {sweep_name}: {len(specs)} runs ({len(grid.settings())} settings × "

@@ -10,7 +10,13 @@ from typing import Annotated
 
 import typer
 
-from stackarena.platform.cli_sweep import DbOption, RootOption, _existing_store
+from stackarena.platform.cli_sweep import (
+    DbOption,
+    GpusOption,
+    RootOption,
+    TaskResourceOption,
+    _existing_store,
+)
 from stackarena.platform.grid import GridError
 from stackarena.platform.store import StoreError
 
@@ -27,6 +33,7 @@ Trajectories = Annotated[
 Settings = Annotated[
     list[str] | None, typer.Option("--setting", help="Only these settings (repeatable).")
 ]
+Device = Annotated[str, typer.Option(help="Torch device of the actors: cpu or cuda.")]
 NoRay = Annotated[
     bool, typer.Option("--no-ray", help="Play in this process, one chunk after another (no Ray).")
 ]
@@ -40,23 +47,30 @@ def register(app: typer.Typer) -> None:
 
 def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **options) -> None:
     from stackarena.platform.cli import UsageError
+    from stackarena.platform.cli_sweep import check_cluster_first, check_device, placement_from
     from stackarena.platform.progress import CountProgress
-    from stackarena.platform.ray_session import RayStartError, check_address
+    from stackarena.platform.ray_session import RayStartError
     from stackarena.tournaments.run import TournamentRequest, parse_trajectories, run_tournament
 
     try:
         if options["workers"] < 1:
             raise GridError(f"--workers must be ≥ 1, got {options['workers']}")
         options["trajectories"] = parse_trajectories(options["trajectories"])
+        device = options.pop("device", "cpu")
+        check_device(device, None if no_ray else options["address"])
+        placement = placement_from(
+            options.pop("gpus_per_task", None), options.pop("task_resource", None), device
+        )
         url = _existing_store(root, db)
-        if not no_ray:
-            check_address(options["address"])
+        check_cluster_first(options["address"], device, no_ray)
         request = TournamentRequest(
             sweep=sweep,
             kind=kind,
             root=root,
             db_url=url,
             command=shlex.join(["platform", *sys.argv[1:]]),
+            device=device,
+            placement=placement,
             **options,
         )
         outcome = run_tournament(request, CountProgress(), use_ray=not no_ray)
@@ -88,6 +102,9 @@ def round_robin(
     workers: Workers = 2,
     address: Address = None,
     no_ray: NoRay = False,
+    device: Device = "cpu",
+    gpus_per_task: GpusOption = None,
+    task_resource: TaskResourceOption = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -104,6 +121,9 @@ def round_robin(
         trajectories=trajectories,
         workers=workers,
         address=address,
+        device=device,
+        gpus_per_task=gpus_per_task,
+        task_resource=task_resource,
     )
 
 
@@ -118,6 +138,9 @@ def heuristic(
     workers: Workers = 2,
     address: Address = None,
     no_ray: NoRay = False,
+    device: Device = "cpu",
+    gpus_per_task: GpusOption = None,
+    task_resource: TaskResourceOption = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -135,6 +158,9 @@ def heuristic(
         trajectories=trajectories,
         workers=workers,
         address=address,
+        device=device,
+        gpus_per_task=gpus_per_task,
+        task_resource=task_resource,
     )
 
 
@@ -149,6 +175,9 @@ def disturbance(
     workers: Workers = 2,
     address: Address = None,
     no_ray: NoRay = False,
+    device: Device = "cpu",
+    gpus_per_task: GpusOption = None,
+    task_resource: TaskResourceOption = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -174,6 +203,9 @@ def disturbance(
         trajectories=trajectories,
         workers=workers,
         address=address,
+        device=device,
+        gpus_per_task=gpus_per_task,
+        task_resource=task_resource,
     )
 
 
@@ -185,6 +217,9 @@ def cross_setting(
     workers: Workers = 2,
     address: Address = None,
     no_ray: NoRay = False,
+    device: Device = "cpu",
+    gpus_per_task: GpusOption = None,
+    task_resource: TaskResourceOption = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -199,6 +234,9 @@ def cross_setting(
         trajectories=trajectories,
         workers=workers,
         address=address,
+        device=device,
+        gpus_per_task=gpus_per_task,
+        task_resource=task_resource,
     )
 
 
@@ -210,6 +248,9 @@ def all_pairs(
     workers: Workers = 2,
     address: Address = None,
     no_ray: NoRay = False,
+    device: Device = "cpu",
+    gpus_per_task: GpusOption = None,
+    task_resource: TaskResourceOption = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -225,6 +266,9 @@ def all_pairs(
         trajectories=trajectories,
         workers=workers,
         address=address,
+        device=device,
+        gpus_per_task=gpus_per_task,
+        task_resource=task_resource,
     )
 
 
@@ -241,6 +285,9 @@ def ladder(
     workers: Workers = 2,
     address: Address = None,
     no_ray: NoRay = False,
+    device: Device = "cpu",
+    gpus_per_task: GpusOption = None,
+    task_resource: TaskResourceOption = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -258,6 +305,9 @@ def ladder(
         trajectories=trajectories,
         workers=workers,
         address=address,
+        device=device,
+        gpus_per_task=gpus_per_task,
+        task_resource=task_resource,
     )
 
 

@@ -24,7 +24,13 @@ from stackarena.platform.grid import GridError, RunSpec, Setting, derive_seed
 from stackarena.platform.lease import lease
 from stackarena.platform.progress import Progress
 from stackarena.platform.store import Checkpoint, Run, Sweep, open_store
-from stackarena.platform.sweep import Driver, execute_run, register_sweep, run_dir_of
+from stackarena.platform.sweep import (
+    Driver,
+    attach_files,
+    execute_run,
+    register_sweep,
+    run_dir_of,
+)
 
 BEST_RESPONSE = {"lr": 8e-4, "batch_size": 100, "warmup_steps": 10_000}
 
@@ -131,7 +137,7 @@ def _drive_pretrain(
     progress.begin(
         total=len(specs), done=0, steps_per_run=request.steps, keys=[s.key for s in specs]
     )
-    driver = Driver(engine, sweep_id, progress)
+    driver = Driver(engine, sweep_id, progress, root=request.root)
     previous_sha = ""
     for spec in specs:
         with Session(engine) as session:
@@ -144,8 +150,9 @@ def _drive_pretrain(
             job = driver.start(run, run_dir_of(request.root, request.name, spec.key))
         if getattr(spec.config, "init", ""):
             job["config"] = {**job["config"], "init_sha256": previous_sha}
-        job["run_dir"] = str(run_dir_of(request.root, request.name, spec.key))
-        job["root"] = str(request.root)
+        run_dir = run_dir_of(request.root, request.name, spec.key)
+        job["run_dir"] = str(run_dir.relative_to(request.root))
+        attach_files(job, request.root, run_dir)
         try:
             result = execute_run(job, driver.handle)
         except Exception as error:

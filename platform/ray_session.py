@@ -11,7 +11,9 @@ import socket
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 # Local clusters this platform started, one file per driver: {driver pid, session dir}.
 SESSIONS = Path(tempfile.gettempdir()) / "stackarena-ray"
@@ -39,8 +41,79 @@ def check_address(address: str | None, timeout: float = 5.0) -> None:
         ) from None
 
 
+@dataclass(frozen=True)
+class Placement:
+    """What each training or tournament task asks Ray for: a CPU, a share of a GPU
+    (`--gpus-per-task`, fractional: 0.25 packs four tasks on one GPU, and Ray sets
+    CUDA_VISIBLE_DEVICES), and custom resources (`--task-resource worker_node=1` keeps
+    tasks on the nodes started with that resource)."""
+
+    gpus: float = 0.0
+    resources: tuple[tuple[str, float], ...] = ()
+
+    def options(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"num_cpus": 1, "num_gpus": self.gpus}
+        if self.resources:
+            out["resources"] = dict(self.resources)
+        return out
+
+
+def code_fingerprint() -> tuple[str, str]:
+    """This node's StackArena version and a sha256 of its code and game files."""
+    import hashlib
+    import importlib.util
+    from importlib.metadata import version
+
+    digest = hashlib.sha256()
+    for sub in ("agents", "envs", "platform", "reports", "tournaments"):
+        spec = importlib.util.find_spec(f"stackarena.{sub}")
+        folders = list(spec.submodule_search_locations or []) if spec else []
+        for folder in folders:
+            for path in sorted(Path(folder).rglob("*")):
+                if path.suffix in (".py", ".xml") and "__pycache__" not in path.parts:
+                    digest.update(f"{sub}/{path.relative_to(folder)}".encode())
+                    digest.update(path.read_bytes())
+    return version("stackarena"), digest.hexdigest()
+
+
+def check_cluster(need_gpu: bool = False, expected: tuple[str, str] | None = None) -> None:
+    """On a joined cluster: refuse nodes that run other StackArena code than the driver
+    (`expected`, default: this process's `code_fingerprint()`), and `--device cuda`
+    where Ray sees no GPU (one line each)."""
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    if need_gpu and ray.cluster_resources().get("GPU", 0) <= 0:
+        raise RayStartError("--device cuda: no GPU is visible to the Ray cluster")
+    mine = expected or code_fingerprint()
+    probe = ray.remote(num_cpus=0)(code_fingerprint)
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    refs = [
+        probe.options(
+            scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)
+        ).remote()
+        for n in nodes
+    ]
+    for node, theirs in zip(nodes, ray.get(refs, timeout=120), strict=True):
+        if tuple(theirs) != mine:
+            raise RayStartError(
+                f"node {node.get('NodeManagerAddress')} runs stackarena {theirs[0]} (code "
+                f"{theirs[1][:12]}), the driver {mine[0]} (code {mine[1][:12]}): install the "
+                "same StackArena on every node"
+            )
+
+
+def probe_cluster(
+    address: str, need_gpu: bool = False, expected: tuple[str, str] | None = None
+) -> None:
+    """Join the cluster at `address`, check it (`check_cluster`), and leave: done by the
+    CLI before it writes anything."""
+    with ray_session(address, 1, check=False):
+        check_cluster(need_gpu, expected)
+
+
 @contextmanager
-def ray_session(address: str | None, workers: int) -> Iterator[None]:
+def ray_session(address: str | None, workers: int, check: bool = False) -> Iterator[None]:
     """Join the Ray cluster at `address`, or start a local one of `workers` CPUs; shut
     down only what this started (an already initialized Ray is used as it is)."""
     import ray
@@ -67,6 +140,8 @@ def ray_session(address: str | None, workers: int) -> Iterator[None]:
         if address is None:
             record = _record_session()
     try:
+        if check and address is not None:
+            check_cluster()
         yield
     finally:
         if owns_ray:

@@ -33,6 +33,17 @@ class Board:
         return out
 
 
+def make_board() -> Any:
+    """The board, on the driver's node: the records (and checkpoint files) that the
+    workers send travel once, to the driver that writes them."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    here = ray.get_runtime_context().get_node_id()
+    return Board.options(  # type: ignore[attr-defined]
+        scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=False)
+    ).remote()
+
+
 @ray.remote(num_cpus=1, max_retries=0)
 def train_task(job: dict[str, Any], board: Any) -> dict:
     def report(kind: str, record: dict[str, Any]) -> int | None:

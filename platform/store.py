@@ -8,8 +8,10 @@ and created or upgraded once, by the driver, when it opens the store.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -251,36 +253,64 @@ def open_store(url: str, create: bool = True) -> Engine:
                     f"{SCHEMA_VERSION}; upgrade StackArena"
                 )
             return engine
-        if "schema_info" in tables:
-            with Session(engine) as session:
-                version = session.scalar(select(SchemaInfo.version))
-            if version is not None and version > SCHEMA_VERSION:
-                raise StoreError(
-                    f"the store has schema version {version}, newer than this StackArena's "
-                    f"{SCHEMA_VERSION}; upgrade StackArena"
-                )
-        Base.metadata.create_all(engine)  # new tables of this version
-        _add_missing_columns(engine)
-        with Session(engine) as session, session.begin():
-            info = session.get(SchemaInfo, 1)
-            if info is None:
-                session.add(SchemaInfo(id=1, version=SCHEMA_VERSION))
-            else:
-                info.version = SCHEMA_VERSION
+        with _schema_lock(engine, backend) as bind:
+            _create_or_upgrade(bind)
     except OperationalError as error:
         raise StoreError(f"cannot open the store {parsed.render_as_string()}: {error}") from None
     return engine
+
+
+SCHEMA_LOCK = 0x57AC4A  # the PostgreSQL advisory lock that serializes schema changes
+
+
+@contextlib.contextmanager
+def _schema_lock(engine: Engine, backend: str) -> Iterator[Any]:
+    """One connection holding the right to create or upgrade the schema: drivers that
+    open a new store at the same moment take turns (PostgreSQL: an advisory lock;
+    SQLite: an immediate transaction, SQLite's write lock)."""
+    with engine.connect() as connection:
+        if backend == "postgresql":
+            connection.exec_driver_sql(f"SELECT pg_advisory_lock({SCHEMA_LOCK})")
+            try:
+                yield connection
+                connection.commit()
+            finally:
+                connection.exec_driver_sql(f"SELECT pg_advisory_unlock({SCHEMA_LOCK})")
+                connection.commit()
+        else:
+            yield connection
+            connection.commit()
+
+
+def _create_or_upgrade(bind: Any) -> None:
+    tables = set(inspect(bind).get_table_names())
+    if "schema_info" in tables:
+        with Session(bind) as session:
+            version = session.scalar(select(SchemaInfo.version))
+        if version is not None and version > SCHEMA_VERSION:
+            raise StoreError(
+                f"the store has schema version {version}, newer than this StackArena's "
+                f"{SCHEMA_VERSION}; upgrade StackArena"
+            )
+    Base.metadata.create_all(bind)  # new tables of this version
+    _add_missing_columns(bind)
+    with Session(bind) as session:
+        info = session.get(SchemaInfo, 1)
+        if info is None:
+            session.add(SchemaInfo(id=1, version=SCHEMA_VERSION))
+        else:
+            info.version = SCHEMA_VERSION
+        session.flush()
 
 
 # Columns added after a table first shipped, by the schema version that added them.
 ADDED_COLUMNS = [(3, "checkpoints", "state_sha256", "VARCHAR(64)")]
 
 
-def _add_missing_columns(engine: Engine) -> None:
+def _add_missing_columns(bind: Any) -> None:
     """Upgrade a store made by an earlier release: add the columns it lacks."""
-    inspector = inspect(engine)
+    inspector = inspect(bind)
     for _, table, column, kind in ADDED_COLUMNS:
         have = {c["name"] for c in inspector.get_columns(table)}
         if column not in have:
-            with engine.begin() as connection:
-                connection.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
+            bind.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")

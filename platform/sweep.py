@@ -25,7 +25,7 @@ from stackarena.agents.failpoints import failpoint
 from stackarena.platform.grid import Grid, GridError, RunSpec, runs
 from stackarena.platform.lease import lease
 from stackarena.platform.progress import Progress
-from stackarena.platform.ray_session import ray_session
+from stackarena.platform.ray_session import Placement, ray_session
 from stackarena.platform.store import Checkpoint, Metric, Run, Sweep, open_store, utcnow
 
 
@@ -40,6 +40,7 @@ class SweepRequest:
     device: str = "cpu"
     command: str = ""
     checkpoint_seconds: float | None = 300.0  # also checkpoint after this much wall time
+    placement: Placement = field(default_factory=Placement)  # what each task asks Ray for
 
 
 @dataclass
@@ -63,10 +64,14 @@ Report = Callable[[str, dict[str, Any]], "int | None"]
 def execute_run(job: dict[str, Any], report: Report) -> dict:
     """Train one run (on a worker or in-process); send records through `report`.
 
-    A checkpoint report returns the last checkpoint step the store has confirmed: the
-    run keeps every state from that step on, so it can always resume from the store's
-    last checkpoint even if the driver dies between receiving and writing a record.
+    The run trains in a scratch folder of its own node: nothing here reads or writes the
+    driver's root. The state to resume from and the actors to start from come in the
+    job as bytes; each checkpoint's files go back as bytes in its record, and the driver
+    writes them under the root. A checkpoint report returns the last checkpoint step the
+    store has confirmed: the run keeps every state from that step on.
     """
+    import tempfile
+
     import torch
 
     from stackarena.agents.config import config_from_dict
@@ -76,11 +81,13 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
     torch.set_num_threads(1)
     config = config_from_dict(job["config"])
     env = make(job["env_id"], **config.env_options)
-    run_dir = Path(job["run_dir"])
-    root = Path(job["root"])
     pending: list[tuple[int, str, float]] = []
     last_progress = [0.0]
     last_checkpoint = [time.perf_counter()]  # wall time is stored per checkpoint
+    scratch = Path(tempfile.mkdtemp(prefix="stackarena-run-"))
+    run_dir = scratch / "run"
+    run_dir.mkdir()
+    stored_dir = Path(job["run_dir"])  # where the driver keeps the files, under its root
 
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
         failpoint("train:metrics")
@@ -91,12 +98,15 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
             report("progress", {"key": job["key"], "step": step})
 
     def on_checkpoint(step: int, path: Path, sha256: str, state_sha256: str) -> int:
+        state = run_dir / f"state-{step:09d}.pt"
         record = {
             "key": job["key"],
             "step": step,
-            "path": str(path.relative_to(root)),
+            "path": str(stored_dir / path.name),
             "sha256": sha256,
             "state_sha256": state_sha256,
+            "actors_bytes": path.read_bytes(),
+            "state_bytes": state.read_bytes(),
             "metrics": list(pending),
             "roles": list(env.possible_agents),
             "seconds": time.perf_counter() - last_checkpoint[0],
@@ -106,19 +116,25 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
         confirmed = report("checkpoint", record)
         return (job["resume_step"] or 0) if confirmed is None else confirmed
 
-    if job["resume_step"] is None and run_dir.exists():
-        shutil.rmtree(run_dir)  # nothing of it was stored: start afresh
-    result = train(
-        config,
-        env,
-        run_dir=run_dir,
-        on_metrics=on_metrics,
-        on_checkpoint=on_checkpoint,
-        resume=job["resume_step"],
-        init_root=root,
-        resume_sha256=job.get("resume_sha256"),
-        checkpoint_seconds=job.get("checkpoint_seconds"),
-    )
+    try:
+        if job["resume_step"] is not None:
+            (run_dir / f"state-{job['resume_step']:09d}.pt").write_bytes(job["resume_bytes"])
+        if job.get("init_bytes") is not None:
+            (scratch / config.init).parent.mkdir(parents=True, exist_ok=True)
+            (scratch / config.init).write_bytes(job["init_bytes"])
+        result = train(
+            config,
+            env,
+            run_dir=run_dir,
+            on_metrics=on_metrics,
+            on_checkpoint=on_checkpoint,
+            resume=job["resume_step"],
+            init_root=scratch,
+            resume_sha256=job.get("resume_sha256"),
+            checkpoint_seconds=job.get("checkpoint_seconds"),
+        )
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     return {"key": job["key"], "steps": result.steps, "seconds": result.seconds}
 
 
@@ -215,16 +231,20 @@ class Driver:
         sweep_id: int,
         progress: Progress,
         tensorboard: TensorBoardMirror | None = None,
+        root: Path | None = None,
     ) -> None:
         self.engine = engine
         self.sweep_id = sweep_id
         self.progress = progress
         self.tensorboard = tensorboard
+        self.root = root  # where the driver writes the runs' files (their only writer)
         self.run_ids: dict[str, int] = {}
 
     def handle(self, kind: str, record: dict[str, Any]) -> int | None:
         """Write one worker record; return the checkpoint step now stored."""
         run_id = self.run_ids[record["key"]]
+        if kind == "checkpoint" and "actors_bytes" in record:
+            self._write_files(record)
         if kind == "progress":  # the step a run reports between checkpoints, for `runs`
             with Session(self.engine) as session, session.begin():
                 session.get_one(Run, run_id).steps_done = record["step"]
@@ -252,6 +272,27 @@ class Driver:
         failpoint("sweep:committed")
         self.progress.step(record["key"], record["step"])
         return int(record["step"])
+
+    def _write_files(self, record: dict[str, Any]) -> None:
+        """The checkpoint's actors and state files under the root, checked against their
+        sha256; then the states before the last KEEP_STATES are removed."""
+        import hashlib
+
+        from stackarena.agents.checkpoint import write_atomic
+        from stackarena.agents.train import KEEP_STATES, state_files
+
+        assert self.root is not None, "a driver that receives files needs a root"
+        actors = self.root / record["path"]
+        state = actors.with_name(f"state-{record['step']:09d}.pt")
+        for path, data, sha in (
+            (actors, record.pop("actors_bytes"), record["sha256"]),
+            (state, record.pop("state_bytes"), record["state_sha256"]),
+        ):
+            if hashlib.sha256(data).hexdigest() != sha:
+                raise CorruptStateError(f"{path.name} arrived damaged (sha256 mismatch)")
+            write_atomic(path, data)
+        for old in state_files(actors.parent)[:-KEEP_STATES]:
+            old.unlink(missing_ok=True)
 
     def start(self, run: Run, run_dir: Path | None = None) -> dict[str, Any]:
         """Mark `run` running and return its job; drop records past its last checkpoint.
@@ -327,6 +368,19 @@ class Driver:
         self.progress.finish(key, ok=error is None)
 
 
+def attach_files(job: dict[str, Any], root: Path, run_dir: Path) -> None:
+    """Put the bytes a run needs into its job: the state it resumes from (checked by
+    `Driver.start`) and the actors file it starts from (`init`), so that a worker on any
+    node can train it without seeing the root."""
+    job["resume_bytes"] = (
+        (run_dir / f"state-{job['resume_step']:09d}.pt").read_bytes()
+        if job["resume_step"] is not None
+        else None
+    )
+    init = job["config"].get("init")
+    job["init_bytes"] = (root / init).read_bytes() if init else None
+
+
 class CorruptStateError(RuntimeError):
     """A run's last stored state file does not match its sha256 (one line)."""
 
@@ -381,7 +435,7 @@ def _drive_sweep(
         keys=[key for _, key in todo],
     )
     mirror = TensorBoardMirror(request.root / "tensorboard" / request.name)
-    driver = Driver(engine, sweep_id, progress, mirror)
+    driver = Driver(engine, sweep_id, progress, mirror, request.root)
     start = time.perf_counter()
 
     ids = [run_id for run_id, _ in todo]
@@ -397,9 +451,9 @@ def _drive_sweep(
             failures[key_of[run_id]] = str(error)
             progress.finish(key_of[run_id], ok=False)
             return None
-        job["run_dir"] = str(run_dir)
-        job["root"] = str(request.root)
+        job["run_dir"] = str(run_dir.relative_to(request.root))
         job["checkpoint_seconds"] = request.checkpoint_seconds
+        attach_files(job, request.root, run_dir)
         return job
 
     if use_ray:
@@ -442,19 +496,20 @@ def _run_on_ray(
 ) -> None:
     import ray
 
-    from stackarena.platform.ray_workers import Board, train_task
+    from stackarena.platform.ray_workers import make_board, train_task
 
     if not ids:
         return
-    with ray_session(request.address, request.workers):
-        board = Board.remote()  # type: ignore[attr-defined]
+    task = train_task.options(**request.placement.options())
+    with ray_session(request.address, request.workers, check=True):
+        board = make_board()
         waiting = list(ids)
         running: dict[Any, dict] = {}
         while waiting or running:
             while waiting and len(running) < request.workers:
                 job = job_of(waiting.pop(0))
                 if job is not None:
-                    running[train_task.remote(job, board)] = job
+                    running[task.remote(job, board)] = job
             ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
             drain(board, driver)
             for ref in ready:

@@ -131,17 +131,15 @@ def test_trained_and_scripted_players_are_interchangeable(trained: Path) -> None
         for p1 in players:
             matches = [sched.Match(p0, p1, g, 100 + g, "x") for g in range(2)]
             results = play_chunk(
-                "CompetitiveCartpoles-v0", {}, matches, loader, [False, False], None, None
+                "CompetitiveCartpoles-v0", {}, matches, loader, [False, False], None
             )
             for r in results:
                 assert r.returns["player_0"] == -r.returns["player_1"] == r.score
                 assert r.outcome in ("player_0", "player_1", "draw")
     # a batch of games gives each game the result it has alone
     many = [sched.Match(trained_ref, players[1], g, 7 + g, "x") for g in range(4)]
-    together = play_chunk("CompetitiveCartpoles-v0", {}, many, loader, [False] * 4, None, None)
-    alone = [
-        play_chunk("CompetitiveCartpoles-v0", {}, [m], loader, [False], None, None)[0] for m in many
-    ]
+    together = play_chunk("CompetitiveCartpoles-v0", {}, many, loader, [False] * 4, None)
+    alone = [play_chunk("CompetitiveCartpoles-v0", {}, [m], loader, [False], None)[0] for m in many]
     assert [r.score for r in together] == [r.score for r in alone]
 
 

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,19 +33,14 @@ class GameResult:
     stats: dict[str, Any] = field(default_factory=dict)
     trajectory: str | None = None  # path relative to the root
     sha256: str | None = None
+    data: bytes | None = None  # the trajectory file's bytes, for the driver to write
 
 
-def write_trajectory(path: Path, arrays: dict[str, np.ndarray]) -> str:
-    """Save compressed arrays atomically; return the file's sha256."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+def trajectory_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """A trajectory as a compressed .npz file's bytes (no pickles)."""
     buffer = io.BytesIO()
     np.savez_compressed(buffer, allow_pickle=False, **arrays)
-    data = buffer.getvalue()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-    return hashlib.sha256(data).hexdigest()
+    return buffer.getvalue()
 
 
 PolicyLoader = Callable[[AgentRef, int], Policy]
@@ -55,15 +48,22 @@ PolicyLoader = Callable[[AgentRef, int], Policy]
 EPISODE_STATS = ("attacks",)
 
 
-def checkpoint_loader(checkpoints: dict[str, tuple[str, str]], device: str = "cpu") -> PolicyLoader:
-    """Load stored actors by label: {label: (absolute path, sha256)}, cached."""
+def checkpoint_loader(
+    checkpoints: dict[str, tuple[str, str]],
+    device: str = "cpu",
+    data: dict[str, bytes] | None = None,
+) -> PolicyLoader:
+    """Load stored actors by label: {label: (path, sha256)}, from `data[label]` (the
+    file's bytes, sent by the driver) where given, else from the path; cached."""
     cache: dict[tuple[str, int], Policy] = {}
 
     def load(ref: AgentRef, player: int) -> Policy:
         key = (ref.label, player)
         if key not in cache:
             path, sha = checkpoints[ref.label]
-            cache[key] = ActorPolicy.from_checkpoint(path, player, sha256=sha, device=device)
+            cache[key] = ActorPolicy.from_checkpoint(
+                path, player, sha256=sha, device=device, data=(data or {}).get(ref.label)
+            )
         return cache[key]
 
     return load
@@ -76,9 +76,9 @@ def play_chunk(
     load: PolicyLoader,
     record: Sequence[bool],
     trajectory_dir: Path | None,
-    root: Path | None,
 ) -> list[GameResult]:
-    """Play a chunk of games together; `record[i]` keeps game i's trajectory.
+    """Play a chunk of games together; `record[i]` keeps game i's trajectory (as bytes
+    in its result, named under `trajectory_dir`, a path relative to the root).
 
     Per step, each trained agent acts once, on the rows of the running games it plays
     in that role; each scripted player (one per game) acts on its own game's row.
@@ -163,12 +163,12 @@ def play_chunk(
             {**dict(m.env_options), **final_stats[g]},
         )
         t = traj[g]
-        if t is not None and trajectory_dir is not None and root is not None:
+        if t is not None and trajectory_dir is not None:
             arrays = {k: np.asarray(np.stack(v), dtype=np.float32) for k, v in t.items()}
             name = f"{_safe(m.p0.label)}__{_safe(m.p1_label)}__{m.game_index:05d}.npz"
-            path = trajectory_dir / name
-            result.sha256 = write_trajectory(path, arrays)
-            result.trajectory = str(path.relative_to(root))
+            result.data = trajectory_bytes(arrays)
+            result.sha256 = hashlib.sha256(result.data).hexdigest()
+            result.trajectory = str(trajectory_dir / name)
         results.append(result)
     return results
 

@@ -19,11 +19,12 @@ from sqlalchemy import func, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
+from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
 from stackarena.agents.scripted import scripted_names
 from stackarena.platform.grid import GridError
 from stackarena.platform.lease import lease
-from stackarena.platform.ray_session import ray_session
+from stackarena.platform.ray_session import Placement, ray_session
 from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
@@ -49,6 +50,7 @@ class TournamentRequest:
     address: str | None = None
     device: str = "cpu"
     command: str = ""
+    placement: Placement = field(default_factory=Placement)  # what each chunk asks Ray for
 
     def identity(self) -> dict[str, Any]:
         """What makes two requests the same tournament (storage choices excluded)."""
@@ -248,20 +250,20 @@ def chunks(matches: list[sched.Match], max_games: int = 320) -> list[list[sched.
 
 
 def play_job(job: dict[str, Any]) -> list[dict[str, Any]]:
-    """Play one chunk (on a worker or in-process); return its games as plain dicts."""
+    """Play one chunk (on a worker or in-process); return its games as plain dicts.
+
+    The actors come in the job as bytes and trajectories go back as bytes: a worker on
+    any node plays without seeing the root."""
     import torch
 
     torch.set_num_threads(1)
-    root = Path(job["root"])
-    files = {k: (str(root / path), sha) for k, (path, sha) in job["files"].items()}
     results = play_chunk(
         job["env_id"],
         job["env_options"],
         job["matches"],
-        checkpoint_loader(files, job["device"]),
+        checkpoint_loader(job["files"], job["device"], job["actors"]),
         job["record"],
-        root / job["trajectory_dir"],
-        root,
+        Path(job["trajectory_dir"]),
     )
     return [_result_dict(r) for r in results]
 
@@ -281,24 +283,30 @@ def _result_dict(r: GameResult) -> dict[str, Any]:
         "stats": r.stats,
         "trajectory": r.trajectory,
         "sha256": r.sha256,
+        "data": r.data,
     }
 
 
-def check_files(root: Path, files: dict[str, tuple[str, str]]) -> dict[str, str]:
-    """{label: reason} for every actors file that is missing, does not match its sha256
-    or is no checkpoint that loads without executing code."""
+def read_files(
+    root: Path, files: dict[str, tuple[str, str]]
+) -> tuple[dict[str, bytes], dict[str, str]]:
+    """The bytes of every actors file that loads, and {label: reason} for every one that
+    is missing, does not match its sha256 or is no checkpoint that loads without
+    executing code."""
     from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
 
-    bad = {}
+    good, bad = {}, {}
     for label, (path, sha) in files.items():
         try:
-            load_checkpoint(root / path, sha)
+            data = (root / path).read_bytes()
+            load_checkpoint(root / path, sha, data)
+            good[label] = data
         except FileNotFoundError:
             bad[label] = f"{path}: missing"
         except CorruptCheckpointError as error:
             reason = "does not match its sha256" if "sha256" in str(error) else "unreadable"
             bad[label] = f"{path}: {reason}"
-    return bad
+    return good, bad
 
 
 def run_tournament(
@@ -332,7 +340,7 @@ def _drive_tournament(
             select(func.count(Run.id)).where(Run.sweep_id == sweep_id, Run.status != "done")
         )
     problems: list[str] = []
-    bad = check_files(request.root, files)
+    actors, bad = read_files(request.root, files)
     for label, reason in sorted(bad.items()):
         lost = [m for m in matches if m.key not in stored and label in (m.p0.label, m.p1.label)]
         pairings = len({(m.p0.label, m.p1_label) for m in lost})
@@ -354,10 +362,10 @@ def _drive_tournament(
                 "env_options": env_options,
                 "matches": chunk,
                 "record": _record_flags(chunk, request.trajectories),
-                "root": str(request.root),
                 "trajectory_dir": trajectory_dir,
                 "device": request.device,
                 "files": {k: v for k, v in files.items() if k in labels},
+                "actors": {k: actors[k] for k in labels if k in actors},
             }
         )
     if progress is not None:
@@ -384,7 +392,13 @@ def _drive_tournament(
             for row in rows:
                 if (row["p0"], row["p1"], row["game_index"]) in have:
                     continue
-                size = (request.root / row["trajectory"]).stat().st_size if row["trajectory"] else 0
+                data = row.pop("data")
+                size = 0
+                if row["trajectory"]:  # the driver writes every file under the root
+                    if hashlib.sha256(data).hexdigest() != row["sha256"]:
+                        raise GridError(f"trajectory {row['trajectory']} arrived damaged")
+                    write_atomic(request.root / row["trajectory"], data)
+                    size = len(data)
                 session.add(Game(tournament_id=tournament_id, env_id=env_id, bytes=size, **row))
                 played += 1
         failpoint("tournament:stored")
@@ -431,13 +445,14 @@ def _play_on_ray(jobs: list[dict], store: Any, failed: Any, request: TournamentR
 
     from stackarena.tournaments.ray_tasks import play_task
 
-    with ray_session(request.address, request.workers):
+    task = play_task.options(**request.placement.options())
+    with ray_session(request.address, request.workers, check=True):
         waiting: list[dict] = list(jobs)
         running: dict[Any, dict] = {}
         while waiting or running:
             while waiting and len(running) < request.workers:
                 job = waiting.pop(0)
-                running[play_task.remote(job)] = job
+                running[task.remote(job)] = job
             ready, _ = ray.wait(list(running), num_returns=1)
             for ref in ready:
                 job = running.pop(ref)
