@@ -173,50 +173,69 @@ def check_config(c: MADDPGConfig) -> None:
         raise ValueError(f"init must be a file under the run root, got {c.init!r}")
 
 
-ALGORITHMS = MADDPG_ALGORITHMS + PPO_ALGORITHMS
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    """Everything the rest of StackArena needs to know about one algorithm."""
+
+    name: str
+    config: type[MADDPGConfig] | type[PPOConfig]  # its typed config
+    stackelberg: bool  # a leader and a follower (the grid's `leader` axis applies)
+    axes: tuple[str, ...]  # the grid axes its settings span: "leader", "lam"
+    on_policy: bool  # collector: rollouts (True) or a replay buffer
+    baseline: str  # the plain algorithm its settings are compared with first
+    starts_from_pair: bool  # whether a pre-trained pair (`--init`) can start it
+    deterministic_actor: bool  # act(obs) is a deterministic actor (else a sampled policy)
+
+
+ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
+    spec.name: spec
+    for spec in [
+        AlgorithmSpec("maddpg", MADDPGConfig, False, (), False, "maddpg", True, True),
+        AlgorithmSpec(
+            "st-maddpg", MADDPGConfig, True, ("leader", "lam"), False, "maddpg", True, True
+        ),
+        AlgorithmSpec("ppo", PPOConfig, False, (), True, "ppo", False, False),
+        # no λ: the follower's k× policy steps approximate the leader's best response
+        AlgorithmSpec("st-ppo", PPOConfig, True, ("leader",), True, "ppo", False, False),
+    ]
+}
+ALGORITHMS = tuple(ALGORITHM_SPECS)
+BASELINES = tuple(dict.fromkeys(s.baseline for s in ALGORITHM_SPECS.values()))
 Config = MADDPGConfig | PPOConfig
 
 
+def algorithm(name: str) -> AlgorithmSpec:
+    try:
+        return ALGORITHM_SPECS[name]
+    except KeyError:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}") from None
+
+
 def config_class(algo: str) -> type[MADDPGConfig] | type[PPOConfig]:
-    return PPOConfig if algo in PPO_ALGORITHMS else MADDPGConfig
+    return algorithm(algo).config
 
 
-CONFIG_FIELDS = {f.name for f in fields(MADDPGConfig)} | {f.name for f in fields(PPOConfig)}
-
-# The paper's settings per game (SPEC §1); everything else is the dataclass default.
-ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "CompetitiveCartpoles-v0": {"lr": 1e-3, "lam": 1.0},
-    "HopperAdversary-v0": {"lr": 8e-5, "lam": 5000.0},
-    "Fencing-v0": {"lr": 8e-5, "batch_size": 1024, "lam": 500.0},  # co-evolution settings
-}
-
-
-# The paper's λ grid per game, the sweep's default --lambda.
-SWEEP_LAMBDAS: dict[str, tuple[float, ...]] = {
-    "CompetitiveCartpoles-v0": (1.0,),
-    "HopperAdversary-v0": (5000.0,),
-    "Fencing-v0": (50.0, 500.0, 1000.0),
-}
+CONFIG_FIELDS = {f.name for s in ALGORITHM_SPECS.values() for f in fields(s.config)}
 
 
 def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:
-    """The paper's config of `algo` on `env_id`, with `overrides` applied.
+    """The paper's config of `algo` on `env_id` (the game's defaults for the algorithm's
+    family, from its EnvSpec), with `overrides` applied.
 
     `overrides` may name fields of either config class; each config takes its own.
     """
-    cls = config_class(algo)
-    own = {f.name for f in fields(cls)}
-    defaults = ENV_DEFAULTS.get(env_id, {}) if cls is MADDPGConfig else {}
-    values: dict[str, Any] = {"algo": algo, **defaults}
-    if algo in ("st-maddpg", "st-ppo"):
+    from stackarena.envs import spec as env_spec
+
+    a = algorithm(algo)
+    own = {f.name for f in fields(a.config)}
+    values: dict[str, Any] = {"algo": algo, **env_spec(env_id).defaults.get(a.baseline, {})}
+    if a.stackelberg:
         values["leader"] = 0
     values.update({k: v for k, v in overrides.items() if k in own})
-    return cls(**values)
+    return a.config(**values)
 
 
 def config_from_dict(values: dict[str, Any]) -> Any:
     """A stored config (`to_dict`) back as its dataclass."""
-    if values.get("algo") in PPO_ALGORITHMS:
-        values = {**values, "hidden": tuple(values["hidden"])}
-        return PPOConfig(**values)
-    return MADDPGConfig.from_dict(values)
+    cls = algorithm(values.get("algo", "maddpg")).config
+    return cls(**{**values, "hidden": tuple(values["hidden"])})

@@ -29,19 +29,15 @@ class CartpoleBalancer:
 
 
 Factory = Callable[[spaces.Box, int], Policy]
-SCRIPTED: dict[str, tuple[Factory, tuple[str, ...]]] = {
-    # name: (factory(action_space, seed), env ids it is for; () = any)
-    "random": (lambda space, seed: RandomPolicy(space, seed), ()),
-    "zero": (lambda space, seed: ZeroPolicy(space), ()),
-    "balancer": (lambda space, seed: CartpoleBalancer(space), ("CompetitiveCartpoles-v0",)),
-    "heuristic-protector": (
-        lambda space, seed: _fencing().HeuristicProtector(seed),
-        ("Fencing-v0",),
-    ),
-    "straight-in-attacker": (
-        lambda space, seed: _fencing().StraightInAttacker(seed),
-        ("Fencing-v0",),
-    ),
+# name: factory(action_space, seed). Which game has which is its EnvSpec's `opponents`;
+# these two play any game.
+GENERIC = ("random", "zero")
+SCRIPTED: dict[str, Factory] = {
+    "random": lambda space, seed: RandomPolicy(space, seed),
+    "zero": lambda space, seed: ZeroPolicy(space),
+    "balancer": lambda space, seed: CartpoleBalancer(space),
+    "heuristic-protector": lambda space, seed: _fencing().HeuristicProtector(seed),
+    "straight-in-attacker": lambda space, seed: _fencing().StraightInAttacker(seed),
 }
 
 
@@ -52,11 +48,13 @@ def _fencing():  # imported when first asked for: it loads a MuJoCo model per pl
 
 
 def scripted_names(env_id: str) -> list[str]:
-    return [n for n, (_, envs) in SCRIPTED.items() if not envs or env_id in envs]
+    from stackarena.envs import spec
+
+    return [*GENERIC, *spec(env_id).opponents]
 
 
 def make_scripted(name: str, env_id: str, space: spaces.Box, seed: int) -> Policy:
     if name not in scripted_names(env_id):
         known = ", ".join(scripted_names(env_id))
         raise ValueError(f"unknown opponent {name!r} for {env_id}; known: {known}")
-    return SCRIPTED[name][0](space, seed)
+    return SCRIPTED[name](space, seed)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 # `render_mode="rgb_array"` draws with MuJoCo's own renderer; with no display, through
@@ -34,6 +34,12 @@ class EnvSpec:
     demo_players: tuple[str, str]  # scripted players of `platform demo` (agents.scripted)
     disturbance: str | None = None  # the argument bounding a random disturbance, if any
     symmetric_roles: bool = False  # whether both players play the same part (one rating pool)
+    # The paper's hyperparameters per algorithm family ("maddpg", "ppo"); the rest are
+    # the config's defaults.
+    defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
+    lambdas: tuple[float, ...] = (1.0,)  # the paper's λ grid: `platform sweep`'s default
+    opponents: tuple[str, ...] = ()  # scripted players of this game (beside random, zero)
+    episode_stats: tuple[str, ...] = ()  # per-game numbers its last infos report
 
 
 REGISTRY: dict[str, EnvSpec] = {
@@ -46,6 +52,9 @@ REGISTRY: dict[str, EnvSpec] = {
             "two cartpoles joined by a spring",
             ("random", "balancer"),
             symmetric_roles=True,
+            defaults={"maddpg": {"lr": 1e-3, "lam": 1.0}},
+            lambdas=(1.0,),
+            opponents=("balancer",),
         ),
         EnvSpec(
             "HopperAdversary-v0",
@@ -54,6 +63,8 @@ REGISTRY: dict[str, EnvSpec] = {
             "Gymnasium's hopper against an adversarial force on its foot",
             ("zero", "random"),
             disturbance="max_force",
+            defaults={"maddpg": {"lr": 8e-5, "lam": 5000.0}},
+            lambdas=(5000.0,),
         ),
         EnvSpec(
             "Fencing-v0",
@@ -61,6 +72,11 @@ REGISTRY: dict[str, EnvSpec] = {
             "stackarena.envs.fencing:FencingEnv",
             "two 7-DoF arms with bats around a target sphere",
             ("heuristic-protector", "straight-in-attacker"),
+            # co-evolution settings
+            defaults={"maddpg": {"lr": 8e-5, "batch_size": 1024, "lam": 500.0}},
+            lambdas=(50.0, 500.0, 1000.0),
+            opponents=("heuristic-protector", "straight-in-attacker"),
+            episode_stats=("attacks",),
         ),
     ]
 }

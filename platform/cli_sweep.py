@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.agents.config import ALGORITHMS, PPO_ALGORITHMS, SWEEP_LAMBDAS
+from stackarena.agents.config import ALGORITHMS, algorithm
 from stackarena.envs import UnknownEnvError, make, spec
 from stackarena.platform.grid import (
     Grid,
@@ -226,7 +226,7 @@ def sweep(
         leaders = tuple(int(x) for x in parse_number_list(leader, "--leader", integer=True))
         if any(x not in (0, 1) for x in leaders):
             raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")
-        default_lams = ",".join(f"{x:g}" for x in SWEEP_LAMBDAS.get(env_spec.id, (1.0,)))
+        default_lams = ",".join(f"{x:g}" for x in env_spec.lambdas)
         lams = tuple(parse_number_list(default_lams if lambdas is None else lambdas, "--lambda"))
         if seeds < 1:
             raise GridError(f"--seeds must be ≥ 1, got {seeds}")
@@ -246,7 +246,7 @@ def sweep(
             raise GridError(f"--env-option: {error}") from None
         check_cluster_first(address, device, no_ray)
         url = None
-        if init is not None and any(a in PPO_ALGORITHMS for a in algos):
+        if init is not None and not all(algorithm(a).starts_from_pair for a in algos):
             raise GridError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
         if init is not None:  # the pair every run starts from, with no random warm-up
             from stackarena.platform.pretrain import pretrained_pair

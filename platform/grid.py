@@ -17,9 +17,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from stackarena.agents.config import (
+    ALGORITHMS,
     CONFIG_FIELDS,
     MADDPGConfig,
     PPOConfig,
+    algorithm,
     config_class,
     default_config,
 )
@@ -107,14 +109,14 @@ def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, 
 
 def _check_values(values: dict[str, Any], algos: tuple[str, ...]) -> None:
     """Each value as its config checks it (choices, ranges), before anything is written."""
-    for algo in algos or ("maddpg", "ppo"):
+    for algo in algos or ALGORITHMS:
         cls = config_class(algo)
         own = {f.name for f in dataclasses.fields(cls)}
         for key, value in values.items():
             if key not in own:
                 continue
             fields: dict[str, Any] = {"algo": algo, key: value}
-            if algo.startswith("st-"):
+            if algorithm(algo).stackelberg:
                 fields["leader"] = 0
             try:
                 cls(**fields)
@@ -203,16 +205,13 @@ class Grid:
     env_options: dict[str, Any]
 
     def settings(self) -> list[Setting]:
+        """Each algorithm once per point of the axes it spans (its registry entry)."""
         out = []
         for algo in self.algos:
-            if algo in ("maddpg", "ppo"):
-                out.append(Setting(algo))
-            elif algo == "st-ppo":  # no λ: the follower's k× steps approximate the leader's
-                out += [Setting(algo, leader) for leader in self.leaders]
-            else:
-                out += [
-                    Setting(algo, leader, lam) for leader in self.leaders for lam in self.lambdas
-                ]
+            axes = algorithm(algo).axes
+            leaders: tuple[int | None, ...] = self.leaders if "leader" in axes else (None,)
+            lambdas: tuple[float | None, ...] = self.lambdas if "lam" in axes else (None,)
+            out += [Setting(algo, leader, lam) for leader in leaders for lam in lambdas]
         return out
 
     def to_json(self) -> dict[str, Any]:

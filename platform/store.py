@@ -245,13 +245,7 @@ def open_store(url: str, create: bool = True) -> Engine:
                 raise StoreError(
                     f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
                 )
-            with Session(engine) as session:
-                version = session.scalar(select(SchemaInfo.version))
-            if version is not None and version > SCHEMA_VERSION:
-                raise StoreError(
-                    f"the store has schema version {version}, newer than this StackArena's "
-                    f"{SCHEMA_VERSION}; upgrade StackArena"
-                )
+            _check_version(engine)
             return engine
         with _schema_lock(engine, backend) as bind:
             _create_or_upgrade(bind)
@@ -282,16 +276,20 @@ def _schema_lock(engine: Engine, backend: str) -> Iterator[Any]:
             connection.commit()
 
 
+def _check_version(bind: Any) -> None:
+    """Refuse a store written by a newer StackArena (its schema is unknown here)."""
+    with Session(bind) as session:
+        version = session.scalar(select(SchemaInfo.version))
+    if version is not None and version > SCHEMA_VERSION:
+        raise StoreError(
+            f"the store has schema version {version}, newer than this StackArena's "
+            f"{SCHEMA_VERSION}; upgrade StackArena"
+        )
+
+
 def _create_or_upgrade(bind: Any) -> None:
-    tables = set(inspect(bind).get_table_names())
-    if "schema_info" in tables:
-        with Session(bind) as session:
-            version = session.scalar(select(SchemaInfo.version))
-        if version is not None and version > SCHEMA_VERSION:
-            raise StoreError(
-                f"the store has schema version {version}, newer than this StackArena's "
-                f"{SCHEMA_VERSION}; upgrade StackArena"
-            )
+    if "schema_info" in set(inspect(bind).get_table_names()):
+        _check_version(bind)
     Base.metadata.create_all(bind)  # new tables of this version
     _add_missing_columns(bind)
     with Session(bind) as session:

@@ -326,7 +326,7 @@ def ladder_findings(t: TournamentData, checkpoints: dict) -> tuple[list[str], li
     of player 0 beat earlier ones of player 1 (Spearman ρ of score against i − j)."""
     from scipy import stats
 
-    g = t.games.copy()
+    g = t.games[t.games["p0"].isin(checkpoints) & t.games["p1"].isin(checkpoints)].copy()
     g["i"] = g["p0"].map(lambda p: checkpoints[p][2])
     g["j"] = g["p1"].map(lambda p: checkpoints[p][2])
     notes, figs = [], []

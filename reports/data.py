@@ -70,12 +70,9 @@ class ReportData:
     exploit: dict[int, pd.DataFrame] = field(default_factory=dict)  # role → exploitability
 
 
-# The plain (non-Stackelberg) algorithm of each family, in the order a report looks for
-# one as its baseline.
-BASELINES = ("maddpg", "ppo")
-
-
 def baseline_of(settings: set[str], prefix: str = "") -> str:
+    from stackarena.agents.config import BASELINES
+
     for name in BASELINES:
         if prefix + name in settings:
             return prefix + name
@@ -196,6 +193,11 @@ def load_many(
         extra_provenance=[
             f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
         ],
+        checkpoints={
+            label: (f"{p.sweep['name']}:{setting}", seed, step)
+            for p in parts
+            for label, (setting, seed, step) in p.checkpoints.items()
+        },
     )
 
 

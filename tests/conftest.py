@@ -56,3 +56,18 @@ def copy_trained(trained: Path, tmp_path: Path):
         return Path(shutil.copytree(trained, tmp_path / name))
 
     return copy
+
+
+# A tiny sweep through the CLI (2 runs × 600 steps, checkpoints at 200/400/600; the
+# averaged metrics of log_every=150 span checkpoints), shared by the fault and cluster tests.
+TINY_SET = [
+    "--set=hidden=16,16",
+    "--set=warmup_steps=100",
+    "--set=update_after=50",
+    "--set=batch_size=16",
+    "--set=buffer_size=5000",
+    "--set=log_every=150",
+    "--set=checkpoint_every=200",
+]
+TINY_SWEEP = ["sweep", "cartpoles", "--name", "k", "--lambda", "1", "--leader", "0",
+              "--seeds", "1", "--steps", "600", "--checkpoint-minutes", "0", *TINY_SET]  # fmt: skip

@@ -97,6 +97,8 @@ def test_all_pairs_is_the_full_cross_play_matrix(copy_trained) -> None:
 def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path) -> None:
     from stackarena.reports.build import make_report
 
+    request = TournamentRequest("lad", "ladder", checkpointed, default_url(checkpointed), games=2)
+    run_tournament(request, use_ray=False)  # played already if the ladder test ran first
     (html,) = make_report(default_url(checkpointed), "lad", tmp_path, ("html",))
     text = html.read_text()
     assert "Ladder matrix" in text and "Spearman ρ" in text
@@ -108,6 +110,14 @@ def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path
     )
     rows = json.loads(ratings_out.stdout)
     assert {r["step"] for r in rows} == {"200", "400", "600"} and all(r["games"] > 0 for r in rows)
+    # a report over two sweeps of one game (an ablation) draws the ladder of each
+    grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (), (), 1, 400,
+                tiny_runs(checkpoint_every=200), {})  # fmt: skip
+    url = default_url(checkpointed)
+    assert run_sweep(SweepRequest(grid, "lad2", checkpointed, url), use_ray=False).done == 1
+    run_tournament(TournamentRequest("lad2", "ladder", checkpointed, url, games=1), use_ray=False)
+    (both,) = make_report(url, ["lad", "lad2"], tmp_path / "both", ("html",))
+    assert both.read_text().count("<figcaption>Ladder matrix") == 2  # one per sweep
 
 
 def _zero_the_actor(root: Path, player: int) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 
 from stackarena.agents.policies import ActorPolicy, Policy
 from stackarena.agents.scripted import make_scripted
-from stackarena.envs import make
+from stackarena.envs import make, spec
 from stackarena.tournaments.schedule import AgentRef, Match
 
 
@@ -44,8 +44,6 @@ def trajectory_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 PolicyLoader = Callable[[AgentRef, int], Policy]
-# Per-game statistics a game reports in its last infos (fencing: the attack count).
-EPISODE_STATS = ("attacks",)
 
 
 def checkpoint_loader(
@@ -84,6 +82,7 @@ def play_chunk(
     in that role; each scripted player (one per game) acts on its own game's row.
     """
     envs = [make(env_id, **{**env_options, **dict(m.env_options)}) for m in matches]
+    stats = spec(env_id).episode_stats  # what the game reports of a game (fencing: attacks)
     agents = envs[0].possible_agents
     # For each role: {trained agent label: (policy, game indices)}, and scripted players.
     trained: list[dict[str, tuple[Policy, list[int]]]] = [{}, {}]
@@ -144,7 +143,7 @@ def play_chunk(
                 t["reward"].append(rewards[a0])
             if terms[a0] or truncs[a0]:
                 outcomes[g] = infos[a0].get("outcome", "draw")
-                final_stats[g] = {k: infos[a1][k] for k in EPISODE_STATS if k in infos[a1]}
+                final_stats[g] = {k: infos[a1][k] for k in stats if k in infos[a1]}
                 running[g] = False
             else:
                 obs[0][g] = o[a0]

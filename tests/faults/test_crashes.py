@@ -19,19 +19,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY_SET, TINY_SWEEP
 
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
-TINY = [
-    "--set=hidden=16,16",
-    "--set=warmup_steps=100",
-    "--set=update_after=50",
-    "--set=batch_size=16",
-    "--set=buffer_size=5000",
-    "--set=log_every=150",  # not a divisor of checkpoint_every: averages span checkpoints
-    "--set=checkpoint_every=200",
-]
-SWEEP = ["sweep", "cartpoles", "--name", "k", "--lambda", "1", "--leader", "0", "--seeds", "1",
-         "--steps", "600", "--checkpoint-minutes", "0", *TINY]  # fmt: skip
+TINY, SWEEP = TINY_SET, TINY_SWEEP
 
 
 def cli(args: list[str], root: Path, failpoint: str | None = None, **kw):
