@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from stackarena.platform.cli_sweep import DbOption, RootOption
-from stackarena.platform.grid import GridError
+from stackarena.platform.errors import GridError
 from stackarena.platform.store import StoreError
 
 

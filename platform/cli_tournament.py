@@ -17,7 +17,7 @@ from stackarena.platform.cli_sweep import (
     TaskResourceOption,
     _existing_store,
 )
-from stackarena.platform.grid import GridError
+from stackarena.platform.errors import GridError
 from stackarena.platform.store import StoreError
 
 tournament_app = typer.Typer(

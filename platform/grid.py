@@ -25,6 +25,7 @@ from stackarena.agents.config import (
     config_class,
     default_config,
 )
+from stackarena.platform.errors import GridError
 
 # Fields the grid itself sets (or `--init` does); `--set` may change every other field.
 MANAGED = {
@@ -39,10 +40,6 @@ MANAGED = {
     "init_sha256",
 }
 _NUMBER = re.compile(r"[0-9]+(\.[0-9]*)?([eE][+-]?[0-9]+)?|\.[0-9]+([eE][+-]?[0-9]+)?")
-
-
-class GridError(ValueError):
-    """Bad sweep input (one line for the user)."""
 
 
 def parse_number_list(text: str, what: str, integer: bool = False) -> list[float]:
@@ -220,6 +217,11 @@ class Grid:
             k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()
         }
         return json.loads(json.dumps(out))
+
+
+def exploit_name(sweep: str, role: int) -> str:
+    """The sweep of the best responses against `sweep`'s role-`role` agents."""
+    return f"{sweep}-exploit{role}"
 
 
 def derive_seed(*parts: object) -> int:

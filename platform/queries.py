@@ -7,7 +7,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from stackarena.platform.grid import GridError
+from stackarena.platform.errors import GridError
 from stackarena.platform.store import Checkpoint, Metric, Sweep, open_store
 
 SCORE_EPISODES = 10  # `runs` shows the mean score of each run's last this many episodes

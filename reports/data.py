@@ -9,7 +9,7 @@ import pandas as pd
 from sqlalchemy import text
 from sqlalchemy.engine import Engine
 
-from stackarena.platform.grid import GridError
+from stackarena.platform.errors import GridError
 
 SWEEP_SQL = (
     "SELECT id, name, env_id, grid, command, code_version, created FROM sweeps WHERE name = :sweep"
@@ -275,7 +275,7 @@ def sweep_ratings(url: str, sweep: str, resamples: int = 200) -> pd.DataFrame:
 
 def exploitability(engine: Engine, sweep: str, role: int) -> pd.DataFrame:
     """Per agent of `sweep` in `role`: its best response's mean score against it."""
-    from stackarena.platform.exploit import exploit_name
+    from stackarena.platform.grid import exploit_name
 
     with engine.connect() as c:
         try:

@@ -15,13 +15,19 @@ ROOT = Path(__file__).resolve().parent.parent
 SUBPACKAGES = ["platform", "agents", "envs", "tournaments", "reports"]
 
 
-def main() -> int:
+def link_tree() -> Path:
+    """`.typecheck/stackarena/<sub> -> ../../<sub>`, made once; returns the package dir."""
     tree = ROOT / ".typecheck" / "stackarena"
     tree.mkdir(parents=True, exist_ok=True)
     for sub in SUBPACKAGES:
         link = tree / sub
         if not link.is_symlink():
             link.symlink_to(Path("..", "..", sub))
+    return tree
+
+
+def main() -> int:
+    link_tree()
     args = [sys.executable, "-m", "mypy", "--explicit-package-bases"]
     args += [arg for sub in SUBPACKAGES for arg in ("-p", f"stackarena.{sub}")]
     return subprocess.call(args, cwd=ROOT / ".typecheck")

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from stackarena.platform.grid import GridError
+from stackarena.platform.errors import GridError
 from stackarena.platform.store import Game, open_store
 
 PICTURES = (".png", ".pdf", ".svg")

@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
 from stackarena.agents.scripted import scripted_names
-from stackarena.platform.grid import GridError
+from stackarena.platform.errors import GridError
 from stackarena.platform.lease import lease
 from stackarena.platform.ray_session import Placement, ray_session
 from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
