@@ -16,8 +16,9 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job on the embedded defaults (local Ray, SQLite under $(ROOT)/): a small real
-# sweep of MADDPG and ST-MADDPG (both leaders) on cartpoles, a cross-seed round-robin
-# and a match against the scripted balancer, then the report (HTML and PDF).
+# sweep of MADDPG and ST-MADDPG (both leaders) on cartpoles, a cross-seed round-robin,
+# a match against the scripted balancer, a ladder across training time, best responses
+# against the player-0 agents and the ratings, then the report (HTML and PDF).
 # Rerunning it resumes: finished runs and stored games are skipped.
 demo: $(STAMP)
 	$(BIN)/platform demo cartpoles --games 3
@@ -27,6 +28,9 @@ demo: $(STAMP)
 	$(BIN)/platform runs demo --root $(ROOT)
 	$(BIN)/platform tournament round-robin demo --games 20 --root $(ROOT)
 	$(BIN)/platform tournament heuristic demo --opponent balancer --role 0 --games 20 --root $(ROOT)
+	$(BIN)/platform tournament ladder demo --every 2000 --games 4 --root $(ROOT)
+	$(BIN)/platform exploit demo --role 0 --steps 3000 --games 10 --root $(ROOT)
+	$(BIN)/platform ratings demo --root $(ROOT)
 	$(BIN)/platform tournament list --root $(ROOT)
 	$(BIN)/platform report demo --root $(ROOT) --out $(ROOT)/reports
 

@@ -549,7 +549,10 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
     for t in data.tournaments:
         section, found = tournament_section(t, data.agents, data.baseline, data.checkpoints)
         tournaments.append(section)
-        findings += found
+        # a ladder spans training time and `self` plays best responses: neither compares
+        # the settings' final agents, which is what the headline is about
+        if t.kind not in ("ladder", "self"):
+            findings += found
     if not data.tournaments:
         tournaments.append(
             Section(

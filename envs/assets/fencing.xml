@@ -19,6 +19,9 @@
     <joint damping="3" armature="0.02" limited="true"/>
     <geom contype="0" conaffinity="0" density="400"/>
   </default>
+  <visual>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.6 0.6 0.6"/>
+  </visual>
   <worldbody>
     <geom name="floor" type="plane" pos="0 0 -1" size="2 2 0.1" rgba="0.85 0.85 0.85 1"/>
     <site name="target" pos="0 0 0" size="0.25" rgba="1 0.5 0 0.25"/>
