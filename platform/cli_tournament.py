@@ -6,7 +6,7 @@ import json
 import shlex
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -40,6 +40,7 @@ NoRay = Annotated[
 
 
 def register(app: typer.Typer) -> None:
+    _register_kinds()
     app.add_typer(tournament_app, name="tournament")
     app.command("games")(list_games)
     app.command("replay")(replay)
@@ -93,222 +94,64 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **opti
         raise typer.Exit(1)
 
 
-@tournament_app.command("round-robin")
-def round_robin(
-    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
-    games: Annotated[int, typer.Option(help="Games per pairing.")] = 20,
-    setting: Settings = None,
-    trajectories: Trajectories = "1",
-    workers: Workers = 2,
-    address: Address = None,
-    no_ray: NoRay = False,
-    device: Device = "cpu",
-    gpus_per_task: GpusOption = None,
-    task_resource: TaskResourceOption = None,
-    root: RootOption = Path("arena"),
-    db: DbOption = None,
-) -> None:
-    """Cross-seed round-robin: within each setting, every seed's player 0 against every
-    seed's player 1, GAMES games each."""
-    _run(
-        "round-robin",
-        sweep,
-        root,
-        db,
-        no_ray,
-        games=games,
-        settings=tuple(setting or ()),
-        trajectories=trajectories,
-        workers=workers,
-        address=address,
-        device=device,
-        gpus_per_task=gpus_per_task,
-        task_resource=task_resource,
-    )
+def kind_command(k: Any) -> Any:
+    """`platform tournament <kind>`, made from the kind's registry entry: its own options
+    (`Kind.params`), then the options every kind takes."""
+    from inspect import Parameter, Signature
+
+    from stackarena.tournaments.kinds import REQUIRED
+
+    arg = Parameter.POSITIONAL_OR_KEYWORD
+    params = [
+        Parameter(
+            "sweep", arg, annotation=Annotated[str, typer.Argument(help="Sweep whose agents play.")]
+        )
+    ]
+    for p in sorted(k.params, key=lambda p: p.default is not REQUIRED):  # required first
+        kind_type = p.type if p.default is not None else p.type | None
+        annotation = Annotated[kind_type, typer.Option(help=p.help)]  # type: ignore[valid-type]
+        default = Parameter.empty if p.default is REQUIRED else p.default
+        params.append(Parameter(p.name, arg, default=default, annotation=annotation))
+    common = [
+        ("trajectories", Trajectories, k.trajectories),
+        ("workers", Workers, 2),
+        ("address", Address, None),
+        ("no_ray", NoRay, False),
+        ("device", Device, "cpu"),
+        ("gpus_per_task", GpusOption, None),
+        ("task_resource", TaskResourceOption, None),
+        ("root", RootOption, Path("arena")),
+        ("db", DbOption, None),
+    ]
+    params += [Parameter(n, arg, default=d, annotation=a) for n, a, d in common]
+
+    def command(**values: Any) -> None:
+        from stackarena.platform.cli import UsageError
+
+        sweep, root, db = values.pop("sweep"), values.pop("root"), values.pop("db")
+        no_ray = values.pop("no_ray")
+        options: dict[str, Any] = {}
+        for p in k.params:
+            value = values.pop(p.name)
+            try:
+                options[p.field or p.name] = p.parse(value) if p.parse else value
+            except GridError as error:
+                raise UsageError(str(error)) from None
+        _run(k.name, sweep, root, db, no_ray, **options, **values)
+
+    command.__signature__ = Signature(params)  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    command.__doc__ = k.help
+    command.__name__ = k.name.replace("-", "_")
+    return command
 
 
-@tournament_app.command("heuristic")
-def heuristic(
-    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
-    opponent: Annotated[str, typer.Option(help="Scripted opponent (random, zero, balancer, …).")],
-    games: Annotated[int, typer.Option(help="Games per agent.")] = 100,
-    role: Annotated[int, typer.Option(help="Player index the trained agents play (0 or 1).")] = 0,
-    setting: Settings = None,
-    trajectories: Trajectories = "1",
-    workers: Workers = 2,
-    address: Address = None,
-    no_ray: NoRay = False,
-    device: Device = "cpu",
-    gpus_per_task: GpusOption = None,
-    task_resource: TaskResourceOption = None,
-    root: RootOption = Path("arena"),
-    db: DbOption = None,
-) -> None:
-    """Every trained agent of one role against a named scripted opponent."""
-    _run(
-        "heuristic",
-        sweep,
-        root,
-        db,
-        no_ray,
-        games=games,
-        opponent=opponent,
-        role=role,
-        settings=tuple(setting or ()),
-        trajectories=trajectories,
-        workers=workers,
-        address=address,
-        device=device,
-        gpus_per_task=gpus_per_task,
-        task_resource=task_resource,
-    )
+def _register_kinds() -> None:
+    from stackarena.tournaments.kinds import KINDS
 
-
-@tournament_app.command("disturbance")
-def disturbance(
-    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
-    forces: Annotated[str, typer.Option(help="Disturbance strengths in N, comma-separated.")],
-    trials: Annotated[int, typer.Option(help="Trials per agent and strength.")] = 100,
-    max_steps: Annotated[int, typer.Option(help="Steps per trial (the paper: 3000).")] = 3000,
-    setting: Settings = None,
-    trajectories: Trajectories = "none",
-    workers: Workers = 2,
-    address: Address = None,
-    no_ray: NoRay = False,
-    device: Device = "cpu",
-    gpus_per_task: GpusOption = None,
-    task_resource: TaskResourceOption = None,
-    root: RootOption = Path("arena"),
-    db: DbOption = None,
-) -> None:
-    """Every trained player 0 against i.i.d. uniform random forces in [−F, F]² per step,
-    for each strength F (the hopper's robustness evaluation)."""
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.grid import parse_number_list
-
-    try:
-        strengths = tuple(parse_number_list(forces, "--forces"))
-    except GridError as error:
-        raise UsageError(str(error)) from None
-    _run(
-        "disturbance",
-        sweep,
-        root,
-        db,
-        no_ray,
-        games=trials,
-        forces=strengths,
-        max_steps=max_steps,
-        settings=tuple(setting or ()),
-        trajectories=trajectories,
-        workers=workers,
-        address=address,
-        device=device,
-        gpus_per_task=gpus_per_task,
-        task_resource=task_resource,
-    )
-
-
-@tournament_app.command("cross-setting")
-def cross_setting(
-    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
-    games: Annotated[int, typer.Option(help="Games per pairing.")] = 20,
-    trajectories: Trajectories = "1",
-    workers: Workers = 2,
-    address: Address = None,
-    no_ray: NoRay = False,
-    device: Device = "cpu",
-    gpus_per_task: GpusOption = None,
-    task_resource: TaskResourceOption = None,
-    root: RootOption = Path("arena"),
-    db: DbOption = None,
-) -> None:
-    """Every setting's player 0 against every other setting's player 1, seed by seed."""
-    _run(
-        "cross-setting",
-        sweep,
-        root,
-        db,
-        no_ray,
-        games=games,
-        trajectories=trajectories,
-        workers=workers,
-        address=address,
-        device=device,
-        gpus_per_task=gpus_per_task,
-        task_resource=task_resource,
-    )
-
-
-@tournament_app.command("all-pairs")
-def all_pairs(
-    sweep: Annotated[str, typer.Argument(help="Sweep whose agents play.")],
-    games: Annotated[int, typer.Option(help="Games per pairing.")] = 20,
-    trajectories: Trajectories = "1",
-    workers: Workers = 2,
-    address: Address = None,
-    no_ray: NoRay = False,
-    device: Device = "cpu",
-    gpus_per_task: GpusOption = None,
-    task_resource: TaskResourceOption = None,
-    root: RootOption = Path("arena"),
-    db: DbOption = None,
-) -> None:
-    """The full cross-play matrix: every player 0 of every setting and seed against every
-    player 1 (the report draws it as a heat map)."""
-    _run(
-        "all-pairs",
-        sweep,
-        root,
-        db,
-        no_ray,
-        games=games,
-        trajectories=trajectories,
-        workers=workers,
-        address=address,
-        device=device,
-        gpus_per_task=gpus_per_task,
-        task_resource=task_resource,
-    )
-
-
-@tournament_app.command("ladder")
-def ladder(
-    sweep: Annotated[str, typer.Argument(help="Sweep whose runs' checkpoints play.")],
-    every: Annotated[
-        int,
-        typer.Option(help="Checkpoints at multiples of this many steps (0: all), and the last."),
-    ] = 0,
-    games: Annotated[int, typer.Option(help="Games per pair of checkpoints.")] = 10,
-    setting: Settings = None,
-    trajectories: Trajectories = "none",
-    workers: Workers = 2,
-    address: Address = None,
-    no_ray: NoRay = False,
-    device: Device = "cpu",
-    gpus_per_task: GpusOption = None,
-    task_resource: TaskResourceOption = None,
-    root: RootOption = Path("arena"),
-    db: DbOption = None,
-) -> None:
-    """Across training time: within each run, player 0 at checkpoint i against player 1
-    at checkpoint j, for all i and j (does the curriculum progress or cycle?)."""
-    _run(
-        "ladder",
-        sweep,
-        root,
-        db,
-        no_ray,
-        games=games,
-        every=every,
-        settings=tuple(setting or ()),
-        trajectories=trajectories,
-        workers=workers,
-        address=address,
-        device=device,
-        gpus_per_task=gpus_per_task,
-        task_resource=task_resource,
-    )
+    for k in KINDS.values():
+        if k.on_cli:
+            tournament_app.command(k.name)(kind_command(k))
 
 
 @tournament_app.command("list")

@@ -210,7 +210,6 @@ SWEEP_GAMES_SQL = (
     "ON t.id = g.tournament_id WHERE t.sweep_id = :sweep_id AND t.kind NOT IN "
     "('disturbance', 'self')"
 )
-RATED_KINDS = ("round-robin", "heuristic", "cross-setting", "all-pairs", "ladder")
 
 
 def _sweep_id(c, sweep: str) -> tuple[int, str]:

@@ -21,15 +21,13 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
-from stackarena.agents.scripted import scripted_names
 from stackarena.platform.errors import GridError
 from stackarena.platform.lease import lease
 from stackarena.platform.ray_session import Placement, ray_session
 from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
 from stackarena.tournaments import schedule as sched
+from stackarena.tournaments.kinds import kind
 from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
-
-KINDS = ("round-robin", "heuristic", "disturbance", "cross-setting", "all-pairs", "ladder", "self")
 
 
 @dataclass(frozen=True)
@@ -142,8 +140,7 @@ def plan(
 ) -> tuple[Sweep, str, list[sched.Match], dict]:
     """Check the request against the store; return the sweep, the tournament's name (its
     parameters and the agents it covers), its matches and the agents' files."""
-    if request.kind not in KINDS:
-        raise GridError(f"unknown tournament kind {request.kind!r}; known: {', '.join(KINDS)}")
+    tournament_kind = kind(request.kind)
     if request.games < 1:
         raise GridError(f"--games must be ≥ 1, got {request.games}")
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.sweep))
@@ -160,59 +157,10 @@ def plan(
                 f"--setting: {s!r} is not a finished setting of the sweep; "
                 f"known: {', '.join(known_settings)}"
             )
-    covered = sorted(
-        a.identity for a in agents if not request.settings or a.setting in request.settings
-    )
+    tournament_kind.check(request, sweep)
+    players, files, covered = tournament_kind.players(request, session, sweep, agents, files)
     name = tournament_name(request, covered)
-    if request.kind == "round-robin":
-        matches = sched.cross_seed_round_robin(name, agents, request.games, request.settings)
-    elif request.kind == "heuristic":
-        names = scripted_names(sweep.env_id)
-        if request.opponent not in names:
-            raise GridError(
-                f"--opponent: unknown opponent {request.opponent!r} for "
-                f"{sweep.env_id}; known: {', '.join(names)}"
-            )
-        if request.role not in (0, 1):
-            raise GridError(f"--role must be 0 or 1, got {request.role}")
-        chosen = [a for a in agents if not request.settings or a.setting in request.settings]
-        matches = sched.heuristic_opponent(
-            name, chosen, request.opponent, request.role, request.games
-        )
-    elif request.kind == "disturbance":
-        from stackarena.envs import make, spec
-
-        if spec(sweep.env_id).disturbance is None:
-            raise GridError(
-                f"{sweep.env_id} has no disturbance force: disturbance tournaments are for "
-                "the hopper"
-            )
-        if not request.forces:
-            raise GridError("--forces: give at least one strength, e.g. --forces 0,0.1,10")
-        if request.max_steps < 1:
-            raise GridError(f"--max-steps must be ≥ 1, got {request.max_steps}")
-        env_options = dict(sweep.grid.get("env_options", {}))
-        for force in request.forces:  # every game the schedule will make, made once here
-            try:
-                make(sweep.env_id, **env_options, max_force=force, max_steps=request.max_steps)
-            except ValueError as error:
-                raise GridError(f"--forces: {error}") from None
-        chosen = [a for a in agents if not request.settings or a.setting in request.settings]
-        matches = sched.disturbance(name, chosen, request.forces, request.games, request.max_steps)
-    elif request.kind == "all-pairs":
-        matches = sched.all_pairs(name, agents, request.games)
-    elif request.kind == "ladder":
-        if request.every < 0:
-            raise GridError(f"--every must be ≥ 0, got {request.every}")
-        ladders, files = run_checkpoints(session, sweep, request.every)
-        ladders = [r for r in ladders if not request.settings or r[0].setting in request.settings]
-        covered = sorted(a.identity for r in ladders for a in r)
-        name = tournament_name(request, covered)
-        matches = sched.ladder(name, ladders, request.games)
-    elif request.kind == "self":
-        matches = sched.self_play(name, agents, request.games)
-    else:
-        matches = sched.cross_setting_matrix(name, agents, request.games)
+    matches = tournament_kind.schedule(name, request, players)
     return sweep, name, matches, files
 
 
