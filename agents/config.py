@@ -95,6 +95,9 @@ class MADDPGConfig:
     lam: float = 1.0  # λ, regularization of the follower's Hessian in the implicit map
     cg_iters: int = 5  # conjugate-gradient iterations for the inverse-Hessian-vector product
     cg_tol: float = 1e-10  # CG stops early when ‖r‖ ≤ cg_tol·‖b‖
+    # how the leader's total derivative is computed: "fast" (the hand-written MLP passes)
+    # or "reference" (autograd's double backward, for any differentiable networks)
+    stackelberg_backend: str = "fast"
     steps: int = 100_000  # env steps of training
     warmup_steps: int = 10_000  # uniform random actions for the first steps
     update_after: int = 1_000  # env steps before the first update
@@ -169,6 +172,10 @@ def check_config(c: MADDPGConfig) -> None:
         raise ValueError(f"hidden must be positive layer sizes, got {c.hidden!r}")
     _check_activation("activation", c.activation)
     _check_activation("critic_activation", c.critic_activation)
+    if c.stackelberg_backend not in ("fast", "reference"):
+        raise ValueError(
+            f"stackelberg_backend must be fast or reference, got {c.stackelberg_backend!r}"
+        )
     if c.init and (Path(c.init).is_absolute() or ".." in Path(c.init).parts):
         raise ValueError(f"init must be a file under the run root, got {c.init!r}")
 
@@ -216,6 +223,9 @@ def config_class(algo: str) -> type[MADDPGConfig] | type[PPOConfig]:
 
 
 CONFIG_FIELDS = {f.name for s in ALGORITHM_SPECS.values() for f in fields(s.config)}
+# Fields added after runs were first keyed by their config: at these values they are left
+# out of a run's key, so that the runs of earlier releases keep theirs.
+KEY_NEUTRAL = {"stackelberg_backend": "fast"}
 
 
 def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:

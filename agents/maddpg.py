@@ -18,8 +18,10 @@ from stackarena.agents.config import MADDPGConfig
 from stackarena.agents.networks import Actor, Critic
 from stackarena.agents.stackelberg import (
     Workspace,
+    check_fast_path,
     critic_game_gradients,
     plain_game_gradients,
+    reference_game_gradients,
 )
 
 
@@ -71,6 +73,9 @@ class MADDPG:
             c.critic_activation,
             warn_piecewise_linear=c.stackelberg,
         )
+        if c.stackelberg and c.stackelberg_backend == "fast":
+            for net in [*self.actors, self.critic]:
+                check_fast_path(net)  # refuse, never compute something else
         for net in [*self.actors, self.critic]:
             net.to(self.device)
         self.target_actors = [copy.deepcopy(a).requires_grad_(False) for a in self.actors]
@@ -102,7 +107,20 @@ class MADDPG:
         c = self.config
         metrics = self._update_critic(batch)
         state, obs = batch["state"], (batch["obs0"], batch["obs1"])
-        if c.stackelberg:
+        if c.stackelberg and c.stackelberg_backend == "reference":
+            assert c.leader is not None
+            (g0, g1), diag = reference_game_gradients(
+                self.critic,
+                (self.actors[0], self.actors[1]),
+                state,
+                obs,
+                leader=c.leader,
+                lam=c.lam,
+                cg_iters=c.cg_iters,
+                cg_tol=c.cg_tol,
+            )
+            metrics.update(diag)
+        elif c.stackelberg:
             assert c.leader is not None
             (g0, g1), diag = critic_game_gradients(
                 self.critic,

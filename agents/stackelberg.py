@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from torch import nn
 
 from stackarena.agents.mlp_calculus import (
     MLPPoint,
@@ -38,7 +39,7 @@ from stackarena.agents.mlp_calculus import (
     input_derivatives,
     linear_layers,
 )
-from stackarena.agents.networks import Actor, Critic
+from stackarena.agents.networks import ACTIVATIONS, Actor, Critic
 
 Tensor = torch.Tensor
 Params = Sequence[Tensor]
@@ -270,6 +271,53 @@ def _batched_matvec(m: Tensor, v: Tensor) -> Tensor:
     if m.shape[2] == 1:
         return m[:, :, 0] * v
     return torch.bmm(m, v.unsqueeze(-1)).squeeze(-1)
+
+
+class UnsupportedNetworkError(ValueError):
+    """The fast MLP passes cannot differentiate this network (use the reference path)."""
+
+
+def check_fast_path(net: nn.Module) -> None:
+    """Refuse what the hand-written passes do not model: anything but a Sequential of
+    Linear layers with one known elementwise activation between them."""
+    body = getattr(net, "net", None)
+    if not isinstance(body, nn.Sequential):
+        raise UnsupportedNetworkError(f"{type(net).__name__} is no Sequential MLP")
+    kinds = {type(m) for m in body if not isinstance(m, nn.Linear)}
+    known = set(ACTIVATIONS.values())
+    if not kinds <= known or len(kinds) > 1:
+        names = ", ".join(sorted(k.__name__ for k in kinds - known)) or "mixed activations"
+        raise UnsupportedNetworkError(
+            f"the fast Stackelberg path supports Linear layers with one of "
+            f"{', '.join(ACTIVATIONS)}; {type(net).__name__} has {names} "
+            "(set stackelberg_backend=reference)"
+        )
+
+
+def reference_game_gradients(
+    critic: Critic,
+    actors: tuple[Actor, Actor],
+    state: Tensor,
+    obs: tuple[Tensor, Tensor],
+    leader: int,
+    lam: float,
+    cg_iters: int,
+    cg_tol: float = 1e-10,
+) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, float]]:
+    """`critic_game_gradients` by autograd's double backward (`total_derivative`), for
+    any differentiable actors and critic: the readable reference of the fast path."""
+    follower = 1 - leader
+    with torch.enable_grad():
+        j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean()
+        sign_l = -1.0 if leader == 0 else 1.0  # f_L = sign_l · J, f_F = −sign_l · J
+        params = [list(a.parameters()) for a in actors]
+        g_leader, diag = total_derivative(
+            sign_l * j, -sign_l * j, params[leader], params[follower], lam, cg_iters, cg_tol
+        )
+        g_follower = list(torch.autograd.grad(-sign_l * j, params[follower]))
+    grads: list[list[Tensor]] = [[], []]
+    grads[leader], grads[follower] = [g.detach() for g in g_leader], g_follower
+    return (grads[0], grads[1]), diag
 
 
 def _actor_point(actor: Actor, obs: Tensor) -> MLPPoint:

@@ -19,6 +19,7 @@ from typing import Any
 from stackarena.agents.config import (
     ALGORITHMS,
     CONFIG_FIELDS,
+    KEY_NEUTRAL,
     MADDPGConfig,
     PPOConfig,
     algorithm,
@@ -185,6 +186,9 @@ class RunSpec:
     def key(self) -> str:
         config = self.config.to_dict()
         config.pop("device")  # the same run on CPU or GPU
+        for name, neutral in KEY_NEUTRAL.items():
+            if config.get(name) == neutral:
+                config.pop(name)
         payload = {"env_id": self.env_id, "config": config}
         text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()

@@ -287,11 +287,36 @@ def _check_version(bind: Any) -> None:
         )
 
 
+# The Alembic revision of each schema version (platform/migrations/versions).
+REVISIONS = {2: "v2", 3: "v3"}
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+
+
+def _alembic(bind: Any) -> Any:
+    from alembic.config import Config
+
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS))
+    config.attributes["connection"] = bind
+    return config
+
+
 def _create_or_upgrade(bind: Any) -> None:
-    if "schema_info" in set(inspect(bind).get_table_names()):
+    """A new store: every table, stamped with the newest revision. A store of an earlier
+    release: its Alembic migrations, from the revision its schema version names."""
+    from alembic import command
+
+    tables = set(inspect(bind).get_table_names())
+    if "schema_info" not in tables:
+        Base.metadata.create_all(bind)
+        command.stamp(_alembic(bind), "head")
+    else:
         _check_version(bind)
-    Base.metadata.create_all(bind)  # new tables of this version
-    _add_missing_columns(bind)
+        if "alembic_version" not in tables:  # made before migrations shipped
+            with Session(bind) as session:
+                version = session.scalar(select(SchemaInfo.version)) or 2
+            command.stamp(_alembic(bind), REVISIONS[version])
+        command.upgrade(_alembic(bind), "head")
     with Session(bind) as session:
         info = session.get(SchemaInfo, 1)
         if info is None:
@@ -299,16 +324,3 @@ def _create_or_upgrade(bind: Any) -> None:
         else:
             info.version = SCHEMA_VERSION
         session.flush()
-
-
-# Columns added after a table first shipped, by the schema version that added them.
-ADDED_COLUMNS = [(3, "checkpoints", "state_sha256", "VARCHAR(64)")]
-
-
-def _add_missing_columns(bind: Any) -> None:
-    """Upgrade a store made by an earlier release: add the columns it lacks."""
-    inspector = inspect(bind)
-    for _, table, column, kind in ADDED_COLUMNS:
-        have = {c["name"] for c in inspector.get_columns(table)}
-        if column not in have:
-            bind.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")

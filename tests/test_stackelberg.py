@@ -256,3 +256,72 @@ def test_rank_one_tail_products_match_torch_func(hidden) -> None:
     out = [torch.empty_like(t) for t in theta]
     ParameterHessian(point, c, lam).apply(v, out)
     torch.testing.assert_close(flat(out), (h + lam * torch.eye(len(h))) @ flat(v))
+
+
+@pytest.mark.parametrize("activation", ["elu", "softplus", "tanh"])
+@pytest.mark.parametrize("leader", [0, 1])
+def test_fast_path_with_smooth_activations_equals_explicit_solve(activation, leader) -> None:
+    """The fast passes' σ' and σ'' of every smooth activation, in the critic and the
+    actors, against the explicit solve."""
+    critic, actors, state, obs = tiny_game(critic_activation=activation, seed=8)
+    for actor in actors:  # the actors' activation too
+        actor.net = Actor(actor.net[0].in_features, actor.net[-1].out_features, (6, 5),
+                          actor.act_limit, activation).net  # fmt: skip
+        actor.activation = activation
+    grads, _ = critic_game_gradients(critic, actors, state, obs, leader, 0.5, 200, 1e-14)
+    expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
+    torch.testing.assert_close(flat(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(flat(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("leader", [0, 1])
+def test_the_reference_backend_equals_explicit_solve(leader: int) -> None:
+    from stackarena.agents.stackelberg import reference_game_gradients
+
+    critic, actors, state, obs = tiny_game(seed=9)
+    grads, diag = reference_game_gradients(critic, actors, state, obs, leader, 0.5, 200, 1e-14)
+    expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
+    torch.testing.assert_close(flat(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(flat(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
+    assert set(diag) >= {"cg_iterations", "cg_residual", "implicit_ratio"}
+
+
+def test_the_fast_path_refuses_networks_it_does_not_model() -> None:
+    from torch import nn
+
+    from stackarena.agents.config import default_config
+    from stackarena.agents.maddpg import MADDPG, GameSpec
+    from stackarena.agents.stackelberg import UnsupportedNetworkError, check_fast_path
+
+    _, actors, _, _ = tiny_game()
+    check_fast_path(actors[0])  # Linear + tanh: supported
+    actors[0].net.insert(1, nn.LayerNorm(6))
+    with pytest.raises(UnsupportedNetworkError, match="stackelberg_backend=reference"):
+        check_fast_path(actors[0])
+    # a learner on the reference backend takes any network; its update equals the fast one
+    spec = GameSpec(("a", "b"), (3, 4), (2, 3), (1.5, 0.7), 5)
+    fast = MADDPG(default_config("CompetitiveCartpoles-v0", "st-maddpg", hidden=(8, 8)), spec)
+    ref = MADDPG(
+        default_config(
+            "CompetitiveCartpoles-v0", "st-maddpg", hidden=(8, 8), stackelberg_backend="reference"
+        ),
+        spec,
+    )
+    ref.load_state_dict(fast.state_dict())
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "state": torch.randn(32, 5, generator=g),
+        "obs0": torch.randn(32, 3, generator=g),
+        "obs1": torch.randn(32, 4, generator=g),
+        "act0": torch.rand(32, 2, generator=g),
+        "act1": torch.rand(32, 3, generator=g),
+        "reward": torch.randn(32, generator=g),
+        "next_state": torch.randn(32, 5, generator=g),
+        "next_obs0": torch.randn(32, 3, generator=g),
+        "next_obs1": torch.randn(32, 4, generator=g),
+        "done": torch.zeros(32),
+    }
+    fast.update(batch), ref.update(batch)
+    for a, b in zip(fast.actors, ref.actors, strict=True):
+        for p, q in zip(a.parameters(), b.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
