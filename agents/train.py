@@ -139,123 +139,83 @@ def _write_checkpoint(
     return run_dir / actors_file
 
 
-def train(
-    config: MADDPGConfig | PPOConfig,
-    env: Any,
-    *,
-    run_dir: str | Path | None = None,
-    on_metrics: MetricsCallback | None = None,
-    on_checkpoint: CheckpointCallback | None = None,
-    resume: int | str | None = "latest",
-    init_root: Path | None = None,
-    resume_sha256: str | None = None,
-    checkpoint_seconds: float | None = None,
-) -> TrainResult:
-    """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps.
+class Episodes:
+    """The running episode's return and length, and the count of finished ones."""
 
-    A fresh MADDPG run with `config.init` starts both actors from that stored file
-    (a path under `init_root`, the run root). `resume_sha256` is the state file's
-    expected hash (a mismatch raises CorruptCheckpointError). `checkpoint_seconds` also
-    checkpoints whenever that much wall time has passed since the last checkpoint; a run
-    resumed from any checkpoint continues with the same numbers, so this changes which
-    steps are checkpointed, never the results."""
-    if isinstance(config, PPOConfig):
-        return train_ppo(
-            config,
-            env,
-            run_dir=run_dir,
-            on_metrics=on_metrics,
-            on_checkpoint=on_checkpoint,
-            resume=resume,
-            resume_sha256=resume_sha256,
-            checkpoint_seconds=checkpoint_seconds,
-        )
-    c = config
-    spec = GameSpec.from_env(env)
-    explore_rng, replay_rng, env_seed = seed_everything(c.seed)
-    learner = MADDPG(c, spec)
-    if c.init and init_root is not None:
-        learner.load_actors(load_checkpoint(init_root / c.init, c.init_sha256)["learner"]["actors"])
-    buffer = ReplayBuffer(c.buffer_size, spec.state_dim, spec.obs_dims, spec.act_dims)
-    a0, a1 = spec.agents
-    spaces = [env.action_space(a0), env.action_space(a1)]
-    run_dir = Path(run_dir) if run_dir is not None else None
-    emit = on_metrics or (lambda step, metrics: None)
+    def __init__(self, emit: MetricsCallback) -> None:
+        self.emit = emit
+        self.count, self.ret, self.length = 0, 0.0, 0
+        self.last_score: float | None = None
 
-    step, episodes = 0, 0
-    episode_return, episode_length = 0.0, 0
-    last_checkpoint: Path | None = None
-    sums: dict[str, float] = defaultdict(float)  # the averaged update metrics so far
-    count = 0
-    state_path = _state_to_resume(run_dir, resume)
-    if state_path is not None:
-        saved = load_checkpoint(state_path, resume_sha256)
-        learner.load_state_dict(saved["learner"])
-        buffer.load_state_dict(saved["buffer"])
-        sums.update(saved.get("metric_sums", {}))
-        count = int(saved.get("metric_count", 0))
-        explore_rng.bit_generator.state = saved["rng"]["explore"]
-        replay_rng.bit_generator.state = saved["rng"]["replay"]
-        torch.set_rng_state(saved["rng"]["torch"])
-        env.restore(saved["env"])
-        step, episodes = int(saved["step"]), int(saved["episodes"])
-        episode_return = float(saved["episode_return"])
-        episode_length = int(saved["episode_length"])
-        obs = env.observe()
-        last_checkpoint = run_dir / saved["actors_file"] if run_dir else None
-    else:
-        obs, _ = env.reset(seed=env_seed)
+    def step(self, reward: float) -> None:
+        self.ret += reward
+        self.length += 1
 
-    def checkpoint() -> None:
-        nonlocal last_checkpoint
-        if run_dir is None:
-            return
-        last_checkpoint = _write_checkpoint(
-            run_dir,
-            step,
-            c,
-            actor_arch(c, spec),
-            learner,
-            {
-                "episodes": episodes,
-                "episode_return": episode_return,
-                "episode_length": episode_length,
-                "buffer": buffer.state_dict(),
-                "rng": {
-                    "explore": explore_rng.bit_generator.state,
-                    "replay": replay_rng.bit_generator.state,
-                    "torch": torch.get_rng_state(),
-                },
-                "env": env.snapshot(),
-                "metric_sums": dict(sums),
-                "metric_count": count,
-            },
-            on_checkpoint,
-        )
+    def end(self, step: int) -> None:
+        self.count += 1
+        self.emit(step, {"episode/score": self.ret, "episode/length": self.length})
+        self.last_score = self.ret
+        self.ret, self.length = 0.0, 0
 
-    final: dict[str, float] = {}
-    start = time.perf_counter()
-    last_save = start
-    start_step = step
-    device = learner.device
-    state = env.state()
-    while step < c.steps:
-        if step < c.warmup_steps:
-            actions = [explore_rng.uniform(s.low, s.high).astype(np.float32) for s in spaces]
+    def state(self) -> dict[str, Any]:
+        return {"episodes": self.count, "episode_return": self.ret, "episode_length": self.length}
+
+    def load(self, saved: dict[str, Any]) -> None:
+        self.count = int(saved["episodes"])
+        self.ret, self.length = float(saved["episode_return"]), int(saved["episode_length"])
+
+
+class ReplayCollector:
+    """MADDPG's collector: one env step a call (uniform random warm-up, then the actors
+    with Gaussian noise) into the replay buffer; a sampled batch once updates are due."""
+
+    def __init__(
+        self,
+        c: MADDPGConfig,
+        env: Any,
+        learner: MADDPG,
+        spec: GameSpec,
+        episodes: Episodes,
+        rngs: tuple[np.random.Generator, np.random.Generator, int],
+    ) -> None:
+        self.c, self.env, self.learner, self.spec, self.episodes = c, env, learner, spec, episodes
+        self.explore, self.replay, self.env_seed = rngs
+        self.buffer = ReplayBuffer(c.buffer_size, spec.state_dim, spec.obs_dims, spec.act_dims)
+        self.spaces = [env.action_space(a) for a in spec.agents]
+        self.step = 0
+
+    def start(self, saved: dict[str, Any] | None) -> None:
+        if saved is not None:
+            self.buffer.load_state_dict(saved["buffer"])
+            self.explore.bit_generator.state = saved["rng"]["explore"]
+            self.replay.bit_generator.state = saved["rng"]["replay"]
+            torch.set_rng_state(saved["rng"]["torch"])
+            self.env.restore(saved["env"])
+            self.step = int(saved["step"])
+            self.obs = self.env.observe()
+        else:
+            self.obs, _ = self.env.reset(seed=self.env_seed)
+        self.state_vec = self.env.state()
+
+    def collect(self) -> dict[str, torch.Tensor] | None:
+        c, spec, env, (a0, a1) = self.c, self.spec, self.env, self.spec.agents
+        if self.step < c.warmup_steps:
+            actions = [self.explore.uniform(s.low, s.high).astype(np.float32) for s in self.spaces]
         else:
             actions = []
             for i, agent in enumerate(spec.agents):
-                a = learner.act(i, obs[agent])
-                a = a + c.noise * spec.act_limits[i] * explore_rng.standard_normal(a.shape)
-                actions.append(np.clip(a, spaces[i].low, spaces[i].high).astype(np.float32))
+                a = self.learner.act(i, self.obs[agent])
+                a = a + c.noise * spec.act_limits[i] * self.explore.standard_normal(a.shape)
+                actions.append(
+                    np.clip(a, self.spaces[i].low, self.spaces[i].high).astype(np.float32)
+                )
         next_obs, rewards, terms, truncs, _ = env.step({a0: actions[0], a1: actions[1]})
         next_state = env.state()
-        reward = rewards[a0]
-        terminated, truncated = terms[a0], truncs[a0]
-        buffer.add(
-            state=state,
-            obs0=obs[a0],
-            obs1=obs[a1],
+        reward, terminated, truncated = rewards[a0], terms[a0], truncs[a0]
+        self.buffer.add(
+            state=self.state_vec,
+            obs0=self.obs[a0],
+            obs1=self.obs[a1],
             act0=actions[0],
             act1=actions[1],
             reward=reward,
@@ -264,117 +224,88 @@ def train(
             next_obs1=next_obs[a1],
             done=float(terminated),
         )
-        step += 1
-        episode_return += reward
-        episode_length += 1
-        obs, state = next_obs, next_state
+        self.step += 1
+        self.episodes.step(reward)
+        self.obs, self.state_vec = next_obs, next_state
         if terminated or truncated:
-            episodes += 1
-            emit(step, {"episode/score": episode_return, "episode/length": episode_length})
-            final["episode/score"] = episode_return
-            obs, _ = env.reset()
-            state = env.state()
-            episode_return, episode_length = 0.0, 0
+            self.episodes.end(self.step)
+            self.obs, _ = env.reset()
+            self.state_vec = env.state()
+        if self.step >= c.update_after and self.buffer.size >= c.batch_size:
+            return self.buffer.sample(c.batch_size, self.replay, self.learner.device)
+        return None
 
-        if step >= c.update_after and buffer.size >= c.batch_size:
-            for key, value in learner.update(
-                buffer.sample(c.batch_size, replay_rng, device)
-            ).items():
-                sums[key] += value
-            count += 1
-        if step % c.log_every == 0 or step == c.steps:
-            rate = (step - start_step) / max(time.perf_counter() - start, 1e-9)
-            logged = {f"update/{k}": v / count for k, v in sums.items()} if count else {}
-            logged["perf/steps_per_s"] = rate
-            emit(step, logged)
-            final.update(logged)
-            sums.clear()
-            count = 0
-        due = bool(c.checkpoint_every) and step % c.checkpoint_every == 0
-        if not due and checkpoint_seconds is not None and step % 100 == 0:
-            due = time.perf_counter() - last_save >= checkpoint_seconds
-        if due or step == c.steps:
-            checkpoint()
-            last_save = time.perf_counter()
-    return TrainResult(step, episodes, time.perf_counter() - start, last_checkpoint, final)
+    def state(self) -> dict[str, Any]:
+        return {
+            "buffer": self.buffer.state_dict(),
+            "rng": {
+                "explore": self.explore.bit_generator.state,
+                "replay": self.replay.bit_generator.state,
+                "torch": torch.get_rng_state(),
+            },
+            "env": self.env.snapshot(),
+        }
 
 
-def train_ppo(
-    config: PPOConfig,
-    env: Any,
-    *,
-    run_dir: str | Path | None = None,
-    on_metrics: MetricsCallback | None = None,
-    on_checkpoint: CheckpointCallback | None = None,
-    resume: int | str | None = "latest",
-    resume_sha256: str | None = None,
-    checkpoint_seconds: float | None = None,
-) -> TrainResult:
-    """PPO / ST-PPO on a two-player game: checkpoints (same files as MADDPG's) at epoch
-    ends, every `checkpoint_every` steps and after `checkpoint_seconds` of wall time."""
-    c = config
-    spec = GameSpec.from_env(env)
-    _, _, env_seed = seed_everything(c.seed)
-    sampler = torch.Generator().manual_seed(c.seed)
-    learner = PPO(c, spec.obs_dims, spec.act_dims, spec.act_limits)
-    a0, a1 = spec.agents
-    spaces = [env.action_space(a0), env.action_space(a1)]
-    run_dir = Path(run_dir) if run_dir is not None else None
-    emit = on_metrics or (lambda step, metrics: None)
-    step, episodes, episode_return, episode_length = 0, 0, 0.0, 0
-    last_checkpoint: Path | None = None
-    state_path = _state_to_resume(run_dir, resume)
-    if state_path is not None:
-        saved = load_checkpoint(state_path, resume_sha256)
-        learner.load_state_dict(saved["learner"])
-        sampler.set_state(saved["rng"]["sampler"])
-        torch.set_rng_state(saved["rng"]["torch"])
-        env.restore(saved["env"])
-        step, episodes = int(saved["step"]), int(saved["episodes"])
-        episode_return, episode_length = (
-            float(saved["episode_return"]),
-            int(saved["episode_length"]),
-        )
-        obs = env.observe()
-        last_checkpoint = run_dir / saved["actors_file"] if run_dir else None
-    else:
-        obs, _ = env.reset(seed=env_seed)
-    arch = actor_arch(c, spec)
-    start, start_step, final = time.perf_counter(), step, {}
-    next_checkpoint = (
-        (step // c.checkpoint_every + 1) * c.checkpoint_every if c.checkpoint_every else None
-    )
-    device = learner.device
-    last_save = time.perf_counter()
-    while step < c.steps:
-        n = min(c.rollout_steps, c.steps - step)
+class RolloutCollector:
+    """PPO's collector: a rollout of `rollout_steps` env steps a call (fewer at the end),
+    with GAE advantages and returns per player."""
+
+    def __init__(
+        self,
+        c: PPOConfig,
+        env: Any,
+        learner: PPO,
+        spec: GameSpec,
+        episodes: Episodes,
+        env_seed: int,
+        sampler: torch.Generator,
+    ) -> None:
+        self.c, self.env, self.learner, self.spec, self.episodes = c, env, learner, spec, episodes
+        self.env_seed, self.sampler = env_seed, sampler
+        self.spaces = [env.action_space(a) for a in spec.agents]
+        self.step = 0
+
+    def start(self, saved: dict[str, Any] | None) -> None:
+        if saved is not None:
+            self.sampler.set_state(saved["rng"]["sampler"])
+            torch.set_rng_state(saved["rng"]["torch"])
+            self.env.restore(saved["env"])
+            self.step = int(saved["step"])
+            self.obs = self.env.observe()
+        else:
+            self.obs, _ = self.env.reset(seed=self.env_seed)
+
+    def collect(self) -> list[dict[str, torch.Tensor]]:
+        c, spec, env, learner = self.c, self.spec, self.env, self.learner
+        a0, a1 = spec.agents
+        n = min(c.rollout_steps, c.steps - self.step)
         rows: list[list[tuple]] = [[], []]  # per player: (obs, act, logp, value, reward)
         # Episode pieces of the batch: (start, end, terminated, observation after the end).
         segments: list[tuple[int, int, bool, dict[str, np.ndarray]]] = []
         seg_start = 0
+        obs = self.obs
         for t in range(n):
             acts = []
             for i, agent in enumerate(spec.agents):
-                a, logp_a, value = learner.sample(i, obs[agent], sampler)
+                a, logp_a, value = learner.sample(i, obs[agent], self.sampler)
                 rows[i].append((obs[agent], a, logp_a, value))
-                acts.append(np.clip(a, spaces[i].low, spaces[i].high).astype(np.float32))
+                acts.append(np.clip(a, self.spaces[i].low, self.spaces[i].high).astype(np.float32))
             obs, rewards, terms, truncs, _ = env.step({a0: acts[0], a1: acts[1]})
             r = rewards[a0]
             rows[0][-1] += (r,)
             rows[1][-1] += (-r,)
-            step += 1
-            episode_return += r
-            episode_length += 1
+            self.step += 1
+            self.episodes.step(r)
             ended = terms[a0] or truncs[a0]
             if ended or t == n - 1:
                 segments.append((seg_start, t + 1, bool(terms[a0]), obs))
                 seg_start = t + 1
             if ended:
-                episodes += 1
-                emit(step, {"episode/score": episode_return, "episode/length": episode_length})
-                final["episode/score"] = episode_return
+                self.episodes.end(self.step)
                 obs, _ = env.reset()
-                episode_return, episode_length = 0.0, 0
+        self.obs = obs
+        device = learner.device
         batches = []
         for i, agent in enumerate(spec.agents):
             o, a, logp, v, rew = (np.array(x, dtype=np.float64) for x in zip(*rows[i], strict=True))
@@ -398,32 +329,164 @@ def train_ppo(
                     ]
                 }
             )
-        logged = {f"update/{k}": val for k, val in learner.update(batches).items()}
-        logged["perf/steps_per_s"] = (step - start_step) / max(time.perf_counter() - start, 1e-9)
-        emit(step, logged)
-        final.update(logged)
-        late = checkpoint_seconds is not None and (
-            time.perf_counter() - last_save >= checkpoint_seconds
+        return batches
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "rng": {"sampler": self.sampler.get_state(), "torch": torch.get_rng_state()},
+            "env": self.env.snapshot(),
+        }
+
+
+class MetricLog:
+    """Update metrics: averaged over `every` env steps (MADDPG's log_every), or each
+    update's as it is (every=None: PPO, one update per rollout). The running sums are
+    part of the saved state, so a resumed run logs the numbers of an uninterrupted one."""
+
+    def __init__(self, every: int | None, emit: MetricsCallback) -> None:
+        self.every, self.emit = every, emit
+        self.sums: dict[str, float] = defaultdict(float)
+        self.count = 0
+        self.final: dict[str, float] = {}
+
+    def add(self, metrics: dict[str, float]) -> None:
+        for key, value in metrics.items():
+            self.sums[key] += value
+        self.count += 1
+
+    def flush(self, step: int, last: bool, rate: float) -> None:
+        if self.every is not None and not (step % self.every == 0 or last):
+            return
+        logged = {f"update/{k}": v / self.count for k, v in self.sums.items()} if self.count else {}
+        logged["perf/steps_per_s"] = rate
+        self.emit(step, logged)
+        self.final.update(logged)
+        self.sums.clear()
+        self.count = 0
+
+    def state(self) -> dict[str, Any]:
+        return {"metric_sums": dict(self.sums), "metric_count": self.count}
+
+    def load(self, saved: dict[str, Any]) -> None:
+        self.sums.update(saved.get("metric_sums", {}))
+        self.count = int(saved.get("metric_count", 0))
+
+
+class Checkpointer:
+    """When to checkpoint (every `every` env steps, after `seconds` of wall time, and at
+    the end) and the files of a checkpoint (`_write_checkpoint`)."""
+
+    def __init__(
+        self,
+        run_dir: Path | None,
+        every: int,
+        seconds: float | None,
+        on_checkpoint: CheckpointCallback | None,
+    ) -> None:
+        self.run_dir, self.every, self.seconds, self.on_checkpoint = (
+            run_dir,
+            every,
+            seconds,
+            on_checkpoint,
         )
-        if run_dir is not None and (
-            step >= c.steps or (next_checkpoint and step >= next_checkpoint) or late
-        ):
-            last_save = time.perf_counter()
-            last_checkpoint = _write_checkpoint(
-                run_dir,
-                step,
-                c,
-                arch,
-                learner,
-                {
-                    "episodes": episodes,
-                    "episode_return": episode_return,
-                    "episode_length": episode_length,
-                    "rng": {"sampler": sampler.get_state(), "torch": torch.get_rng_state()},
-                    "env": env.snapshot(),
-                },
-                on_checkpoint,
-            )
-            while next_checkpoint and next_checkpoint <= step:
-                next_checkpoint += c.checkpoint_every
-    return TrainResult(step, episodes, time.perf_counter() - start, last_checkpoint, final)
+        self.last_save = time.perf_counter()
+        self.next = 0
+
+    def start(self, step: int) -> None:
+        self.next = (step // self.every + 1) * self.every if self.every else 0
+
+    def due(self, step: int, end: int) -> bool:
+        if self.run_dir is None:
+            return False
+        late = self.seconds is not None and time.perf_counter() - self.last_save >= self.seconds
+        return step >= end or (bool(self.every) and step >= self.next) or late
+
+    def save(
+        self,
+        step: int,
+        config: Any,
+        arch: list[dict[str, Any]],
+        learner: Any,
+        state: dict[str, Any],
+    ) -> Path:
+        assert self.run_dir is not None
+        path = _write_checkpoint(
+            self.run_dir, step, config, arch, learner, state, self.on_checkpoint
+        )
+        while self.every and self.next <= step:
+            self.next += self.every
+        self.last_save = time.perf_counter()
+        return path
+
+
+def train(
+    config: MADDPGConfig | PPOConfig,
+    env: Any,
+    *,
+    run_dir: str | Path | None = None,
+    on_metrics: MetricsCallback | None = None,
+    on_checkpoint: CheckpointCallback | None = None,
+    resume: int | str | None = "latest",
+    init_root: Path | None = None,
+    resume_sha256: str | None = None,
+    checkpoint_seconds: float | None = None,
+) -> TrainResult:
+    """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps:
+    one loop for every algorithm — its collector (a replay buffer or rollouts) gives
+    batches, its learner updates on them, the checkpointer saves what resumes the run.
+
+    A fresh MADDPG run with `config.init` starts both actors from that stored file
+    (a path under `init_root`, the run root). `resume_sha256` is the state file's
+    expected hash (a mismatch raises CorruptCheckpointError). `checkpoint_seconds` also
+    checkpoints whenever that much wall time has passed since the last checkpoint; a run
+    resumed from any checkpoint continues with the same numbers, so this changes which
+    steps are checkpointed, never the results."""
+    c = config
+    spec = GameSpec.from_env(env)
+    emit = on_metrics or (lambda step, metrics: None)
+    episodes = Episodes(emit)
+    rngs = seed_everything(c.seed)  # torch's seed, then the networks, as every learner
+    collector: ReplayCollector | RolloutCollector
+    learner: Any  # MADDPG or PPO: update(batch) -> metrics, state_dict, actors
+    if isinstance(c, PPOConfig):
+        sampler = torch.Generator().manual_seed(c.seed)
+        learner = PPO(c, spec.obs_dims, spec.act_dims, spec.act_limits)
+        collector = RolloutCollector(c, env, learner, spec, episodes, rngs[2], sampler)
+        log = MetricLog(None, emit)
+    else:
+        learner = MADDPG(c, spec)
+        if c.init and init_root is not None:
+            saved_init = load_checkpoint(init_root / c.init, c.init_sha256)
+            learner.load_actors(saved_init["learner"]["actors"])
+        collector = ReplayCollector(c, env, learner, spec, episodes, rngs)
+        log = MetricLog(c.log_every, emit)
+    run_dir = Path(run_dir) if run_dir is not None else None
+    checkpointer = Checkpointer(run_dir, c.checkpoint_every, checkpoint_seconds, on_checkpoint)
+    last_checkpoint: Path | None = None
+    state_path = _state_to_resume(run_dir, resume)
+    saved = load_checkpoint(state_path, resume_sha256) if state_path is not None else None
+    if saved is not None:
+        learner.load_state_dict(saved["learner"])
+        episodes.load(saved)
+        log.load(saved)
+        last_checkpoint = run_dir / saved["actors_file"] if run_dir else None
+    collector.start(saved)
+    checkpointer.start(collector.step)
+    arch = actor_arch(c, spec)
+    start, start_step = time.perf_counter(), collector.step
+    while collector.step < c.steps:
+        batch = collector.collect()
+        if batch is not None:
+            log.add(learner.update(batch))
+        step = collector.step
+        rate = (step - start_step) / max(time.perf_counter() - start, 1e-9)
+        log.flush(step, step == c.steps, rate)
+        if checkpointer.due(step, c.steps):
+            state = {**episodes.state(), **collector.state(), **log.state()}
+            last_checkpoint = checkpointer.save(step, c, arch, learner, state)
+    final = dict(log.final)
+    if episodes.last_score is not None:
+        final["episode/score"] = episodes.last_score
+    return TrainResult(
+        collector.step, episodes.count, time.perf_counter() - start, last_checkpoint, final
+    )
