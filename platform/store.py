@@ -34,8 +34,8 @@ from sqlalchemy.exc import ArgumentError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
 # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
-# 3: + checkpoints.state_sha256, leases
-SCHEMA_VERSION = 3
+# 3: + checkpoints.state_sha256, leases; 4: + games.p0_checkpoint_id, p1_checkpoint_id
+SCHEMA_VERSION = 4
 
 
 def utcnow() -> dt.datetime:
@@ -132,6 +132,15 @@ class Game(Base):
     )
     p0: Mapped[str] = mapped_column(String(100))  # AgentRef label of player 0
     p1: Mapped[str] = mapped_column(String(100))
+    # the trained agents (None: a scripted player), as keys of their checkpoints
+    p0_checkpoint_id: Mapped[int | None] = mapped_column(
+        ForeignKey("checkpoints.id", ondelete="SET NULL", name="fk_games_p0_checkpoint_id"),
+        nullable=True,
+    )
+    p1_checkpoint_id: Mapped[int | None] = mapped_column(
+        ForeignKey("checkpoints.id", ondelete="SET NULL", name="fk_games_p1_checkpoint_id"),
+        nullable=True,
+    )
     setting: Mapped[str] = mapped_column(String(200))
     game_index: Mapped[int]
     seed: Mapped[int]
@@ -229,8 +238,8 @@ def open_store(url: str, create: bool = True) -> Engine:
     """Open the store at `url` and return its engine.
 
     `create=True` (writers: sweeps, tournaments) creates or upgrades the schema;
-    `create=False` (readers: lists, reports, replays) refuses a database without one and
-    writes nothing."""
+    `create=False` (readers: lists, reports, replays) refuses a database without one;
+    it writes nothing but the migrations of a store made by an earlier release."""
     url = normalize_url(url)
     parsed = make_url(url)
     backend = parsed.get_backend_name()
@@ -246,6 +255,11 @@ def open_store(url: str, create: bool = True) -> Engine:
                     f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
                 )
             _check_version(engine)
+            with Session(engine) as session:
+                version = session.scalar(select(SchemaInfo.version))
+            if version is not None and version < SCHEMA_VERSION:  # an earlier release's:
+                with _schema_lock(engine, backend) as bind:  # its migrations, nothing else
+                    _create_or_upgrade(bind)
             return engine
         with _schema_lock(engine, backend) as bind:
             _create_or_upgrade(bind)
@@ -288,7 +302,7 @@ def _check_version(bind: Any) -> None:
 
 
 # The Alembic revision of each schema version (platform/migrations/versions).
-REVISIONS = {2: "v2", 3: "v3"}
+REVISIONS = {2: "v2", 3: "v3", 4: "v4"}
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 
 

@@ -10,22 +10,53 @@ from pathlib import Path
 from stackarena.platform.store import SCHEMA_VERSION, default_url, open_store
 
 
+def release_2(url: str) -> None:
+    """Turn a store into what release 2 left: its migrations down to v2, then no Alembic
+    revision (release 2 had none) and schema version 2."""
+    import sqlalchemy as sa
+    from alembic import command
+
+    from stackarena.platform.store import _alembic
+
+    engine = sa.create_engine(url)
+    with engine.begin() as c:
+        command.downgrade(_alembic(c), "v2")
+        c.exec_driver_sql("drop table alembic_version")
+        c.exec_driver_sql("update schema_info set version = 2")
+    engine.dispose()
+
+
 def test_a_version_2_store_is_upgraded_with_its_rows_kept(trained: Path, tmp_path: Path) -> None:
     root = Path(shutil.copytree(trained, tmp_path / "old"))
-    with sqlite3.connect(root / "arena.db") as c:  # what release 2 left: no leases, no hash,
-        c.execute("drop table leases")  # no Alembic revision
-        c.execute("drop table alembic_version")
-        c.execute("alter table checkpoints drop column state_sha256")
-        c.execute("update schema_info set version = 2")
+    with sqlite3.connect(root / "arena.db") as c:
+        c.execute(
+            "insert into tournaments (id, sweep_id, name, kind, config, env_id, games_expected,"
+            " command, created) values (7, 1, 't', 'round-robin', '{}', 'x', 1, '', "
+            "'2026-01-01')"
+        )
+        c.execute(
+            "insert into games (tournament_id, p0, p1, setting, game_index, seed, env_id, score,"
+            " length, outcome, returns, stats, bytes) values (7, 'checkpoint:1', "
+            "'scripted:balancer', 's', 0, 1, 'x', 1.0, 5, 'draw', '{}', '{}', 0)"
+        )
+    release_2(default_url(root))
+    with sqlite3.connect(root / "arena.db") as c:
+        tables = {t for (t,) in c.execute("select name from sqlite_master where type='table'")}
+        assert "leases" not in tables and "alembic_version" not in tables
+        assert "state_sha256" not in {row[1] for row in c.execute("pragma table_info(checkpoints)")}
         before = c.execute("select id, run_id, step, sha256 from checkpoints").fetchall()
     open_store(default_url(root)).dispose()
     with sqlite3.connect(root / "arena.db") as c:
-        assert c.execute("select version from schema_info").fetchone()[0] == SCHEMA_VERSION == 3
+        assert c.execute("select version from schema_info").fetchone()[0] == SCHEMA_VERSION == 4
         columns = {row[1] for row in c.execute("pragma table_info(checkpoints)")}
         assert "state_sha256" in columns
         assert c.execute("select id, run_id, step, sha256 from checkpoints").fetchall() == before
         assert c.execute("select count(*) from leases").fetchone()[0] == 0
-        assert c.execute("select version_num from alembic_version").fetchone()[0] == "v3"
+        assert c.execute("select version_num from alembic_version").fetchone()[0] == "v4"
+        # the games already stored get their agents as keys, scripted players none
+        assert c.execute("select p0_checkpoint_id, p1_checkpoint_id from games").fetchall() == [
+            (1, None)
+        ]
 
 
 def test_a_newer_store_is_refused(trained: Path, tmp_path: Path) -> None:
@@ -42,21 +73,16 @@ def test_a_newer_store_is_refused(trained: Path, tmp_path: Path) -> None:
 
 
 def test_the_migrations_build_the_schema_the_models_describe(tmp_path: Path) -> None:
-    """A release-2 store (the v2 tables) upgraded to head has what `create_all` makes."""
-    import sqlalchemy as sa
+    """A release-2 store upgraded to head has exactly what the models describe."""
     from alembic.autogenerate import compare_metadata
     from alembic.migration import MigrationContext
 
     from stackarena.platform.store import Base
 
-    fresh = sa.create_engine(f"sqlite:///{tmp_path / 'old.db'}")
-    Base.metadata.create_all(fresh)
-    with fresh.begin() as c:
-        c.exec_driver_sql("drop table leases")
-        c.exec_driver_sql("alter table checkpoints drop column state_sha256")
-        c.exec_driver_sql("insert into schema_info (id, version) values (1, 2)")
-    fresh.dispose()
-    engine = open_store(f"sqlite:///{tmp_path / 'old.db'}")
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    open_store(url).dispose()
+    release_2(url)
+    engine = open_store(url)
     with engine.connect() as c:
         diff = compare_metadata(MigrationContext.configure(c), Base.metadata)
     engine.dispose()

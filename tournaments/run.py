@@ -347,7 +347,15 @@ def _drive_tournament(
                         raise GridError(f"trajectory {row['trajectory']} arrived damaged")
                     write_atomic(request.root / row["trajectory"], data)
                     size = len(data)
-                session.add(Game(tournament_id=tournament_id, env_id=env_id, bytes=size, **row))
+                ids = {
+                    f"{side}_checkpoint_id": int(label.split(":", 1)[1])
+                    if label.startswith("checkpoint:") and "@" not in label
+                    else None
+                    for side, label in (("p0", row["p0"]), ("p1", row["p1"]))
+                }
+                session.add(
+                    Game(tournament_id=tournament_id, env_id=env_id, bytes=size, **row, **ids)
+                )
                 played += 1
         failpoint("tournament:stored")
         if progress is not None:
