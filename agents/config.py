@@ -192,8 +192,10 @@ class AlgorithmSpec:
     baseline: str  # the plain algorithm its settings are compared with first
     starts_from_pair: bool  # whether a pre-trained pair (`--init`) can start it
     deterministic_actor: bool  # act(obs) is a deterministic actor (else a sampled policy)
+    learner: str = "stackarena.agents.maddpg:MADDPG"  # "module:Class", built as (config, spec)
 
 
+PPO_LEARNER = "stackarena.agents.ppo:PPO"
 ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
     spec.name: spec
     for spec in [
@@ -201,9 +203,11 @@ ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
         AlgorithmSpec(
             "st-maddpg", MADDPGConfig, True, ("leader", "lam"), False, "maddpg", True, True
         ),
-        AlgorithmSpec("ppo", PPOConfig, False, (), True, "ppo", False, False),
+        AlgorithmSpec("ppo", PPOConfig, False, (), True, "ppo", False, False, PPO_LEARNER),
         # no λ: the follower's k× policy steps approximate the leader's best response
-        AlgorithmSpec("st-ppo", PPOConfig, True, ("leader",), True, "ppo", False, False),
+        AlgorithmSpec(
+            "st-ppo", PPOConfig, True, ("leader",), True, "ppo", False, False, PPO_LEARNER
+        ),
     ]
 }
 ALGORITHMS = tuple(ALGORITHM_SPECS)
@@ -216,6 +220,14 @@ def algorithm(name: str) -> AlgorithmSpec:
         return ALGORITHM_SPECS[name]
     except KeyError:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}") from None
+
+
+def learner_class(algo: str) -> Any:
+    """The learner class of `algo` (imported when first asked for: it imports torch)."""
+    import importlib
+
+    module, name = algorithm(algo).learner.split(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def config_class(algo: str) -> type[MADDPGConfig] | type[PPOConfig]:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from stackarena.envs._mujoco import load_model, name_id
 from stackarena.envs.fencing import JOINTS
+from stackarena.envs.mujoco_base import load_model, name_id
 
 # Slices of a fencing observation (see FencingEnv's docstring).
 OWN_Q, OWN_BAT, OPP_BAT = slice(0, 7), slice(28, 34), slice(34, 40)

@@ -95,6 +95,11 @@ class MADDPG:
         self._workspace = Workspace()  # the actor updates' buffers, kept between updates
         self.updates = 0
 
+    @classmethod
+    def for_game(cls, config: MADDPGConfig, spec: GameSpec) -> MADDPG:
+        """The learner for a game's `GameSpec` (how the training loop builds every one)."""
+        return cls(config, spec)
+
     # Acting ---------------------------------------------------------------------------
     @torch.no_grad()
     def act(self, player: int, obs: np.ndarray) -> np.ndarray:

@@ -10,6 +10,8 @@ times as many policy steps as the leader on the same batch.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -84,6 +86,11 @@ class PPO:
             torch.optim.Adam(p.value.parameters(), lr=config.v_lr) for p in self.players
         ]
         self.policy_steps = [0, 0]
+
+    @classmethod
+    def for_game(cls, config: PPOConfig, spec: Any) -> PPO:
+        """The learner for a game's `GameSpec` (how the training loop builds every one)."""
+        return cls(config, spec.obs_dims, spec.act_dims, spec.act_limits)
 
     @property
     def actors(self) -> list[Actor]:

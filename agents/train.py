@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from stackarena.agents.checkpoint import load_checkpoint, save_checkpoint
-from stackarena.agents.config import MADDPGConfig
+from stackarena.agents.config import MADDPGConfig, algorithm, learner_class
 from stackarena.agents.maddpg import MADDPG, GameSpec
 from stackarena.agents.ppo import PPO, PPOConfig, gae
 from stackarena.agents.replay import ReplayBuffer
@@ -448,13 +448,15 @@ def train(
     rngs = seed_everything(c.seed)  # torch's seed, then the networks, as every learner
     collector: ReplayCollector | RolloutCollector
     learner: Any  # MADDPG or PPO: update(batch) -> metrics, state_dict, actors
-    if isinstance(c, PPOConfig):
+    entry = algorithm(c.algo)  # the registry says which learner and which collector
+    learner = learner_class(c.algo).for_game(c, spec)
+    if entry.on_policy:
+        assert isinstance(c, PPOConfig)
         sampler = torch.Generator().manual_seed(c.seed)
-        learner = PPO(c, spec.obs_dims, spec.act_dims, spec.act_limits)
         collector = RolloutCollector(c, env, learner, spec, episodes, rngs[2], sampler)
         log = MetricLog(None, emit)
     else:
-        learner = MADDPG(c, spec)
+        assert isinstance(c, MADDPGConfig)
         if c.init and init_root is not None:
             saved_init = load_checkpoint(init_root / c.init, c.init_sha256)
             learner.load_actors(saved_init["learner"]["actors"])

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from stackarena.envs._mujoco import MujocoParallelEnv, load_model, name_id
+from stackarena.envs.mujoco_base import MujocoParallelEnv, load_model, name_id
 
 AGENTS = ["player_0", "player_1"]
 CART_JOINTS = ("cart_0_slide", "cart_1_slide")

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from stackarena.envs._mujoco import MujocoParallelEnv, name_id
+from stackarena.envs.mujoco_base import MujocoParallelEnv, name_id
 
 AGENTS = ["hopper", "adversary"]
 FOOT = "foot"
