@@ -13,16 +13,13 @@ from typing import Any
 import torch
 
 from stackarena.agents.failpoints import failpoint
+from stackarena.platform.errors import NoSpaceError
 
 FORMAT = 1
 
 
 class CorruptCheckpointError(ValueError):
     pass
-
-
-class NoSpaceError(OSError):
-    """The disk filled up while a checkpoint was written (nothing was replaced)."""
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> str:

@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     except ImportError:  # pragma: no cover - older Typer on the real Click
         from click import exceptions as click_errors  # type: ignore[no-redef]
 
-    from stackarena.agents.checkpoint import NoSpaceError
+    from stackarena.platform.errors import NoSpaceError
     from stackarena.platform.ray_session import RayStartError
 
     try:

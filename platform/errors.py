@@ -9,3 +9,7 @@ from __future__ import annotations
 
 class GridError(ValueError):
     """Bad input (one line for the user, naming the option or field)."""
+
+
+class NoSpaceError(OSError):
+    """The disk filled up while a file was written (nothing was replaced)."""

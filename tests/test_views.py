@@ -177,3 +177,20 @@ def test_a_tournament_that_stores_nothing_leaves_no_row(copy_trained, monkeypatc
     assert all("could not be played" in p for p in outcome.problems)
     with sqlite3.connect(root / "arena.db") as c:
         assert c.execute("select count(*) from tournaments").fetchone()[0] == 0
+
+
+def test_the_cli_answers_help_without_torch_ray_or_mujoco() -> None:
+    """`platform --help` and every command's help stay fast: nothing heavy is imported."""
+    probe = (
+        "import sys\n"
+        "from stackarena.platform.cli import main\n"
+        "for argv in (['--help'], ['sweep', '--help'], ['tournament', 'ladder', '--help']):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print(sorted(m for m in ('torch', 'ray', 'mujoco') if m in sys.modules))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "[]"
