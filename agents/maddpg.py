@@ -112,9 +112,14 @@ class MADDPG:
         c = self.config
         metrics = self._update_critic(batch)
         state, obs = batch["state"], (batch["obs0"], batch["obs1"])
-        if c.stackelberg and c.stackelberg_backend == "reference":
+        if c.stackelberg:
             assert c.leader is not None
-            (g0, g1), diag = reference_game_gradients(
+            extra: dict = {}
+            if c.stackelberg_backend == "reference":
+                total = reference_game_gradients  # autograd's double backward
+            else:
+                total, extra = critic_game_gradients, {"workspace": self._workspace}
+            (g0, g1), diag = total(
                 self.critic,
                 (self.actors[0], self.actors[1]),
                 state,
@@ -123,20 +128,7 @@ class MADDPG:
                 lam=c.lam,
                 cg_iters=c.cg_iters,
                 cg_tol=c.cg_tol,
-            )
-            metrics.update(diag)
-        elif c.stackelberg:
-            assert c.leader is not None
-            (g0, g1), diag = critic_game_gradients(
-                self.critic,
-                (self.actors[0], self.actors[1]),
-                state,
-                obs,
-                leader=c.leader,
-                lam=c.lam,
-                cg_iters=c.cg_iters,
-                cg_tol=c.cg_tol,
-                workspace=self._workspace,
+                **extra,
             )
             metrics.update(diag)
         else:
