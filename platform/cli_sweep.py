@@ -104,7 +104,7 @@ def check_cluster_first(address: str | None, device: str, no_ray: bool) -> None:
         return
     check_address(address)
     if address is not None:
-        probe_cluster(address, need_gpu=device.startswith("cuda"))
+        probe_cluster(address, need_gpu=device.startswith("cuda"), stay=True)
 
 
 def check_device(device: str, address: str | None = None) -> None:

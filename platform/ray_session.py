@@ -104,12 +104,34 @@ def check_cluster(need_gpu: bool = False, expected: tuple[str, str] | None = Non
 
 
 def probe_cluster(
-    address: str, need_gpu: bool = False, expected: tuple[str, str] | None = None
+    address: str,
+    need_gpu: bool = False,
+    expected: tuple[str, str] | None = None,
+    stay: bool = False,
 ) -> None:
-    """Join the cluster at `address`, check it (`check_cluster`), and leave: done by the
-    CLI before it writes anything."""
-    with ray_session(address, 1, check=False):
+    """Join the cluster at `address` and check it (`check_cluster`): done by the CLI
+    before it writes anything. With `stay`, the connection is kept for the work that
+    follows in this process (the CLI: joining the same cluster twice in one process
+    is what Ray does least reliably); otherwise it is left."""
+    import ray
+
+    if not stay:
+        with ray_session(address, 1, check=False):
+            check_cluster(need_gpu, expected)
+        return
+    check_address(address)
+    try:
+        ray.init(address=address, logging_level=logging.ERROR, log_to_driver=False)
+    except Exception as error:
+        lines = str(error).strip().splitlines()
+        raise RayStartError(
+            f"could not join the Ray cluster at {address}: {lines[0] if lines else error}"
+        ) from None
+    try:
         check_cluster(need_gpu, expected)
+    except BaseException:
+        ray.shutdown()
+        raise
 
 
 @contextmanager

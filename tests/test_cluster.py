@@ -17,6 +17,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -156,7 +157,8 @@ def test_two_drivers_write_one_postgresql_store_at_once(tmp_path: Path) -> None:
     import sqlalchemy as sa
 
     assert PG_URL is not None
-    names = [f"pg-a-{tmp_path.name}"[:60], f"pg-b-{tmp_path.name}"[:60]]
+    run = uuid.uuid4().hex[:12]  # a PostgreSQL store may outlive one test run
+    names = [f"pg-a-{run}", f"pg-b-{run}"]
     drivers = [
         subprocess.Popen(
             [

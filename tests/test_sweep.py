@@ -9,6 +9,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -265,7 +266,7 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
         tiny_runs(checkpoint_every=100),
         {},
     )
-    name = f"pg-{tmp_path.name}"
+    name = f"pg-{uuid.uuid4().hex[:12]}"  # a PostgreSQL store may outlive one test run
     request = SweepRequest(grid, name, tmp_path, PG_URL)
     first = run_sweep(request, use_ray=False)
     again = run_sweep(request, use_ray=False)
