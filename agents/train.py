@@ -165,6 +165,17 @@ class Episodes:
         self.ret, self.length = float(saved["episode_return"]), int(saved["episode_length"])
 
 
+def _start_game(env: Any, saved: dict[str, Any] | None, env_seed: int) -> tuple[Any, int]:
+    """A fresh game from the run's seed, or the saved one mid-episode (with torch's
+    generator): the observations and the env step to go on from."""
+    if saved is None:
+        obs, _ = env.reset(seed=env_seed)
+        return obs, 0
+    torch.set_rng_state(saved["rng"]["torch"])
+    env.restore(saved["env"])
+    return env.observe(), int(saved["step"])
+
+
 class ReplayCollector:
     """MADDPG's collector: one env step a call (uniform random warm-up, then the actors
     with Gaussian noise) into the replay buffer; a sampled batch once updates are due."""
@@ -189,12 +200,7 @@ class ReplayCollector:
             self.buffer.load_state_dict(saved["buffer"])
             self.explore.bit_generator.state = saved["rng"]["explore"]
             self.replay.bit_generator.state = saved["rng"]["replay"]
-            torch.set_rng_state(saved["rng"]["torch"])
-            self.env.restore(saved["env"])
-            self.step = int(saved["step"])
-            self.obs = self.env.observe()
-        else:
-            self.obs, _ = self.env.reset(seed=self.env_seed)
+        self.obs, self.step = _start_game(self.env, saved, self.env_seed)
         self.state_vec = self.env.state()
 
     def collect(self) -> dict[str, torch.Tensor] | None:
@@ -269,12 +275,7 @@ class RolloutCollector:
     def start(self, saved: dict[str, Any] | None) -> None:
         if saved is not None:
             self.sampler.set_state(saved["rng"]["sampler"])
-            torch.set_rng_state(saved["rng"]["torch"])
-            self.env.restore(saved["env"])
-            self.step = int(saved["step"])
-            self.obs = self.env.observe()
-        else:
-            self.obs, _ = self.env.reset(seed=self.env_seed)
+        self.obs, self.step = _start_game(self.env, saved, self.env_seed)
 
     def collect(self) -> list[dict[str, torch.Tensor]]:
         c, spec, env, learner = self.c, self.spec, self.env, self.learner

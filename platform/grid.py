@@ -223,6 +223,24 @@ class Grid:
         return json.loads(json.dumps(out))
 
 
+def single_grid_json(
+    env_id: str, steps: int, overrides: dict[str, Any], **identity: Any
+) -> dict[str, Any]:
+    """The grid row of a sweep whose runs are not a grid's (pre-training stages, best
+    responses): MADDPG runs of `steps` with `overrides`, and what identifies it."""
+    return {
+        **identity,
+        "env_id": env_id,
+        "steps": steps,
+        "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()},
+        "algos": ["maddpg"],
+        "leaders": [],
+        "lambdas": [],
+        "seeds": 1,
+        "env_options": {},
+    }
+
+
 def exploit_name(sweep: str, role: int) -> str:
     """The sweep of the best responses against `sweep`'s role-`role` agents."""
     return f"{sweep}-exploit{role}"

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.config import default_config
 from stackarena.envs import make
-from stackarena.platform.grid import GridError, RunSpec, Setting, derive_seed
+from stackarena.platform.grid import GridError, RunSpec, Setting, derive_seed, single_grid_json
 from stackarena.platform.lease import lease
 from stackarena.platform.progress import Progress
 from stackarena.platform.store import Checkpoint, Run, Sweep, open_store
@@ -60,19 +60,9 @@ class _PretrainGrid:
     overrides: dict[str, Any]
 
     def to_json(self) -> dict[str, Any]:
-        overrides = {k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()}
-        return {
-            "pretrain": True,
-            "env_id": self.env_id,
-            "rounds": self.rounds,
-            "steps": self.steps,
-            "overrides": overrides,
-            "algos": ["maddpg"],
-            "leaders": [],
-            "lambdas": [],
-            "seeds": 1,
-            "env_options": {},
-        }
+        return single_grid_json(
+            self.env_id, self.steps, self.overrides, pretrain=True, rounds=self.rounds
+        )
 
 
 def stage_specs(request: PretrainRequest) -> list[RunSpec]:
