@@ -234,6 +234,17 @@ def config_class(algo: str) -> type[MADDPGConfig] | type[PPOConfig]:
     return algorithm(algo).config
 
 
+# What may differ between the runs that train together as one population (one process,
+# stacked networks): each run's seed and the pre-trained pair it starts from.
+MEMBER_FIELDS = ("seed", "init", "init_sha256")
+
+
+def population_key(config: dict[str, Any]) -> dict[str, Any]:
+    """A stored config without the fields its population's members may differ in: runs
+    whose keys are equal can train as one population."""
+    return {k: v for k, v in config.items() if k not in MEMBER_FIELDS}
+
+
 CONFIG_FIELDS = {f.name for s in ALGORITHM_SPECS.values() for f in fields(s.config)}
 # Fields added after runs were first keyed by their config: at these values they are left
 # out of a run's key, so that the runs of earlier releases keep theirs.

@@ -22,3 +22,13 @@ def failpoint(name: str) -> None:
     _hits["n"] += 1
     if _hits["n"] >= _COUNT:
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+def fires(name: str) -> bool:
+    """For faults that are not kills: true once, the N-th time `name` is reached (as
+    `failpoint`, `STACKARENA_FAILPOINT=NAME[@N]`). `train:nan` makes the last member of
+    a population diverge (its critic's weights become NaN)."""
+    if not _SPEC or name != _NAME:
+        return False
+    _hits["n"] += 1
+    return _hits["n"] == _COUNT

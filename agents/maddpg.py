@@ -1,23 +1,28 @@
-"""MADDPG and ST-MADDPG on a two-player zero-sum game with a centralized critic.
+"""MADDPG and ST-MADDPG on a two-player zero-sum game with a centralized critic, for a
+population of K independent members (the seeds of one setting) trained together.
 
-One update, top to bottom: sample a batch → critic loss (TD target from the target
-networks) → actors (both actions recomputed from the current actors; the leader's
-gradient is the regularized total derivative under ST-MADDPG) → Polyak averaging.
+One update, top to bottom: sample a batch per member → critic loss (TD target from the
+target networks) → actors (both actions recomputed from the current actors; the
+leader's gradient is the regularized total derivative under ST-MADDPG) → Polyak
+averaging. Every network is stacked (`StackedMLP`: a leading member axis, one batched
+product per layer for all members), and so is Adam's state; the members share no
+parameter, so each member's numbers are those it would have alone. K = 1 is a single
+run, by the same code.
 """
 
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from stackarena.agents.config import MADDPGConfig
-from stackarena.agents.networks import Actor, Critic
+from stackarena.agents.config import MADDPGConfig, population_key
+from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
 from stackarena.agents.stackelberg import (
-    Workspace,
     check_fast_path,
     critic_game_gradients,
     plain_game_gradients,
@@ -55,29 +60,36 @@ class GameSpec:
 
 
 class MADDPG:
-    """Two deterministic actors and one centralized critic of player 0's return."""
+    """Two deterministic actors and one centralized critic of player 0's return, for each
+    of K members (`configs`, equal but for `MEMBER_FIELDS`)."""
 
-    def __init__(self, config: MADDPGConfig, spec: GameSpec) -> None:
-        self.config = config
-        self.spec = spec
-        self.device = torch.device(config.device)
-        c = config
-        self.actors = [
-            Actor(spec.obs_dims[i], spec.act_dims[i], c.hidden, spec.act_limits[i], c.activation)
-            for i in range(2)
-        ]
-        self.critic = Critic(
-            spec.state_dim,
-            spec.act_dims,
-            c.hidden,
-            c.critic_activation,
-            warn_piecewise_linear=c.stackelberg,
-        )
+    def __init__(self, configs: Sequence[MADDPGConfig], spec: GameSpec) -> None:
+        configs = list(configs)
+        c = configs[0]
+        for other in configs[1:]:
+            if population_key(other.to_dict()) != population_key(c.to_dict()):
+                raise ValueError("the members of a population differ only in seed and init")
+        self.config, self.configs, self.spec = c, configs, spec
+        self.members = len(configs)
+        self.device = torch.device(c.device)
+        actors: list[list[Actor]] = [[], []]
+        critics: list[Critic] = []
+        for member in configs:  # each member initialized from its own seed, as alone
+            torch.manual_seed(member.seed)
+            for i in range(2):
+                actors[i].append(
+                    Actor(spec.obs_dims[i], spec.act_dims[i], c.hidden, spec.act_limits[i],
+                          c.activation)
+                )
+            critics.append(
+                Critic(spec.state_dim, spec.act_dims, c.hidden, c.critic_activation,
+                       warn_piecewise_linear=c.stackelberg and not critics)
+            )
         if c.stackelberg and c.stackelberg_backend == "fast":
-            for net in [*self.actors, self.critic]:
+            for net in [actors[0][0], actors[1][0], critics[0]]:
                 check_fast_path(net)  # refuse, never compute something else
-        for net in [*self.actors, self.critic]:
-            net.to(self.device)
+        self.actors = [StackedActor(actors[i]).to(self.device) for i in range(2)]
+        self.critic = StackedCritic(critics).to(self.device)
         self.target_actors = [copy.deepcopy(a).requires_grad_(False) for a in self.actors]
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_optims = [
@@ -92,63 +104,62 @@ class MADDPG:
         self._targets: list[torch.Tensor] = [
             p for net in [*self.target_actors, self.target_critic] for p in net.parameters()
         ]
-        self._workspace = Workspace()  # the actor updates' buffers, kept between updates
         self.updates = 0
 
     @classmethod
-    def for_game(cls, config: MADDPGConfig, spec: GameSpec) -> MADDPG:
-        """The learner for a game's `GameSpec` (how the training loop builds every one)."""
-        return cls(config, spec)
+    def for_game(cls, configs: Sequence[MADDPGConfig], spec: GameSpec) -> MADDPG:
+        """The population learner for a game's `GameSpec` (how the training loop builds
+        every one)."""
+        return cls(configs, spec)
 
     # Acting ---------------------------------------------------------------------------
     @torch.no_grad()
     def act(self, player: int, obs: np.ndarray) -> np.ndarray:
-        """Deterministic action(s) of `player` for an observation or a batch of them."""
+        """Deterministic actions of `player`, one per member: (K, obs_dim) → (K, act_dim)."""
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        return self.actors[player](x).cpu().numpy()
+        return self.actors[player](x.unsqueeze(1))[:, 0].cpu().numpy()
 
     # Learning -------------------------------------------------------------------------
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, batch: dict[str, torch.Tensor]) -> list[dict[str, float]]:
+        """One update of every member on its batch ((K, B, ·) tensors); each member's
+        metrics."""
         c = self.config
         metrics = self._update_critic(batch)
         state, obs = batch["state"], (batch["obs0"], batch["obs1"])
+        actors = (self.actors[0], self.actors[1])
         if c.stackelberg:
             assert c.leader is not None
-            extra: dict = {}
-            if c.stackelberg_backend == "reference":
-                total = reference_game_gradients  # autograd's double backward
-            else:
-                total, extra = critic_game_gradients, {"workspace": self._workspace}
+            # the hand-written passes, or autograd's double backward (the reference)
+            total = (
+                reference_game_gradients
+                if c.stackelberg_backend == "reference"
+                else critic_game_gradients
+            )
             (g0, g1), diag = total(
-                self.critic,
-                (self.actors[0], self.actors[1]),
-                state,
-                obs,
-                leader=c.leader,
-                lam=c.lam,
-                cg_iters=c.cg_iters,
-                cg_tol=c.cg_tol,
-                **extra,
+                self.critic, actors, state, obs, c.leader, c.lam, c.cg_iters, c.cg_tol
             )
             metrics.update(diag)
         else:
-            g0, g1 = plain_game_gradients(
-                self.critic, (self.actors[0], self.actors[1]), state, obs, self._workspace
-            )
+            g0, g1 = plain_game_gradients(self.critic, actors, state, obs)
         for player, (params, grads, optim) in enumerate(
             zip(self._actor_params, (g0, g1), self.actor_optims, strict=True)
         ):
             if c.train_only is not None and player != c.train_only:
                 continue  # frozen: the other player best-responds to it
             for p, g in zip(params, grads, strict=True):
-                p.grad = g
+                p.grad = g.contiguous()  # (fused Adam reads the gradient as laid out as p)
             optim.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._targets, self._online, c.tau)
         self.updates += 1
-        return metrics
+        names = list(metrics)
+        values = torch.stack([metrics[n].to(torch.float64) for n in names]).cpu().tolist()
+        return [
+            {n: row[k] for n, row in zip(names, values, strict=True)}
+            for k in range(self.members)
+        ]
 
-    def _update_critic(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def _update_critic(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         c = self.config
         with torch.no_grad():
             next_a0 = self.target_actors[0](batch["next_obs0"])
@@ -156,36 +167,82 @@ class MADDPG:
             q_next = self.target_critic(batch["next_state"], next_a0, next_a1)
             target = batch["reward"] + c.gamma * (1.0 - batch["done"]) * q_next
         q = self.critic(batch["state"], batch["act0"], batch["act1"])
-        loss = F.mse_loss(q, target)
+        losses = (q - target).square().mean(-1)  # each member's own mean squared error
         self.critic_optim.zero_grad(set_to_none=True)
-        loss.backward()
+        losses.sum().backward()  # the members share no parameter: each gets its own
         self.critic_optim.step()
-        return {"critic_loss": float(loss.detach()), "q_mean": float(q.detach().mean())}
+        q = q.detach()
+        return {"critic_loss": losses.detach(), "q_mean": q.mean(-1)}
 
-    # Checkpointing --------------------------------------------------------------------
-    def state_dict(self) -> dict:
+    @torch.no_grad()
+    def corrupt_member(self, k: int) -> None:
+        """Fault injection (`failpoints.fires("train:nan")`): member k's critic becomes NaN."""
+        for p in self.critic.parameters():
+            p[k].fill_(float("nan"))
+
+    # Checkpointing: each member's state as a single run's -------------------------------
+    def member_actors(self, k: int) -> list[dict[str, torch.Tensor]]:
+        """Member k's actors, as `Actor` state dicts (what its actors file holds)."""
+        return [a.net.member_state(k) for a in self.actors]
+
+    def member_state(self, k: int) -> dict:
+        """Member k's networks and optimizer states, as a single learner's."""
         return {
-            "actors": [a.state_dict() for a in self.actors],
-            "critic": self.critic.state_dict(),
-            "target_actors": [a.state_dict() for a in self.target_actors],
-            "target_critic": self.target_critic.state_dict(),
-            "actor_optims": [o.state_dict() for o in self.actor_optims],
-            "critic_optim": self.critic_optim.state_dict(),
+            "actors": self.member_actors(k),
+            "critic": self.critic.net.member_state(k),
+            "target_actors": [a.net.member_state(k) for a in self.target_actors],
+            "target_critic": self.target_critic.net.member_state(k),
+            "actor_optims": [_member_optim(o, k) for o in self.actor_optims],
+            "critic_optim": _member_optim(self.critic_optim, k),
             "updates": self.updates,
         }
 
-    def load_actors(self, actors: list[dict]) -> None:
-        """Start both actors (and their targets) from stored parameters."""
+    def load_actors(self, k: int, actors: list[dict]) -> None:
+        """Start member k's actors (and their targets) from stored parameters."""
         for i in range(2):
-            self.actors[i].load_state_dict(actors[i])
-            self.target_actors[i].load_state_dict(actors[i])
+            self.actors[i].net.load_member(k, actors[i])
+            self.target_actors[i].net.load_member(k, actors[i])
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_member_states(self, states: Sequence[dict]) -> None:
+        """Every member's `member_state`, saved at the same update."""
+        updates = {int(s["updates"]) for s in states}
+        if len(updates) != 1:
+            raise ValueError(f"a population resumes from one update, got {sorted(updates)}")
+        for k, s in enumerate(states):
+            for i in range(2):
+                self.actors[i].net.load_member(k, s["actors"][i])
+                self.target_actors[i].net.load_member(k, s["target_actors"][i])
+            self.critic.net.load_member(k, s["critic"])
+            self.target_critic.net.load_member(k, s["target_critic"])
         for i in range(2):
-            self.actors[i].load_state_dict(state["actors"][i])
-            self.target_actors[i].load_state_dict(state["target_actors"][i])
-            self.actor_optims[i].load_state_dict(state["actor_optims"][i])
-        self.critic.load_state_dict(state["critic"])
-        self.target_critic.load_state_dict(state["target_critic"])
-        self.critic_optim.load_state_dict(state["critic_optim"])
-        self.updates = int(state["updates"])
+            _load_optim(self.actor_optims[i], [s["actor_optims"][i] for s in states])
+        _load_optim(self.critic_optim, [s["critic_optim"] for s in states])
+        self.updates = updates.pop()
+
+
+def _member_optim(optim: torch.optim.Optimizer, k: int) -> dict:
+    """Member k's slice of a stacked Adam, as a single network's Adam state dict."""
+    saved = optim.state_dict()
+    state = {
+        index: {
+            name: value if name == "step" else value[k].clone()
+            for name, value in entry.items()
+        }
+        for index, entry in saved["state"].items()
+    }
+    return {"state": state, "param_groups": saved["param_groups"]}
+
+
+def _load_optim(optim: torch.optim.Optimizer, members: Sequence[dict]) -> None:
+    """Stack the members' Adam state dicts (one step count: they update together)."""
+    first = members[0]
+    state = {
+        index: {
+            name: value
+            if name == "step"
+            else torch.stack([m["state"][index][name] for m in members])
+            for name, value in entry.items()
+        }
+        for index, entry in first["state"].items()
+    }
+    optim.load_state_dict({"state": state, "param_groups": first["param_groups"]})

@@ -20,6 +20,13 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
 }
 PIECEWISE_LINEAR = {"relu"}
+FUNCTIONAL = {
+    "silu": nn.functional.silu,
+    "tanh": torch.tanh,
+    "elu": nn.functional.elu,
+    "softplus": nn.functional.softplus,
+    "relu": torch.relu,
+}
 
 
 def mlp(sizes: Sequence[int], activation: str) -> nn.Sequential:
@@ -72,6 +79,94 @@ class Critic(nn.Module):
                 "term vanishes and ST-MADDPG is plain MADDPG; use a smooth activation",
                 stacklevel=2,
             )
+
+    def forward(self, state: torch.Tensor, a1: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat((state, a1, a2), dim=-1)).squeeze(-1)
+
+
+class StackedMLP(nn.Module):
+    """K independent MLPs of one architecture, as one module: layer i's weights are
+    (K, out, in) and its biases (K, out), and `forward` maps (K, B, in) to (K, B, out)
+    with one batched product per layer.
+
+    Built from K `mlp` Sequentials (each member's initialization as its own), and gives
+    each member's parameters back under that Sequential's names, so that a member's
+    files are those of a single network."""
+
+    def __init__(self, members: Sequence[nn.Sequential], activation: str) -> None:
+        super().__init__()
+        linears = [[m for m in member if isinstance(m, nn.Linear)] for member in members]
+        self.names = [
+            name for name, m in members[0].named_children() if isinstance(m, nn.Linear)
+        ]
+        self.params = nn.ParameterList()
+        for i in range(len(linears[0])):
+            for part in ("weight", "bias"):
+                stacked = torch.stack([getattr(ms[i], part).detach() for ms in linears])
+                self.params.append(nn.Parameter(stacked))
+        self.activation_name = activation
+        # Plain references (a ParameterList's indexing costs microseconds a call, which
+        # small networks feel); `to()` and `load_state_dict` keep the same objects.
+        self._pairs = list(zip(self.params[0::2], self.params[1::2], strict=True))
+
+    def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
+        out = super()._apply(fn, recurse)  # (to(), half(): the parameters may be new)
+        self._pairs = list(zip(self.params[0::2], self.params[1::2], strict=True))
+        return out
+
+    @property
+    def members(self) -> int:
+        return self._pairs[0][0].shape[0]
+
+    def layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(W, b) of each layer, detached, with the member axis first."""
+        return [(w.detach(), b.detach()) for w, b in self._pairs]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        act, last = FUNCTIONAL[self.activation_name], len(self._pairs) - 1
+        for i, (w, b) in enumerate(self._pairs):
+            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+            if i < last:
+                x = act(x)
+        return x
+
+    def member_state(self, k: int, prefix: str = "net.") -> dict[str, torch.Tensor]:
+        """Member k's parameters, named as in its `mlp` Sequential under `prefix`."""
+        out = {}
+        for i, name in enumerate(self.names):
+            w, b = self._pairs[i]
+            out[f"{prefix}{name}.weight"] = w[k].detach().clone()
+            out[f"{prefix}{name}.bias"] = b[k].detach().clone()
+        return out
+
+    @torch.no_grad()
+    def load_member(self, k: int, state: dict[str, torch.Tensor], prefix: str = "net.") -> None:
+        for i, name in enumerate(self.names):
+            w, b = self._pairs[i]
+            w[k].copy_(state[f"{prefix}{name}.weight"])
+            b[k].copy_(state[f"{prefix}{name}.bias"])
+
+
+class StackedActor(nn.Module):
+    """K deterministic policies a = act_limit · tanh(MLP(o)), stacked (`StackedMLP`)."""
+
+    def __init__(self, members: Sequence[Actor]) -> None:
+        super().__init__()
+        self.act_limit = members[0].act_limit
+        self.activation = members[0].activation
+        self.net = StackedMLP([m.net for m in members], self.activation)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.act_limit * torch.tanh(self.net(obs))
+
+
+class StackedCritic(nn.Module):
+    """K centralized critics Q(s, a1, a2), stacked (`StackedMLP`)."""
+
+    def __init__(self, members: Sequence[Critic]) -> None:
+        super().__init__()
+        self.activation = members[0].activation
+        self.net = StackedMLP([m.net for m in members], self.activation)
 
     def forward(self, state: torch.Tensor, a1: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat((state, a1, a2), dim=-1)).squeeze(-1)

@@ -88,9 +88,12 @@ class PPO:
         self.policy_steps = [0, 0]
 
     @classmethod
-    def for_game(cls, config: PPOConfig, spec: Any) -> PPO:
+    def for_game(cls, configs: Any, spec: Any) -> PPO:
         """The learner for a game's `GameSpec` (how the training loop builds every one)."""
-        return cls(config, spec.obs_dims, spec.act_dims, spec.act_limits)
+        if len(configs) != 1:
+            raise ValueError("PPO trains one run per process (pack 1)")
+        torch.manual_seed(configs[0].seed)
+        return cls(configs[0], spec.obs_dims, spec.act_dims, spec.act_limits)
 
     @property
     def actors(self) -> list[Actor]:
@@ -107,7 +110,11 @@ class PPO:
         action = dist.mean + dist.stddev * noise
         return action.cpu().numpy(), float(dist.log_prob(action).sum()), float(p.v(x))
 
-    def update(self, batches: list[dict[str, torch.Tensor]]) -> dict[str, float]:
+    def update(self, batches: list[dict[str, torch.Tensor]]) -> list[dict[str, float]]:
+        """One epoch's policy and value steps; the metrics of the one member."""
+        return [self._update(batches)]
+
+    def _update(self, batches: list[dict[str, torch.Tensor]]) -> dict[str, float]:
         c = self.config
         metrics: dict[str, float] = {}
         for i, (player, batch, iters) in enumerate(
@@ -139,6 +146,23 @@ class PPO:
             "v_optims": [o.state_dict() for o in self.v_optims],
             "policy_steps": list(self.policy_steps),
         }
+
+    # The training loop's interface to a population (of one, here) ---------------------
+    @torch.no_grad()
+    def corrupt_member(self, k: int) -> None:
+        """Fault injection (`failpoints.fires("train:nan")`): the value networks become NaN."""
+        for player in self.players:
+            for p in player.value.parameters():
+                p.fill_(float("nan"))
+
+    def member_actors(self, k: int) -> list[dict]:
+        return [a.state_dict() for a in self.actors]
+
+    def member_state(self, k: int) -> dict:
+        return self.state_dict()
+
+    def load_member_states(self, states: list[dict]) -> None:
+        self.load_state_dict(states[0])
 
     def load_state_dict(self, state: dict) -> None:
         for i in range(2):

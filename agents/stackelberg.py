@@ -21,256 +21,232 @@ Two implementations:
   which has the same first and second derivatives at the current parameters.
   `plain_game_gradients` takes the same passes without the implicit term: MADDPG's
   update, so that the two learners differ by the Stackelberg term alone.
+
+Both work on populations: K independent members, each parameter with a leading member
+axis, the losses summed over the members (so that the Hessian is block-diagonal, one
+block per member). The conjugate gradient runs per member — its dot products, step
+sizes, early stop and curvature guard are per member, masked where a member has
+stopped — and so do the diagnostics. K = 1 is a single run.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
-
 import torch
 from torch import nn
 
-from stackarena.agents.mlp_calculus import (
-    MLPPoint,
-    ParameterHessian,
-    input_derivatives,
-    linear_layers,
-)
-from stackarena.agents.networks import ACTIVATIONS, Actor, Critic
+from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian, input_derivatives
+from stackarena.agents.networks import ACTIVATIONS, StackedActor, StackedCritic
 
 Tensor = torch.Tensor
 Params = Sequence[Tensor]
 
 
+
+
 @dataclass(frozen=True)
 class CGResult:
-    """Solution of A x = b and how the solve went."""
+    """Solution of A x = b per member, and how each member's solve went ((K,) each)."""
 
-    x: torch.Tensor  # empty where the caller did not ask for it
-    iterations: int
-    residual: float  # ‖b − A x‖ / ‖b‖ (recursive residual; 0 when b = 0)
-    min_curvature: float  # smallest pᵀAp / pᵀp seen; ≤ 0 means A is not positive definite
+    x: Tensor  # (K, N); empty where the caller did not ask for it
+    iterations: Tensor  # steps taken
+    residual: Tensor  # ‖b − A x‖ / ‖b‖ (recursive residual; 0 when b = 0)
+    min_curvature: Tensor  # smallest pᵀAp / pᵀp seen (inf: none); ≤ 0: A is not PD
 
 
 def conjugate_gradient(
-    matvec: Callable[[torch.Tensor], torch.Tensor],
-    b: torch.Tensor,
+    matvec: Callable[[Tensor], Tensor],
+    b: Tensor,
     iters: int,
     tol: float = 1e-10,
-    on_step: Callable[[float], object] | None = None,
+    on_step: Callable[[Tensor], object] | None = None,
     solution: bool = True,
-    buffers: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> CGResult:
-    """Solve A x = b for a symmetric A given as `matvec`, from x = 0.
+    """Solve A_k x_k = b_k for each member k, A = blockdiag(A_k) symmetric, from x = 0;
+    `b` is (K, N) and `matvec` maps (K, N) to (K, N).
 
-    Stops after `iters` iterations, when ‖r‖ ≤ tol·‖b‖, or when pᵀAp ≤ 0 (A is not
-    positive definite along p: the step would not be a descent step). x = Σ αₖ pₖ:
-    `on_step(αₖ)` follows each step taken along the last `matvec`'s direction, so that
-    callers can accumulate any linear image of x (e.g. J x from the J p of each product)
-    and skip x itself (`solution=False`: `x` is then empty). `matvec` may return the
-    same buffer each call; `b` is only read. The residuals after the first, and the
-    directions after the first, each take one buffer (`buffers`: those two, else new).
+    A member stops after `iters` steps, when ‖r‖ ≤ tol·‖b‖, or when pᵀAp ≤ 0 (A_k is not
+    positive definite along p: the step would not be a descent step); a stopped member's
+    step size is 0 from then on, so its x, r and p stay as they were. x = Σ αₖ pₖ:
+    `on_step(α)` ((K,) step sizes) follows each step along the last `matvec`'s
+    direction, so that callers can accumulate any linear image of x (e.g. J x from the
+    J p of each product) and skip x itself (`solution=False`: `x` is then empty).
     """
     x = torch.zeros_like(b) if solution else b.new_empty(0)
-    r_buffer, p_buffer = buffers if buffers is not None else (None, None)
-    r = b  # r₀ = b, p₀ = b; the later ones are updated in place
-    p = b
-    rs = float(b.dot(b))
+    r, p = b, b
+    rs = (b * b).sum(1)
     pp = rs
-    b_norm = math.sqrt(rs)
-    min_curvature = math.inf
-    done = 0
-    while done < iters and b_norm > 0.0 and math.sqrt(rs) > tol * b_norm:
-        ap = matvec(p)
-        p_ap = float(p.dot(ap))
-        min_curvature = min(min_curvature, p_ap / pp)
-        if p_ap <= 0.0:
+    b_norm = rs.sqrt()
+    active = (b_norm > 0) & (b_norm > tol * b_norm)
+    min_curvature = torch.full_like(rs, torch.inf)
+    done = torch.zeros_like(rs)
+    for _ in range(iters):
+        if not bool(active.any()):
             break
-        alpha = rs / p_ap
+        ap = matvec(p)
+        p_ap = (p * ap).sum(1)
+        min_curvature = torch.where(active, torch.minimum(min_curvature, p_ap / pp), min_curvature)
+        active = active & (p_ap > 0)
+        alpha = torch.where(active, rs / torch.where(active, p_ap, 1.0), 0.0)
         if solution:
-            x.add_(p, alpha=alpha)
+            x = x + alpha.unsqueeze(1) * p
         if on_step is not None:
             on_step(alpha)
-        r = torch.add(b, ap, alpha=-alpha, out=r_buffer) if r is b else r.add_(ap, alpha=-alpha)
-        rs_new = float(r.dot(r))
-        done += 1
-        if done < iters:  # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
-            beta = rs_new / rs
-            p = torch.add(r, p, alpha=beta, out=p_buffer if p is b else p)
-            pp = rs_new + beta * beta * pp
+        r = torch.where(active.unsqueeze(1), r - alpha.unsqueeze(1) * ap, r)
+        rs_new = (r * r).sum(1)
+        done = done + active
+        # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
+        beta = torch.where(active, rs_new / rs, 0.0)
+        p = torch.where(active.unsqueeze(1), r + beta.unsqueeze(1) * p, p)
+        pp = torch.where(active, rs_new + beta * beta * pp, pp)
         rs = rs_new
-    residual = math.sqrt(rs) / b_norm if b_norm > 0 else 0.0
+        active = active & (rs.sqrt() > tol * b_norm)
+    residual = torch.where(b_norm > 0, rs.sqrt() / torch.where(b_norm > 0, b_norm, 1.0), 0.0)
     return CGResult(x, done, residual, min_curvature)
 
 
-def flat(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
-    return torch.cat([t.reshape(-1) for t in tensors])
+def flat(tensors: Sequence[Tensor], members: int = 1) -> Tensor:
+    """Tensors with a leading member axis as one (K, N) matrix, a row per member."""
+    return torch.cat([t.reshape(members, -1) for t in tensors], dim=1)
 
 
-def unflat(vector: torch.Tensor, like: Params) -> list[torch.Tensor]:
+def unflat(rows: Tensor, like: Params) -> list[Tensor]:
+    """Views of `rows`, (K, N), shaped as `like` (whose first axis is the member axis)."""
     out, i = [], 0
     for t in like:
-        n = t.numel()
-        out.append(vector[i : i + n].view_as(t))
+        n = t[0].numel()
+        out.append(rows[:, i : i + n].view(rows.shape[0], *t.shape[1:]))
         i += n
     return out
 
 
-class Workspace:
-    """Buffers of `critic_game_gradients` kept from one call to the next, with their views.
-
-    Shapes are part of each key, so one workspace serves a learner across all its updates
-    and allocates (and views) almost nothing after the first. Tensors taken from it are
-    overwritten by its next use: the gradients it returns live in it too.
-    """
-
-    def __init__(self) -> None:
-        self._kept: dict[tuple, Any] = {}
-
-    def _keep(self, key: tuple, make: Callable[[], Any]) -> Any:
-        kept = self._kept.get(key)
-        if kept is None:
-            kept = self._kept[key] = make()
-        return kept
-
-    def flat(self, name: str, like: Params) -> tuple[Tensor, list[Tensor]]:
-        """A flat buffer for tensors shaped as `like`, and its views shaped as them."""
-        buffer, _, views = self.rows(name, 1, like)
-        return buffer[0], views
-
-    def rows(self, name: str, rows: int, like: Params) -> tuple[Tensor, list[Tensor], list[Tensor]]:
-        """A (rows, N) buffer, views of all rows shaped as `like` ((rows, *shape) each), and
-        views of its first row."""
-
-        def make() -> tuple[Tensor, list[Tensor], list[Tensor]]:
-            buffer = like[0].new_empty(rows, sum(t.numel() for t in like))
-            return buffer, _unflat_rows(buffer, like), unflat(buffer[0], like)
-
-        return self._keep((name, rows, *_signature(like)), make)
-
-    def like(self, name: str, t: Tensor) -> Tensor:
-        """A buffer shaped as `t`."""
-        return self._keep((name, *_signature([t])), lambda: torch.empty_like(t))
-
-
-def _signature(like: Params) -> tuple:
-    return (like[0].dtype, like[0].device, *(t.shape for t in like))
-
-
-def diagnostics(cg: CGResult, direct_norm: float, implicit_norm: float) -> dict[str, float]:
+def diagnostics(cg: CGResult, direct_norm: Tensor, implicit_norm: Tensor) -> dict[str, Tensor]:
+    """Per-member diagnostics of the leader's update, (K,) each."""
+    positive = direct_norm > 0
     return {
-        "cg_iterations": float(cg.iterations),
+        "cg_iterations": cg.iterations,
         "cg_residual": cg.residual,
-        "cg_min_curvature": cg.min_curvature if math.isfinite(cg.min_curvature) else 0.0,
-        "cg_nonpositive": float(cg.min_curvature <= 0.0),
+        "cg_min_curvature": torch.where(
+            torch.isfinite(cg.min_curvature), cg.min_curvature, 0.0
+        ),
+        "cg_nonpositive": (cg.min_curvature <= 0.0).to(direct_norm.dtype),
         "direct_grad_norm": direct_norm,
         "implicit_norm": implicit_norm,
-        "implicit_ratio": implicit_norm / direct_norm if direct_norm > 0 else 0.0,
+        "implicit_ratio": torch.where(
+            positive, implicit_norm / torch.where(positive, direct_norm, 1.0), 0.0
+        ),
     }
 
 
 def total_derivative(
-    leader_loss: torch.Tensor,
-    follower_loss: torch.Tensor,
+    leader_loss: Tensor,
+    follower_loss: Tensor,
     leader_params: Params,
     follower_params: Params,
     lam: float,
     cg_iters: int,
     cg_tol: float = 1e-10,
-) -> tuple[list[torch.Tensor], dict[str, float]]:
-    """g_L for two arbitrary losses (graphs built from both parameter sets)."""
-    grad_ff = torch.autograd.grad(follower_loss, follower_params, create_graph=True)
-    grad_ff_flat = flat(grad_ff)
-    b = flat(torch.autograd.grad(leader_loss, follower_params, retain_graph=True)).detach()
+    members: int | None = None,
+) -> tuple[list[Tensor], dict[str, Any]]:
+    """g_L for two arbitrary losses (graphs built from both parameter sets).
 
-    def matvec(v: torch.Tensor) -> torch.Tensor:
+    `members=K`: every parameter has a leading member axis and each loss is the sum of
+    the members' (who share no parameters); the diagnostics are then (K,) tensors.
+    None: one problem, with float diagnostics."""
+    k = members or 1
+    grad_ff = torch.autograd.grad(follower_loss, follower_params, create_graph=True)
+    grad_ff_flat = flat(grad_ff, k)
+    b = flat(torch.autograd.grad(leader_loss, follower_params, retain_graph=True), k).detach()
+
+    def matvec(v: Tensor) -> Tensor:
         hv = torch.autograd.grad(grad_ff_flat, follower_params, v, retain_graph=True)
-        return flat(hv).detach() + lam * v
+        return flat(hv, k).detach() + lam * v
 
     cg = conjugate_gradient(matvec, b, cg_iters, cg_tol)
-    direct = flat(torch.autograd.grad(leader_loss, leader_params, retain_graph=True))
+    direct = flat(torch.autograd.grad(leader_loss, leader_params, retain_graph=True), k)
     mixed = torch.autograd.grad(
         grad_ff_flat, leader_params, cg.x, retain_graph=True, allow_unused=True
     )
     implicit = flat(
-        [torch.zeros_like(p) if m is None else m for p, m in zip(leader_params, mixed, strict=True)]
+        [torch.zeros_like(p) if m is None else m for p, m in zip(leader_params, mixed, strict=True)],
+        k,
     )
-    grads = direct - implicit
-    metrics = diagnostics(cg, float(direct.norm()), float(implicit.norm()))
-    return unflat(grads.detach(), leader_params), metrics
+    grads = (direct - implicit).detach()
+    diag = diagnostics(
+        cg, torch.linalg.vector_norm(direct, dim=1), torch.linalg.vector_norm(implicit, dim=1)
+    )
+    if members is None:
+        like = [p.unsqueeze(0) for p in leader_params]
+        return [g[0] for g in unflat(grads, like)], {n: float(v[0]) for n, v in diag.items()}
+    return unflat(grads, leader_params), diag
 
 
 @dataclass
 class ActionDerivatives:
-    """Per-sample derivatives of Q(s, a1, a2) with respect to the actions."""
+    """Per-sample derivatives of Q(s, a1, a2) with respect to the actions, per member."""
 
-    q: tuple[Tensor, Tensor]  # ∂Q/∂a_i, (B, d_i)
-    q_ff: Tensor  # [b, i, k] = ∂²Q/∂a_F,i ∂a_F,k, (B, d_F, d_F)
-    q_lf: Tensor  # [b, i, k] = ∂²Q/∂a_L,i ∂a_F,k, (B, d_L, d_F)
+    q: tuple[Tensor, Tensor]  # ∂Q/∂a_i, (K, B, d_i)
+    q_ff: Tensor  # [k, b, i, j] = ∂²Q/∂a_F,i ∂a_F,j, (K, B, d_F, d_F)
+    q_lf: Tensor  # [k, b, i, j] = ∂²Q/∂a_L,i ∂a_F,j, (K, B, d_L, d_F)
 
 
 def action_derivatives(
-    critic: Critic, state: Tensor, actions: tuple[Tensor, Tensor], leader: int
+    critic: StackedCritic, state: Tensor, actions: tuple[Tensor, Tensor], leader: int
 ) -> ActionDerivatives:
     """First derivatives of Q in both actions, second derivatives in the follower's (from
     the critic's detached parameters: no graph is built)."""
-    follower, d0 = 1 - leader, actions[0].shape[1]
-    start = state.shape[1] + (0 if follower == 0 else d0)
+    follower, d0 = 1 - leader, actions[0].shape[-1]
+    start = state.shape[-1] + (0 if follower == 0 else d0)
     q, r_ga = _critic_input_derivatives(
-        critic, state, actions, slice(start, start + actions[follower].shape[1])
+        critic, state, actions, slice(start, start + actions[follower].shape[-1])
     )
     assert r_ga is not None
-    r_ga = r_ga.permute(1, 2, 0)  # [b, i, k] = ∂²Q/∂a_i ∂a_F,k, i over both actions
+    r_ga = r_ga.permute(1, 2, 3, 0)  # [k, b, i, j] = ∂²Q/∂a_i ∂a_F,j, i over both actions
     own = (slice(0, d0), slice(d0, None))
-    return ActionDerivatives(q=q, q_ff=r_ga[:, own[follower]], q_lf=r_ga[:, own[leader]])
+    return ActionDerivatives(q=q, q_ff=r_ga[:, :, own[follower]], q_lf=r_ga[:, :, own[leader]])
 
 
 def _critic_input_derivatives(
-    critic: Critic, state: Tensor, actions: tuple[Tensor, Tensor], axes: slice | None
+    critic: StackedCritic, state: Tensor, actions: tuple[Tensor, Tensor], axes: slice | None
 ) -> tuple[tuple[Tensor, Tensor], Tensor | None]:
-    """∂Q/∂a_i of both players, (B, d_i) each, and ∂²Q/∂x_k ∂a for the critic's input axes
-    k in `axes` ([k, b, i], i over both actions; None where `axes` is None)."""
-    ds, d0 = state.shape[1], actions[0].shape[1]
+    """∂Q/∂a_i of both players, (K, B, d_i) each, and ∂²Q/∂x_a ∂a for the critic's input
+    axes a in `axes` ([a, k, b, i], i over both actions; None where `axes` is None)."""
+    ds, d0 = state.shape[-1], actions[0].shape[-1]
     x = torch.cat((state, *actions), dim=-1)
     ga, r_ga = input_derivatives(
-        linear_layers(critic.net), critic.activation, x, slice(ds, x.shape[1]), axes
+        critic.net.layers(), critic.activation, x, slice(ds, x.shape[-1]), axes
     )
-    return (ga[:, :d0], ga[:, d0:]), r_ga
+    return (ga[..., :d0], ga[..., d0:]), r_ga
+
+
+def _actor_point(actor: StackedActor, obs: Tensor) -> MLPPoint:
+    return MLPPoint(actor.net.layers(), actor.activation, obs, "tanh", actor.act_limit)
 
 
 @torch.no_grad()
 def plain_game_gradients(
-    critic: Critic,
-    actors: tuple[Actor, Actor],
+    critic: StackedCritic,
+    actors: tuple[StackedActor, StackedActor],
     state: Tensor,
     obs: tuple[Tensor, Tensor],
-    workspace: Workspace | None = None,
 ) -> tuple[list[Tensor], list[Tensor]]:
     """Both players' plain descent gradients in the MADDPG game, −∇θ0 J and ∇θ1 J: one
     backward pass of J through the critic for both actions, then one through each actor.
 
-    The passes of `critic_game_gradients` without the implicit term (MADDPG's update);
-    the gradients live in `workspace` where one is given.
-    """
-    ws = workspace if workspace is not None else Workspace()
+    The passes of `critic_game_gradients` without the implicit term (MADDPG's update)."""
     points = (_actor_point(actors[0], obs[0]), _actor_point(actors[1], obs[1]))
     q, _ = _critic_input_derivatives(critic, state, (points[0].output, points[1].output), None)
-    grads = []
-    for i, sign in enumerate((-1.0, 1.0)):
-        _, parts = ws.flat(f"plain gradient {i}", _like(points[i]))
-        points[i].backward(q[i] * (sign / state.shape[0]), out=parts)
-        grads.append(parts)
-    return grads[0], grads[1]
+    batch = state.shape[-2]
+    g0 = points[0].backward(q[0] * (-1.0 / batch))
+    g1 = points[1].backward(q[1] * (1.0 / batch))
+    return g0, g1
 
 
 def _batched_matvec(m: Tensor, v: Tensor) -> Tensor:
-    """[b, i] = Σ_k m[b, i, k] v[b, k]."""
-    if m.shape[2] == 1:
-        return m[:, :, 0] * v
-    return torch.bmm(m, v.unsqueeze(-1)).squeeze(-1)
+    """[..., i] = Σ_j m[..., i, j] v[..., j]."""
+    return (m @ v.unsqueeze(-1)).squeeze(-1)
 
 
 class UnsupportedNetworkError(ValueError):
@@ -295,24 +271,32 @@ def check_fast_path(net: nn.Module) -> None:
 
 
 def reference_game_gradients(
-    critic: Critic,
-    actors: tuple[Actor, Actor],
+    critic: nn.Module,
+    actors: tuple[nn.Module, nn.Module],
     state: Tensor,
     obs: tuple[Tensor, Tensor],
     leader: int,
     lam: float,
     cg_iters: int,
     cg_tol: float = 1e-10,
-) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, float]]:
+) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, Tensor]]:
     """`critic_game_gradients` by autograd's double backward (`total_derivative`), for
-    any differentiable actors and critic: the readable reference of the fast path."""
-    follower = 1 - leader
+    any differentiable population of actors and critic (inputs (K, B, ·), parameters
+    with a leading member axis): the readable reference of the fast path."""
+    follower, members = 1 - leader, state.shape[0]
     with torch.enable_grad():
-        j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean()
+        j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean(-1).sum()
         sign_l = -1.0 if leader == 0 else 1.0  # f_L = sign_l · J, f_F = −sign_l · J
         params = [list(a.parameters()) for a in actors]
         g_leader, diag = total_derivative(
-            sign_l * j, -sign_l * j, params[leader], params[follower], lam, cg_iters, cg_tol
+            sign_l * j,
+            -sign_l * j,
+            params[leader],
+            params[follower],
+            lam,
+            cg_iters,
+            cg_tol,
+            members=members,
         )
         g_follower = list(torch.autograd.grad(-sign_l * j, params[follower]))
     grads: list[list[Tensor]] = [[], []]
@@ -320,86 +304,63 @@ def reference_game_gradients(
     return (grads[0], grads[1]), diag
 
 
-def _actor_point(actor: Actor, obs: Tensor) -> MLPPoint:
-    return MLPPoint(linear_layers(actor.net), actor.activation, obs, "tanh", actor.act_limit)
-
-
 @torch.no_grad()
 def critic_game_gradients(
-    critic: Critic,
-    actors: tuple[Actor, Actor],
+    critic: StackedCritic,
+    actors: tuple[StackedActor, StackedActor],
     state: Tensor,
     obs: tuple[Tensor, Tensor],
     leader: int,
     lam: float,
     cg_iters: int,
     cg_tol: float = 1e-10,
-    workspace: Workspace | None = None,
-) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, float]]:
-    """Both players' descent gradients in the MADDPG game with `leader` leading.
+) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, Tensor]]:
+    """Both players' descent gradients in the MADDPG game with `leader` leading, per
+    member of a population (inputs (K, B, ·)).
 
     J = mean_b Q(s, μ1(o1), μ2(o2)); player 0 (the paper's player 1) maximizes J. The
     leader's gradient is the regularized total derivative, the follower's the plain
     gradient of its own loss. Returns ((grads of actor 0, grads of actor 1), metrics),
-    each list in `parameters()` order; they live in `workspace` where one is given.
+    each list in parameter order with the member axis first, each metric (K,).
     """
-    ws = workspace if workspace is not None else Workspace()
     follower = 1 - leader
     sign_l = -1.0 if leader == 0 else 1.0  # f_L = sign_l · J, f_F = −sign_l · J
-    batch = state.shape[0]
+    members, batch = state.shape[0], state.shape[1]
     points = (_actor_point(actors[0], obs[0]), _actor_point(actors[1], obs[1]))
     deriv = action_derivatives(critic, state, (points[0].output, points[1].output), leader)
     point_l, point_f = points[leader], points[follower]
 
     # ∇θF f_F = −sign_l ∇θF J, through the follower's actor with cotangent −sign_l q_F / B,
-    # into one flat vector; ∇θF f_L is its negative.
-    like_f = _like(point_f)
-    grad_f, grads_f = ws.flat("follower gradient", like_f)
-    point_f.backward(deriv.q[follower] * (-sign_l / batch), out=grads_f)
+    # as one row per member; ∇θF f_L is its negative.
+    grads_f = point_f.backward(deriv.q[follower] * (-sign_l / batch))
+    like_f = point_f.parameters_like()
+    grad_f = flat(grads_f, members)
 
     # (∇²θF f_F + λI) p by an R-pass through the follower's actor: the objective's
     # curvature in a_F is −sign_l Q_FF / B, its slope the cotangent above (module doc).
     # CG solves for y = −x (b = ∇θF f_F, no negated copy) and tracks u = J_F x only.
-    hessian = ParameterHessian(point_f, deriv.q_ff * (-sign_l / batch), lam, ws.like)
-    product, product_parts = ws.flat("product", like_f)
-    direction, direction_parts = ws.flat("direction", like_f)
+    hessian = ParameterHessian(point_f, deriv.q_ff * (-sign_l / batch), lam)
+    jv: list[Tensor] = []
     u = torch.zeros_like(point_f.output)
 
     def matvec(p: Tensor) -> Tensor:
-        hessian.apply(grads_f if p is grad_f else direction_parts, product_parts)
-        return product
+        product, output = hessian.apply(unflat(p, like_f))
+        jv[:] = [output]
+        return flat(product, members)
 
-    cg = conjugate_gradient(
-        matvec,
-        grad_f,
-        cg_iters,
-        cg_tol,
-        on_step=lambda alpha: u.add_(hessian.output, alpha=-alpha),
-        solution=False,
-        buffers=(ws.like("residual", grad_f), direction),
-    )
+    def on_step(alpha: Tensor) -> None:
+        u.sub_(alpha.view(-1, 1, 1) * jv[0])
+
+    cg = conjugate_gradient(matvec, grad_f, cg_iters, cg_tol, on_step, solution=False)
     # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so both parts
     # are backward passes through the leader's actor, taken together along a leading axis,
     # with cotangents q_L and Q_LF u.
     cotangents = torch.stack((deriv.q[leader], _batched_matvec(deriv.q_lf, u)))
-    parts, part_rows, grads_l = ws.rows("leader gradients", 2, _like(point_l))
-    point_l.backward(cotangents.mul_(sign_l / batch), out=part_rows)
-    direct_norm, implicit_norm = torch.linalg.vector_norm(parts, dim=1).tolist()
-    parts[0].add_(parts[1])  # into grads_l (a sum over dim 0 would zero-fill first)
-    metrics = diagnostics(cg, direct_norm, implicit_norm)
+    parts = point_l.backward(cotangents.mul_(sign_l / batch))  # (2, K, ...) each
+    norms = torch.linalg.vector_norm(
+        torch.cat([t.reshape(2, members, -1) for t in parts], dim=2), dim=2
+    )
+    grads_l = [t[0] + t[1] for t in parts]
+    metrics = diagnostics(cg, norms[0], norms[1])
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics
-
-
-def _unflat_rows(rows: Tensor, like: Params) -> list[Tensor]:
-    """Views of each row of `rows`, (R, N), shaped as `like`: (R, *shape) each."""
-    out, i = [], 0
-    for t in like:
-        n = t.numel()
-        out.append(rows[:, i : i + n].unflatten(1, t.shape))
-        i += n
-    return out
-
-
-def _like(point: MLPPoint) -> list[Tensor]:
-    return [t for w, b in point.layers for t in (w, b)]

@@ -16,9 +16,10 @@ one; `resume=None` starts afresh.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ import torch
 
 from stackarena.agents.checkpoint import load_checkpoint, save_checkpoint
 from stackarena.agents.config import MADDPGConfig, algorithm, learner_class
+from stackarena.agents.failpoints import fires
 from stackarena.agents.maddpg import MADDPG, GameSpec
 from stackarena.agents.ppo import PPO, PPOConfig, gae
 from stackarena.agents.replay import ReplayBuffer
@@ -52,10 +54,13 @@ class TrainResult:
     seconds: float
     last_checkpoint: Path | None
     final_metrics: dict[str, float]
+    error: str | None = None  # why the member failed (a population's others went on)
 
 
 def seed_everything(seed: int) -> tuple[np.random.Generator, np.random.Generator, int]:
-    """Seed torch; return the exploration and replay generators and the env's seed."""
+    """Seed torch; return the exploration and replay generators and the env's seed.
+
+    (A population's learner seeds torch again per member as it builds its networks.)"""
     torch.manual_seed(seed)
     explore, replay, env_seq = np.random.SeedSequence(seed).spawn(3)
     env_seed = int(env_seq.generate_state(1)[0])
@@ -103,7 +108,8 @@ def _write_checkpoint(
     step: int,
     config: MADDPGConfig | PPOConfig,
     arch: list[dict[str, Any]],
-    learner: Any,
+    actors: list[dict],
+    learner_state: dict[str, Any],
     resume_state: dict[str, Any],
     on_checkpoint: CheckpointCallback | None,
 ) -> Path:
@@ -117,7 +123,7 @@ def _write_checkpoint(
             "step": step,
             "config": config.to_dict(),
             "actor_arch": arch,
-            "learner": {"actors": [a.state_dict() for a in learner.actors]},
+            "learner": {"actors": actors},
         },
     )
     state_sha = save_checkpoint(
@@ -126,7 +132,7 @@ def _write_checkpoint(
             "step": step,
             "actors_file": actors_file,
             "config": config.to_dict(),
-            "learner": learner.state_dict(),
+            "learner": learner_state,
             **resume_state,
         },
     )
@@ -177,79 +183,111 @@ def _start_game(env: Any, saved: dict[str, Any] | None, env_seed: int) -> tuple[
 
 
 class ReplayCollector:
-    """MADDPG's collector: one env step a call (uniform random warm-up, then the actors
-    with Gaussian noise) into the replay buffer; a sampled batch once updates are due."""
+    """MADDPG's collector, for K members: one env step of each member's game a call
+    (uniform random warm-up, then the actors with Gaussian noise) into the members'
+    replay buffers; a sampled batch per member once updates are due. Each member draws
+    from its own generators, in the order a single run would."""
 
     def __init__(
         self,
         c: MADDPGConfig,
-        env: Any,
+        envs: Sequence[Any],
         learner: MADDPG,
         spec: GameSpec,
-        episodes: Episodes,
-        rngs: tuple[np.random.Generator, np.random.Generator, int],
+        episodes: Sequence[Episodes],
+        rngs: Sequence[tuple[np.random.Generator, np.random.Generator, int]],
     ) -> None:
-        self.c, self.env, self.learner, self.spec, self.episodes = c, env, learner, spec, episodes
-        self.explore, self.replay, self.env_seed = rngs
-        self.buffer = ReplayBuffer(c.buffer_size, spec.state_dim, spec.obs_dims, spec.act_dims)
-        self.spaces = [env.action_space(a) for a in spec.agents]
+        self.c, self.envs, self.learner, self.spec = c, list(envs), learner, spec
+        self.episodes = list(episodes)
+        self.explore = [r[0] for r in rngs]
+        self.replay = [r[1] for r in rngs]
+        self.env_seeds = [r[2] for r in rngs]
+        self.buffer = ReplayBuffer(
+            c.buffer_size, spec.state_dim, spec.obs_dims, spec.act_dims, len(self.envs)
+        )
+        self.spaces = [self.envs[0].action_space(a) for a in spec.agents]
+        self.alive = [True] * len(self.envs)  # a failed member's game goes on, at rest
         self.step = 0
 
-    def start(self, saved: dict[str, Any] | None) -> None:
+    def start(self, saved: Sequence[dict[str, Any]] | None) -> None:
         if saved is not None:
-            self.buffer.load_state_dict(saved["buffer"])
-            self.explore.bit_generator.state = saved["rng"]["explore"]
-            self.replay.bit_generator.state = saved["rng"]["replay"]
-        self.obs, self.step = _start_game(self.env, saved, self.env_seed)
-        self.state_vec = self.env.state()
+            self.buffer.load_member_states([s["buffer"] for s in saved])
+            for k, s in enumerate(saved):
+                self.explore[k].bit_generator.state = s["rng"]["explore"]
+                self.replay[k].bit_generator.state = s["rng"]["replay"]
+        games = [
+            _start_game(env, saved[k] if saved is not None else None, self.env_seeds[k])
+            for k, env in enumerate(self.envs)
+        ]
+        self.obs = [obs for obs, _ in games]
+        self.step = games[0][1]
+        self.state_vec = [env.state() for env in self.envs]
+
+    def _actions(self) -> list[list[np.ndarray]]:
+        """Each player's actions, a list over the members."""
+        c, spec = self.c, self.spec
+        members = range(len(self.envs))
+        if self.step < c.warmup_steps:
+            per_member = [
+                [self.explore[k].uniform(s.low, s.high).astype(np.float32) for s in self.spaces]
+                for k in members
+            ]
+            return [[per_member[k][i] for k in members] for i in range(2)]
+        actions = []
+        for i, agent in enumerate(spec.agents):
+            mean = self.learner.act(i, np.stack([obs[agent] for obs in self.obs]))
+            actions.append([mean[k] for k in members])
+        for k in members:  # the noise of player 0, then player 1, as a single run draws it
+            for i in range(2):
+                a = actions[i][k]
+                a = a + c.noise * spec.act_limits[i] * self.explore[k].standard_normal(a.shape)
+                a = np.clip(a, self.spaces[i].low, self.spaces[i].high).astype(np.float32)
+                actions[i][k] = a if self.alive[k] else np.zeros_like(a)
+        return actions
 
     def collect(self) -> dict[str, torch.Tensor] | None:
-        c, spec, env, (a0, a1) = self.c, self.spec, self.env, self.spec.agents
-        if self.step < c.warmup_steps:
-            actions = [self.explore.uniform(s.low, s.high).astype(np.float32) for s in self.spaces]
-        else:
-            actions = []
-            for i, agent in enumerate(spec.agents):
-                a = self.learner.act(i, self.obs[agent])
-                a = a + c.noise * spec.act_limits[i] * self.explore.standard_normal(a.shape)
-                actions.append(
-                    np.clip(a, self.spaces[i].low, self.spaces[i].high).astype(np.float32)
-                )
-        next_obs, rewards, terms, truncs, _ = env.step({a0: actions[0], a1: actions[1]})
-        next_state = env.state()
-        reward, terminated, truncated = rewards[a0], terms[a0], truncs[a0]
-        self.buffer.add(
-            state=self.state_vec,
-            obs0=self.obs[a0],
-            obs1=self.obs[a1],
-            act0=actions[0],
-            act1=actions[1],
-            reward=reward,
-            next_state=next_state,
-            next_obs0=next_obs[a0],
-            next_obs1=next_obs[a1],
-            done=float(terminated),
-        )
+        c, (a0, a1) = self.c, self.spec.agents
+        actions = self._actions()
+        rows: dict[str, list] = {key: [] for key in self.buffer.arrays}
+        for k, env in enumerate(self.envs):
+            next_obs, rewards, terms, truncs, _ = env.step({a0: actions[0][k], a1: actions[1][k]})
+            next_state = env.state()
+            reward, terminated, truncated = rewards[a0], terms[a0], truncs[a0]
+            for key, value in (
+                ("state", self.state_vec[k]),
+                ("obs0", self.obs[k][a0]),
+                ("obs1", self.obs[k][a1]),
+                ("act0", actions[0][k]),
+                ("act1", actions[1][k]),
+                ("reward", reward),
+                ("next_state", next_state),
+                ("next_obs0", next_obs[a0]),
+                ("next_obs1", next_obs[a1]),
+                ("done", float(terminated)),
+            ):
+                rows[key].append(value)
+            self.episodes[k].step(reward)
+            self.obs[k], self.state_vec[k] = next_obs, next_state
+            if terminated or truncated:
+                self.episodes[k].end(self.step + 1)
+                self.obs[k], _ = env.reset()
+                self.state_vec[k] = env.state()
+        self.buffer.add(**{key: np.asarray(values) for key, values in rows.items()})
         self.step += 1
-        self.episodes.step(reward)
-        self.obs, self.state_vec = next_obs, next_state
-        if terminated or truncated:
-            self.episodes.end(self.step)
-            self.obs, _ = env.reset()
-            self.state_vec = env.state()
         if self.step >= c.update_after and self.buffer.size >= c.batch_size:
             return self.buffer.sample(c.batch_size, self.replay, self.learner.device)
         return None
 
-    def state(self) -> dict[str, Any]:
+    def state(self, k: int) -> dict[str, Any]:
+        """Member k's part of a resumable state."""
         return {
-            "buffer": self.buffer.state_dict(),
+            "buffer": self.buffer.member_state(k),
             "rng": {
-                "explore": self.explore.bit_generator.state,
-                "replay": self.replay.bit_generator.state,
+                "explore": self.explore[k].bit_generator.state,
+                "replay": self.replay[k].bit_generator.state,
                 "torch": torch.get_rng_state(),
             },
-            "env": self.env.snapshot(),
+            "env": self.envs[k].snapshot(),
         }
 
 
@@ -272,10 +310,11 @@ class RolloutCollector:
         self.spaces = [env.action_space(a) for a in spec.agents]
         self.step = 0
 
-    def start(self, saved: dict[str, Any] | None) -> None:
-        if saved is not None:
-            self.sampler.set_state(saved["rng"]["sampler"])
-        self.obs, self.step = _start_game(self.env, saved, self.env_seed)
+    def start(self, saved: Sequence[dict[str, Any]] | None) -> None:
+        one = saved[0] if saved is not None else None
+        if one is not None:
+            self.sampler.set_state(one["rng"]["sampler"])
+        self.obs, self.step = _start_game(self.env, one, self.env_seed)
 
     def collect(self) -> list[dict[str, torch.Tensor]]:
         c, spec, env, learner = self.c, self.spec, self.env, self.learner
@@ -332,7 +371,7 @@ class RolloutCollector:
             )
         return batches
 
-    def state(self) -> dict[str, Any]:
+    def state(self, k: int = 0) -> dict[str, Any]:
         return {
             "rng": {"sampler": self.sampler.get_state(), "torch": torch.get_rng_state()},
             "env": self.env.snapshot(),
@@ -374,22 +413,11 @@ class MetricLog:
 
 
 class Checkpointer:
-    """When to checkpoint (every `every` env steps, after `seconds` of wall time, and at
-    the end) and the files of a checkpoint (`_write_checkpoint`)."""
+    """When to checkpoint: every `every` env steps, after `seconds` of wall time, and at
+    the end (one decision for all the members of a population: they save together)."""
 
-    def __init__(
-        self,
-        run_dir: Path | None,
-        every: int,
-        seconds: float | None,
-        on_checkpoint: CheckpointCallback | None,
-    ) -> None:
-        self.run_dir, self.every, self.seconds, self.on_checkpoint = (
-            run_dir,
-            every,
-            seconds,
-            on_checkpoint,
-        )
+    def __init__(self, every: int, seconds: float | None) -> None:
+        self.every, self.seconds = every, seconds
         self.last_save = time.perf_counter()
         self.next = 0
 
@@ -397,27 +425,26 @@ class Checkpointer:
         self.next = (step // self.every + 1) * self.every if self.every else 0
 
     def due(self, step: int, end: int) -> bool:
-        if self.run_dir is None:
-            return False
         late = self.seconds is not None and time.perf_counter() - self.last_save >= self.seconds
         return step >= end or (bool(self.every) and step >= self.next) or late
 
-    def save(
-        self,
-        step: int,
-        config: Any,
-        arch: list[dict[str, Any]],
-        learner: Any,
-        state: dict[str, Any],
-    ) -> Path:
-        assert self.run_dir is not None
-        path = _write_checkpoint(
-            self.run_dir, step, config, arch, learner, state, self.on_checkpoint
-        )
+    def saved(self, step: int) -> None:
         while self.every and self.next <= step:
             self.next += self.every
         self.last_save = time.perf_counter()
-        return path
+
+
+@dataclass
+class Member:
+    """One run of a population: its config, its game, where its files go, and who hears
+    of its metrics and checkpoints (`train`'s arguments, per run)."""
+
+    config: MADDPGConfig | PPOConfig
+    env: Any
+    run_dir: Path | None = None
+    on_metrics: MetricsCallback | None = None
+    on_checkpoint: CheckpointCallback | None = None
+    resume_sha256: str | None = None  # the expected hash of the state resumed from
 
 
 def train(
@@ -433,63 +460,157 @@ def train(
     checkpoint_seconds: float | None = None,
 ) -> TrainResult:
     """Train both players of `env` (a two-player ParallelEnv) for `config.steps` steps:
-    one loop for every algorithm — its collector (a replay buffer or rollouts) gives
-    batches, its learner updates on them, the checkpointer saves what resumes the run.
+    a population of one (`train_population`)."""
+    member = Member(
+        config,
+        env,
+        Path(run_dir) if run_dir is not None else None,
+        on_metrics,
+        on_checkpoint,
+        resume_sha256,
+    )
+    result = train_population(
+        [member], resume=resume, init_root=init_root, checkpoint_seconds=checkpoint_seconds
+    )[0]
+    if result.error is not None:
+        raise FloatingPointError(result.error)
+    return result
 
-    A fresh MADDPG run with `config.init` starts both actors from that stored file
-    (a path under `init_root`, the run root). `resume_sha256` is the state file's
-    expected hash (a mismatch raises CorruptCheckpointError). `checkpoint_seconds` also
-    checkpoints whenever that much wall time has passed since the last checkpoint; a run
-    resumed from any checkpoint continues with the same numbers, so this changes which
-    steps are checkpointed, never the results."""
-    c = config
-    spec = GameSpec.from_env(env)
-    emit = on_metrics or (lambda step, metrics: None)
-    episodes = Episodes(emit)
-    rngs = seed_everything(c.seed)  # torch's seed, then the networks, as every learner
-    collector: ReplayCollector | RolloutCollector
-    learner: Any  # MADDPG or PPO: update(batch) -> metrics, state_dict, actors
+
+def _common_resume(members: Sequence[Member], resume: int | str | None) -> int | None:
+    """The step all members resume from (None: a fresh start): `resume`, or with
+    "latest" the newest state every member has."""
+    if resume is None or any(m.run_dir is None for m in members):
+        return None
+    if resume != "latest":
+        return int(resume)
+    steps = [
+        {int(p.stem.split("-")[1]) for p in state_files(m.run_dir)}  # type: ignore[arg-type]
+        for m in members
+    ]
+    common = set.intersection(*steps)
+    if not common and any(steps):
+        raise ValueError("the members of a population have no resumable step in common")
+    return max(common) if common else None
+
+
+def train_population(
+    members: Sequence[Member],
+    *,
+    resume: int | str | None = "latest",
+    init_root: Path | None = None,
+    checkpoint_seconds: float | None = None,
+) -> list[TrainResult]:
+    """Train K runs of one setting (configs equal but for seed and init) as one
+    population, for `config.steps` steps each: one loop for every algorithm — its
+    collector (replay buffers or rollouts) gives each member's batch, its learner
+    updates all members at once, and each member's files are written as a single
+    run's.
+
+    A fresh MADDPG member with `config.init` starts both actors from that stored file
+    (a path under `init_root`, the run root). A member's `resume_sha256` is its state
+    file's expected hash (a mismatch raises CorruptCheckpointError). All members
+    resume from the same step (`resume`: a step, "latest" or None). `checkpoint_seconds`
+    also checkpoints whenever that much wall time has passed since the last checkpoint;
+    a run resumed from any checkpoint continues with the same numbers, so this changes
+    which steps are checkpointed, never the results.
+
+    A member whose update gives a non-finite loss is failed (its result's `error`) and
+    stops reporting; the others go on: the members share no parameter."""
+    configs = [m.config for m in members]
+    c = configs[0]
+    spec = GameSpec.from_env(members[0].env)
+    failed: dict[int, str] = {}
+
+    def emitter(k: int) -> MetricsCallback:
+        emit = members[k].on_metrics or (lambda step, metrics: None)
+        return lambda step, metrics: None if k in failed else emit(step, metrics)
+
+    episodes = [Episodes(emitter(k)) for k in range(len(members))]
+    rngs = [seed_everything(m.seed) for m in configs]
     entry = algorithm(c.algo)  # the registry says which learner and which collector
-    learner = learner_class(c.algo).for_game(c, spec)
+    learner: Any = learner_class(c.algo).for_game(configs, spec)  # seeds torch per member
+    collector: ReplayCollector | RolloutCollector
     if entry.on_policy:
-        assert isinstance(c, PPOConfig)
+        assert isinstance(c, PPOConfig) and len(members) == 1
         sampler = torch.Generator().manual_seed(c.seed)
-        collector = RolloutCollector(c, env, learner, spec, episodes, rngs[2], sampler)
-        log = MetricLog(None, emit)
+        collector = RolloutCollector(c, members[0].env, learner, spec, episodes[0], rngs[0][2],
+                                     sampler)
+        logs = [MetricLog(None, emitter(0))]
     else:
         assert isinstance(c, MADDPGConfig)
-        if c.init and init_root is not None:
-            saved_init = load_checkpoint(init_root / c.init, c.init_sha256)
-            learner.load_actors(saved_init["learner"]["actors"])
-        collector = ReplayCollector(c, env, learner, spec, episodes, rngs)
-        log = MetricLog(c.log_every, emit)
-    run_dir = Path(run_dir) if run_dir is not None else None
-    checkpointer = Checkpointer(run_dir, c.checkpoint_every, checkpoint_seconds, on_checkpoint)
-    last_checkpoint: Path | None = None
-    state_path = _state_to_resume(run_dir, resume)
-    saved = load_checkpoint(state_path, resume_sha256) if state_path is not None else None
-    if saved is not None:
-        learner.load_state_dict(saved["learner"])
-        episodes.load(saved)
-        log.load(saved)
-        last_checkpoint = run_dir / saved["actors_file"] if run_dir else None
+        for k, member in enumerate(configs):
+            if member.init and init_root is not None:
+                saved_init = load_checkpoint(init_root / member.init, member.init_sha256)
+                learner.load_actors(k, saved_init["learner"]["actors"])
+        collector = ReplayCollector(c, [m.env for m in members], learner, spec, episodes, rngs)
+        logs = [MetricLog(c.log_every, emitter(k)) for k in range(len(members))]
+    checkpointer = Checkpointer(c.checkpoint_every, checkpoint_seconds)
+    last_checkpoint: list[Path | None] = [None] * len(members)
+    step_from = _common_resume(members, resume)
+    saved = None
+    if step_from is not None:
+        saved = []
+        for k, m in enumerate(members):
+            path = _state_to_resume(m.run_dir, step_from)
+            assert path is not None and m.run_dir is not None
+            saved.append(load_checkpoint(path, m.resume_sha256))
+            last_checkpoint[k] = m.run_dir / saved[k]["actors_file"]
+        learner.load_member_states([s["learner"] for s in saved])
+        for k, s in enumerate(saved):
+            episodes[k].load(s)
+            logs[k].load(s)
     collector.start(saved)
     checkpointer.start(collector.step)
     arch = actor_arch(c, spec)
+    saving = all(m.run_dir is not None for m in members)
     start, start_step = time.perf_counter(), collector.step
     while collector.step < c.steps:
         batch = collector.collect()
         if batch is not None:
-            log.add(learner.update(batch))
+            if fires("train:nan"):  # fault injection (tests): the last member diverges
+                learner.corrupt_member(len(members) - 1)
+            for k, metrics in enumerate(learner.update(batch)):
+                if k not in failed:
+                    logs[k].add(metrics)
+                    if not all(math.isfinite(v) for v in metrics.values()):
+                        bad = sorted(n for n, v in metrics.items() if not math.isfinite(v))
+                        failed[k] = (
+                            f"diverged at env step {collector.step}: non-finite "
+                            f"{', '.join(bad)}"
+                        )
+                        if isinstance(collector, ReplayCollector):
+                            collector.alive[k] = False
         step = collector.step
         rate = (step - start_step) / max(time.perf_counter() - start, 1e-9)
-        log.flush(step, step == c.steps, rate)
-        if checkpointer.due(step, c.steps):
-            state = {**episodes.state(), **collector.state(), **log.state()}
-            last_checkpoint = checkpointer.save(step, c, arch, learner, state)
-    final = dict(log.final)
-    if episodes.last_score is not None:
-        final["episode/score"] = episodes.last_score
-    return TrainResult(
-        collector.step, episodes.count, time.perf_counter() - start, last_checkpoint, final
-    )
+        for k, log in enumerate(logs):
+            if k not in failed:
+                log.flush(step, step == c.steps, rate)
+        if saving and checkpointer.due(step, c.steps):
+            for k, m in enumerate(members):
+                if k in failed:
+                    continue
+                assert m.run_dir is not None
+                state = {**episodes[k].state(), **collector.state(k), **logs[k].state()}
+                last_checkpoint[k] = _write_checkpoint(
+                    m.run_dir,
+                    step,
+                    configs[k],
+                    arch,
+                    learner.member_actors(k),
+                    learner.member_state(k),
+                    state,
+                    m.on_checkpoint,
+                )
+            checkpointer.saved(step)
+    seconds = time.perf_counter() - start
+    results = []
+    for k, ep in enumerate(episodes):
+        final = dict(logs[k].final)
+        if ep.last_score is not None:
+            final["episode/score"] = ep.last_score
+        results.append(
+            TrainResult(collector.step, ep.count, seconds, last_checkpoint[k], final,
+                        failed.get(k))
+        )
+    return results

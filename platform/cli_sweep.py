@@ -205,6 +205,14 @@ def sweep(
     ] = 5.0,
     gpus_per_task: GpusOption = None,
     task_resource: TaskResourceOption = None,
+    pack: Annotated[
+        int | None,
+        typer.Option(
+            help="Runs of one setting trained together in one task, as one population "
+            "(stacked networks, batched updates; each run keeps its own files and rows). "
+            "Default: enough to keep every worker busy, at most 8; PPO trains one run a task."
+        ),
+    ] = None,
 ) -> None:
     """Train seeded agent pairs for MADDPG and each ST-MADDPG leader × λ on Ray.
 
@@ -213,6 +221,8 @@ def sweep(
     is mirrored to TensorBoard: tensorboard --logdir ROOT/tensorboard.
 
     Example: platform sweep cartpoles --seeds 2 --steps 2000 --no-ray --name quick
+
+    Example: platform sweep cartpoles --seeds 8 --pack 8 --algo st-maddpg --leader 0 --lambda 1 --steps 2000 --name packed
     """
     from stackarena.platform.cli import UsageError
     from stackarena.platform.sweep import SweepRequest, run_sweep
@@ -234,6 +244,8 @@ def sweep(
             raise GridError(f"--steps must be ≥ 1, got {steps}")
         if workers < 1:
             raise GridError(f"--workers must be ≥ 1, got {workers}")
+        if pack is not None and pack < 1:
+            raise GridError(f"--pack must be ≥ 1, got {pack}")
         if not checkpoint_minutes >= 0 or checkpoint_minutes == float("inf"):
             raise GridError(f"--checkpoint-minutes must be ≥ 0, got {checkpoint_minutes}")
         check_device(device, None if no_ray else address)
@@ -280,6 +292,7 @@ def sweep(
         command,
         checkpoint_seconds=checkpoint_minutes * 60 if checkpoint_minutes > 0 else None,
         placement=placement,
+        pack=pack,
     )
     typer.echo(
         f"sweep {sweep_name}: {len(specs)} runs ({len(grid.settings())} settings × "

@@ -9,7 +9,7 @@ from typing import Any
 
 import ray
 
-from stackarena.platform.sweep import execute_run
+from stackarena.platform.sweep import execute_pack
 
 
 @ray.remote(num_cpus=0)
@@ -45,11 +45,13 @@ def make_board() -> Any:
 
 
 @ray.remote(num_cpus=1, max_retries=0)
-def train_task(job: dict[str, Any], board: Any) -> dict:
+def train_task(jobs: list[dict[str, Any]], board: Any) -> list[dict]:
+    """Train a pack of runs of one setting as one population (`execute_pack`)."""
+
     def report(kind: str, record: dict[str, Any]) -> int | None:
         ref = board.report.remote(kind, record)
         if kind == "checkpoint":  # raises once the driver is gone: the run stops
             return ray.get(ref)
         return None
 
-    return execute_run(job, report)
+    return execute_pack(jobs, report)

@@ -9,6 +9,7 @@ disagree about what was done.
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 import traceback
@@ -40,6 +41,7 @@ class SweepRequest:
     device: str = "cpu"
     command: str = ""
     checkpoint_seconds: float | None = 300.0  # also checkpoint after this much wall time
+    pack: int | None = None  # runs of one setting per task (a population); None: automatic
     placement: Placement = field(default_factory=Placement)  # what each task asks Ray for
 
 
@@ -62,31 +64,79 @@ Report = Callable[[str, dict[str, Any]], "int | None"]
 
 
 def execute_run(job: dict[str, Any], report: Report) -> dict:
-    """Train one run (on a worker or in-process); send records through `report`.
+    """Train one run (a pack of one; see `execute_pack`); raise where it failed."""
+    (result,) = execute_pack([job], report)
+    if "error" in result:
+        raise FloatingPointError(result["error"])
+    return result
 
-    The run trains in a scratch folder of its own node: nothing here reads or writes the
-    driver's root. The state to resume from and the actors to start from come in the
-    job as bytes; each checkpoint's files go back as bytes in its record, and the driver
-    writes them under the root. A checkpoint report returns the last checkpoint step the
-    store has confirmed: the run keeps every state from that step on.
+
+def execute_pack(jobs: list[dict[str, Any]], report: Report) -> list[dict]:
+    """Train the runs of one setting together as a population (on a worker or
+    in-process); send each run's records through `report`, under its own key.
+
+    The runs train in a scratch folder of their node: nothing here reads or writes the
+    driver's root. The state each resumes from (all from the same step) and the actors
+    it starts from come in its job as bytes; each checkpoint's files go back as bytes
+    in its record, and the driver writes them under the root. A checkpoint report
+    returns the last checkpoint step the store has confirmed: the run keeps every state
+    from that step on. Returns one result per job: its steps and seconds, or the
+    `error` that failed it alone (a diverged member; the others went on).
     """
     import tempfile
 
     import torch
 
     from stackarena.agents.config import config_from_dict
-    from stackarena.agents.train import train
+    from stackarena.agents.train import Member, train_population
     from stackarena.envs import make
 
     torch.set_num_threads(1)
-    config = config_from_dict(job["config"])
-    env = make(job["env_id"], **config.env_options)
+    resume_steps = {job["resume_step"] for job in jobs}
+    if len(resume_steps) != 1:
+        raise ValueError("the runs of a pack resume from one step")
+    resume_step = resume_steps.pop()
+    scratch = Path(tempfile.mkdtemp(prefix="stackarena-run-"))
+    members = []
+    try:
+        for job in jobs:
+            config = config_from_dict(job["config"])
+            run_dir = scratch / "runs" / job["key"][:16]
+            run_dir.mkdir(parents=True)
+            if resume_step is not None:
+                (run_dir / f"state-{resume_step:09d}.pt").write_bytes(job["resume_bytes"])
+            if job.get("init_bytes") is not None:
+                (scratch / config.init).parent.mkdir(parents=True, exist_ok=True)
+                (scratch / config.init).write_bytes(job["init_bytes"])
+            env = make(job["env_id"], **config.env_options)
+            on_metrics, on_checkpoint = _reporters(job, env, run_dir, resume_step, report)
+            members.append(
+                Member(config, env, run_dir, on_metrics, on_checkpoint, job.get("resume_sha256"))
+            )
+        results = train_population(
+            members,
+            resume=resume_step,
+            init_root=scratch,
+            checkpoint_seconds=jobs[0].get("checkpoint_seconds"),
+        )
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return [
+        {"key": job["key"], "steps": r.steps, "seconds": r.seconds}
+        if r.error is None
+        else {"key": job["key"], "error": r.error}
+        for job, r in zip(jobs, results, strict=True)
+    ]
+
+
+def _reporters(
+    job: dict[str, Any], env: Any, run_dir: Path, resume_step: int | None, report: Report
+) -> tuple[Callable[[int, dict[str, float]], None], Callable[[int, Path, str, str], int]]:
+    """A run's metric and checkpoint callbacks: metrics wait for the next checkpoint's
+    record (progress goes now and then); a checkpoint sends its files as bytes."""
     pending: list[tuple[int, str, float]] = []
     last_progress = [0.0]
     last_checkpoint = [time.perf_counter()]  # wall time is stored per checkpoint
-    scratch = Path(tempfile.mkdtemp(prefix="stackarena-run-"))
-    run_dir = scratch / "run"
-    run_dir.mkdir()
     stored_dir = Path(job["run_dir"])  # where the driver keeps the files, under its root
 
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
@@ -114,31 +164,11 @@ def execute_run(job: dict[str, Any], report: Report) -> dict:
         last_checkpoint[0] = time.perf_counter()
         pending.clear()
         confirmed = report("checkpoint", record)
-        return (job["resume_step"] or 0) if confirmed is None else confirmed
+        return (resume_step or 0) if confirmed is None else confirmed
 
-    try:
-        if job["resume_step"] is not None:
-            (run_dir / f"state-{job['resume_step']:09d}.pt").write_bytes(job["resume_bytes"])
-        if job.get("init_bytes") is not None:
-            (scratch / config.init).parent.mkdir(parents=True, exist_ok=True)
-            (scratch / config.init).write_bytes(job["init_bytes"])
-        result = train(
-            config,
-            env,
-            run_dir=run_dir,
-            on_metrics=on_metrics,
-            on_checkpoint=on_checkpoint,
-            resume=job["resume_step"],
-            init_root=scratch,
-            resume_sha256=job.get("resume_sha256"),
-            checkpoint_seconds=job.get("checkpoint_seconds"),
-        )
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-    return {"key": job["key"], "steps": result.steps, "seconds": result.seconds}
+    return on_metrics, on_checkpoint
 
 
-# Driver side ------------------------------------------------------------------------
 def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]) -> Sweep:
     """The sweep row with its runs; refuse a name reused with another grid."""
     from importlib.metadata import version
@@ -355,6 +385,31 @@ class Driver:
             "env_id": run.sweep.env_id,
         }
 
+    def rewind(self, job: dict[str, Any], step: int | None, root: Path) -> dict[str, Any] | None:
+        """A started run's job moved back to its checkpoint at `step` (None: the start),
+        dropping the checkpoints and metrics it stored after; None where that state file
+        is gone."""
+        run_dir = root / job["run_dir"]
+        if step is not None and not (run_dir / f"state-{step:09d}.pt").is_file():
+            return None
+        cutoff = -1 if step is None else step
+        with Session(self.engine) as session, session.begin():
+            run_id = self.run_ids[job["key"]]
+            kept = session.scalar(
+                select(Checkpoint).where(Checkpoint.run_id == run_id, Checkpoint.step == step)
+            )
+            if step is not None and kept is None:
+                return None
+            session.execute(
+                delete(Checkpoint).where(Checkpoint.run_id == run_id, Checkpoint.step > cutoff)
+            )
+            session.execute(delete(Metric).where(Metric.run_id == run_id, Metric.step > cutoff))
+            session.get_one(Run, run_id).steps_done = max(cutoff, 0)
+            job["resume_step"] = step
+            job["resume_sha256"] = kept.state_sha256 if kept is not None else None
+        attach_files(job, root, run_dir)
+        return job
+
     def finish(self, key: str, result: dict | None, error: str | None) -> None:
         with Session(self.engine) as session, session.begin():
             run = session.get_one(Run, self.run_ids[key])
@@ -456,19 +511,37 @@ def _drive_sweep(
         attach_files(job, request.root, run_dir)
         return job
 
+    def jobs_of(pack: list[int]) -> list[list[dict[str, Any]]]:
+        """A pack's jobs, all resuming from one step: runs that stored a later checkpoint
+        than the others (a driver killed between their commits) go back to the pack's
+        earliest, so that the pack trains on with the numbers of an uninterrupted one;
+        where a state for that is gone, the pack splits by step."""
+        jobs = [job for job in map(job_of, pack) if job is not None]
+        steps = [job["resume_step"] for job in jobs]
+        if len(set(steps)) > 1:
+            earliest = None if None in steps else min(s for s in steps if s is not None)
+            for i, job in enumerate(jobs):
+                if job["resume_step"] != earliest:
+                    jobs[i] = driver.rewind(job, earliest, request.root) or job
+        by_step: dict[int | None, list[dict[str, Any]]] = {}
+        for job in jobs:
+            by_step.setdefault(job["resume_step"], []).append(job)
+        return list(by_step.values())
+
+    packs = plan_packs(engine, ids, request.pack, request.workers)
     if use_ray:
-        _run_on_ray(ids, job_of, driver, request, failures)
+        _run_on_ray(packs, jobs_of, driver, request, failures)
     else:
-        for run_id in ids:
-            job = job_of(run_id)
-            if job is None:
-                continue
-            try:
-                result = execute_run(job, driver.handle)
-                driver.finish(job["key"], result, None)
-            except Exception as error:
-                failures[job["key"]] = _one_line(error)
-                driver.finish(job["key"], None, traceback.format_exc())
+        for pack in packs:
+            for jobs in jobs_of(pack):
+                try:
+                    results = execute_pack(jobs, driver.handle)
+                except Exception as error:
+                    for job in jobs:
+                        failures[job["key"]] = _one_line(error)
+                        driver.finish(job["key"], None, traceback.format_exc())
+                    continue
+                _finish_pack(driver, results, failures)
     progress.end()
     mirror.close()
     failpoint("sweep:end")
@@ -487,9 +560,41 @@ def _one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text[0] if text else ''}"
 
 
+def plan_packs(engine: Engine, ids: list[int], pack: int | None, workers: int) -> list[list[int]]:
+    """The runs to train, in packs of up to `pack` runs of one setting (a population
+    each). None packs automatically: as many runs as keep every worker busy, at most
+    AUTO_PACK; on-policy algorithms (PPO) train one run per pack."""
+    from stackarena.agents.config import algorithm, population_key
+
+    with Session(engine) as session:
+        configs = {r.id: r.config for r in session.scalars(select(Run).where(Run.id.in_(ids)))}
+    size = pack if pack is not None else min(AUTO_PACK, max(1, -(-len(ids) // workers)))
+    groups: dict[str, list[int]] = {}
+    for run_id in ids:
+        config = configs[run_id]
+        alone = algorithm(config.get("algo", "maddpg")).on_policy
+        group = f"run {run_id}" if alone else json.dumps(population_key(config), sort_keys=True)
+        groups.setdefault(group, []).append(run_id)
+    return [
+        members[i : i + size] for members in groups.values() for i in range(0, len(members), size)
+    ]
+
+
+AUTO_PACK = 8
+
+
+def _finish_pack(driver: Driver, results: list[dict], failures: dict[str, str]) -> None:
+    for result in results:
+        if "error" in result:
+            failures[result["key"]] = result["error"]
+            driver.finish(result["key"], None, result["error"])
+        else:
+            driver.finish(result["key"], result, None)
+
+
 def _run_on_ray(
-    ids: list[int],
-    job_of: Callable[[int], dict[str, Any] | None],
+    packs: list[list[int]],
+    jobs_of: Callable[[list[int]], list[list[dict[str, Any]]]],
     driver: Driver,
     request: SweepRequest,
     failures: dict,
@@ -498,32 +603,34 @@ def _run_on_ray(
 
     from stackarena.platform.ray_workers import make_board, train_task
 
-    if not ids:
+    if not packs:
         return
     task = train_task.options(**request.placement.options())
     with ray_session(request.address, request.workers, check=True):
         board = make_board()
-        waiting = list(ids)
-        running: dict[Any, dict] = {}
+        waiting = list(packs)
+        running: dict[Any, list[dict]] = {}
         while waiting or running:
             while waiting and len(running) < request.workers:
-                job = job_of(waiting.pop(0))
-                if job is not None:
-                    running[task.remote(job, board)] = job
+                for jobs in jobs_of(waiting.pop(0)):
+                    running[task.remote(jobs, board)] = jobs
             ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
             drain(board, driver)
             for ref in ready:
-                job = running.pop(ref)
+                jobs = running.pop(ref)
                 try:
-                    result = ray.get(ref)
+                    results = ray.get(ref)
                 except Exception as error:  # the task raised, or its worker died
                     cause = getattr(error, "cause", None) or error
-                    failures[job["key"]] = _one_line(cause)
                     drain(board, driver)
-                    driver.finish(job["key"], None, "".join(traceback.format_exception(cause)))
+                    for job in jobs:
+                        failures[job["key"]] = _one_line(cause)
+                        driver.finish(
+                            job["key"], None, "".join(traceback.format_exception(cause))
+                        )
                     continue
                 drain(board, driver)
-                driver.finish(job["key"], result, None)
+                _finish_pack(driver, results, failures)
 
 
 def drain(board: Any, driver: Driver) -> None:

@@ -8,17 +8,44 @@ import pytest
 import torch
 from torch.func import functional_call, grad, hessian, jacrev
 
-from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian, linear_layers
-from stackarena.agents.networks import Actor, Critic
+from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian
+from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
 from stackarena.agents.stackelberg import (
-    Workspace,
     conjugate_gradient,
-    critic_game_gradients,
     flat,
     plain_game_gradients,
     total_derivative,
-    unflat,
 )
+from stackarena.agents.stackelberg import critic_game_gradients as population_gradients
+
+
+def vector(tensors) -> torch.Tensor:
+    """One network's parameters or gradients as one vector."""
+    return torch.cat([t.reshape(-1) for t in tensors])
+
+
+def one(critic, actors, state, obs):
+    """A single game as a population of one: stacked networks, a member axis in front."""
+    return (
+        StackedCritic([critic]),
+        (StackedActor([actors[0]]), StackedActor([actors[1]])),
+        state.unsqueeze(0),
+        (obs[0].unsqueeze(0), obs[1].unsqueeze(0)),
+    )
+
+
+def critic_game_gradients(critic, actors, state, obs, *args, **kwargs):
+    """The fast path on one game: member 0's gradients and float diagnostics."""
+    grads, diag = population_gradients(*one(critic, actors, state, obs), *args, **kwargs)
+    return (
+        tuple([g[0] for g in player] for player in grads),
+        {name: float(value[0]) for name, value in diag.items()},
+    )
+
+
+def layers_of(actor):
+    """An Actor's (W, b) per layer with a member axis of one."""
+    return StackedActor([actor]).net.layers()
 
 
 @pytest.fixture(autouse=True)
@@ -87,11 +114,39 @@ def test_conjugate_gradient_solves_and_stops_on_negative_curvature() -> None:
     m = torch.randn(6, 6, generator=g)
     spd = m @ m.T + torch.eye(6)
     b = torch.randn(6, generator=g)
-    result = conjugate_gradient(lambda v: spd @ v, b, iters=20)
-    torch.testing.assert_close(result.x, torch.linalg.solve(spd, b))
-    assert result.min_curvature > 0
-    indefinite = conjugate_gradient(lambda v: -v, b, iters=5)
-    assert indefinite.iterations == 0 and indefinite.min_curvature < 0
+    result = conjugate_gradient(lambda v: v @ spd, b.unsqueeze(0), iters=20)
+    torch.testing.assert_close(result.x[0], torch.linalg.solve(spd, b))
+    assert result.min_curvature[0] > 0
+    indefinite = conjugate_gradient(lambda v: -v, b.unsqueeze(0), iters=5)
+    assert indefinite.iterations[0] == 0 and indefinite.min_curvature[0] < 0
+
+
+def test_conjugate_gradient_runs_each_member_as_alone() -> None:
+    """Members that converge, stop on negative curvature, run out of iterations or have
+    b = 0, solved together: each member's x and diagnostics are those of its own solve."""
+    g = torch.Generator().manual_seed(1)
+    n = 6
+    blocks = []
+    for kind in ["spd", "indefinite", "ill", "spd"]:
+        m = torch.randn(n, n, generator=g)
+        if kind == "spd":
+            blocks.append(m @ m.T + torch.eye(n))
+        elif kind == "ill":
+            blocks.append(m @ m.T + 1e-3 * torch.eye(n))
+        else:
+            blocks.append(m + m.T)
+    a = torch.stack(blocks)
+    b = torch.randn(4, n, generator=g)
+    b[3] = 0.0
+    together = conjugate_gradient(lambda v: (a @ v.unsqueeze(-1)).squeeze(-1), b, 4, 1e-8)
+    for k in range(4):
+        alone = conjugate_gradient(lambda v: v @ a[k], b[k : k + 1], 4, 1e-8)  # noqa: B023
+        torch.testing.assert_close(together.x[k], alone.x[0], rtol=0, atol=1e-12)
+        for field in ("iterations", "residual", "min_curvature"):
+            assert float(getattr(together, field)[k]) == pytest.approx(
+                float(getattr(alone, field)[0]), rel=1e-10, abs=1e-14
+            )
+    assert together.residual[3] == 0 and together.iterations[3] == 0
 
 
 # Tiny networks: the fast path against materialized Hessians and an explicit solve -----
@@ -132,8 +187,8 @@ def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float
         a1 = functional_call(actors[1], th[1], (obs[1],))
         return critic(state, a0, a1).mean()
 
-    th_l = flat(list(params[leader].values()))
-    th_f = flat(list(params[follower].values()))
+    th_l = vector(list(params[leader].values()))
+    th_f = vector(list(params[follower].values()))
     sign_l = -1.0 if leader == 0 else 1.0
     f_l = lambda tl, tf: sign_l * j_of(tl, tf)  # noqa: E731
     f_f = lambda tl, tf: -sign_l * j_of(tl, tf)  # noqa: E731
@@ -153,7 +208,7 @@ def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float) -> No
         critic, actors, state, obs, leader=leader, lam=lam, cg_iters=200, cg_tol=1e-14
     )
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, lam)
-    got_l, got_f = flat(grads[leader]), flat(grads[1 - leader])
+    got_l, got_f = vector(grads[leader]), vector(grads[1 - leader])
     assert diag["cg_nonpositive"] == 0.0
     torch.testing.assert_close(got_l, expected_l, rtol=1e-4, atol=1e-10)
     torch.testing.assert_close(got_f, expected_f, rtol=1e-8, atol=1e-12)
@@ -166,8 +221,8 @@ def test_one_dimensional_actions_take_the_same_solution(leader: int) -> None:
     critic, actors, state, obs = tiny_game(seed=4, act_dims=(1, 1))
     grads, _ = critic_game_gradients(critic, actors, state, obs, leader, 0.5, 200, 1e-14)
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
-    torch.testing.assert_close(flat(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
-    torch.testing.assert_close(flat(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
+    torch.testing.assert_close(vector(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(vector(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
 
 
 @pytest.mark.parametrize("act_dims", [(2, 3), (1, 1)])
@@ -175,10 +230,12 @@ def test_plain_gradients_are_autograds_of_j(act_dims) -> None:
     """MADDPG's update: −∇θ0 J and ∇θ1 J by the hand-written passes, against autograd."""
     critic, actors, state, obs = tiny_game(seed=6, act_dims=act_dims)
     j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean()
-    got = plain_game_gradients(critic, actors, state, obs)
+    got = plain_game_gradients(*one(critic, actors, state, obs))
     for sign, actor, grads in zip((-1.0, 1.0), actors, got, strict=True):
         expected = torch.autograd.grad(sign * j, list(actor.parameters()), retain_graph=True)
-        torch.testing.assert_close(flat(grads), flat(expected), rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(
+            vector(g[0] for g in grads), vector(expected), rtol=1e-10, atol=1e-12
+        )
 
 
 def test_fast_path_agrees_with_generic_double_backward() -> None:
@@ -187,23 +244,7 @@ def test_fast_path_agrees_with_generic_double_backward() -> None:
     p0, p1 = list(actors[0].parameters()), list(actors[1].parameters())
     generic, _ = total_derivative(-j, j, p0, p1, lam=2.0, cg_iters=300, cg_tol=1e-14)
     fast, _ = critic_game_gradients(critic, actors, state, obs, 0, 2.0, 300, 1e-14)
-    torch.testing.assert_close(flat(fast[0]), flat(generic), rtol=1e-6, atol=1e-10)
-
-
-def test_a_kept_workspace_gives_each_update_the_numbers_of_a_fresh_one() -> None:
-    """Buffers kept from one update to the next carry nothing over, whoever leads."""
-    critic, actors, state, obs = tiny_game(seed=5)
-    workspace, batches = Workspace(), [(state, obs), (state.flip(0), (obs[0].flip(0), obs[1]))]
-    for leader in (0, 1, 0):
-        for s, o in batches:
-            kept, kept_diag = critic_game_gradients(
-                critic, actors, s, o, leader, 0.5, 4, 0.0, workspace
-            )
-            kept = [flat(g).clone() for g in kept]
-            fresh, fresh_diag = critic_game_gradients(critic, actors, s, o, leader, 0.5, 4, 0.0)
-            for got, expected in zip(kept, fresh, strict=True):
-                torch.testing.assert_close(got, flat(expected), rtol=0, atol=0)
-            assert kept_diag == fresh_diag
+    torch.testing.assert_close(vector(fast[0]), vector(generic), rtol=1e-6, atol=1e-10)
 
 
 @pytest.mark.parametrize("leader", [0, 1])
@@ -211,7 +252,7 @@ def test_large_lambda_gives_plain_gradient_small_lambda_exact_total_derivative(l
     critic, actors, state, obs = tiny_game(seed=1)
     _, direct, _ = explicit_leader_gradient(critic, actors, state, obs, leader, 1.0)
     big, _ = critic_game_gradients(critic, actors, state, obs, leader, 1e9, 50)
-    torch.testing.assert_close(flat(big[leader]), direct, rtol=1e-6, atol=1e-12)
+    torch.testing.assert_close(vector(big[leader]), direct, rtol=1e-6, atol=1e-12)
 
 
 def test_relu_critic_kills_the_implicit_term_and_warns() -> None:
@@ -232,12 +273,10 @@ def test_rank_one_tail_products_match_torch_func(hidden) -> None:
     torch.manual_seed(7)
     actor, batch, lam = Actor(4, 1, hidden, 1.3, "relu"), 9, 0.3
     obs, g, c = torch.randn(batch, 4), torch.randn(batch, 1), torch.randn(batch, 1, 1)
-    point = MLPPoint(linear_layers(actor.net), "relu", obs, "tanh", 1.3)
-    assert point.rank_one_tail
-    assert not MLPPoint(linear_layers(actor.net), "tanh", obs, "tanh", 1.3).rank_one_tail
+    point = MLPPoint(layers_of(actor), "relu", obs.unsqueeze(0), "tanh", 1.3)
     names = [name for name, _ in actor.named_parameters()]
     theta = [p.detach() for p in actor.parameters()]
-    a0 = point.output
+    a0 = point.output[0]
 
     def act(*params):
         return functional_call(actor, dict(zip(names, params, strict=True)), (obs,))
@@ -248,14 +287,26 @@ def test_rank_one_tail_products_match_torch_func(hidden) -> None:
 
     two = torch.randn(2, batch, 1)
     jac = jacrev(act, argnums=tuple(range(len(theta))))(*theta)  # [b, 0, *shape] each
-    for got, j in zip(point.backward(two), jac, strict=True):
-        torch.testing.assert_close(got, torch.einsum("rbk,bk...->r...", two, j))
-    point.backward(g)
-    h = hessian(lambda th: objective(*unflat(th, theta)))(flat(theta))
+    for got, j in zip(point.backward(two.unsqueeze(1)), jac, strict=True):
+        torch.testing.assert_close(got[:, 0], torch.einsum("rbk,bk...->r...", two, j))
+    point.backward(g.unsqueeze(0))
+    hessian_of_point = ParameterHessian(point, c.unsqueeze(0), lam)
+    assert hessian_of_point.tail is not None
+    tanh_point = MLPPoint(layers_of(actor), "tanh", obs.unsqueeze(0), "tanh", 1.3)
+    tanh_point.backward(g.unsqueeze(0))
+    assert ParameterHessian(tanh_point, c.unsqueeze(0), lam).tail is None
+    h = hessian(lambda th: objective(*unflat_one(th, theta)))(vector(theta))
     v = [torch.randn_like(t) for t in theta]
-    out = [torch.empty_like(t) for t in theta]
-    ParameterHessian(point, c, lam).apply(v, out)
-    torch.testing.assert_close(flat(out), (h + lam * torch.eye(len(h))) @ flat(v))
+    out, _ = hessian_of_point.apply([t.unsqueeze(0) for t in v])
+    torch.testing.assert_close(vector(out), (h + lam * torch.eye(len(h))) @ vector(v))
+
+
+def unflat_one(vec, like):
+    out, i = [], 0
+    for t in like:
+        out.append(vec[i : i + t.numel()].view_as(t))
+        i += t.numel()
+    return out
 
 
 @pytest.mark.parametrize("activation", ["elu", "softplus", "tanh"])
@@ -270,8 +321,8 @@ def test_fast_path_with_smooth_activations_equals_explicit_solve(activation, lea
         actor.activation = activation
     grads, _ = critic_game_gradients(critic, actors, state, obs, leader, 0.5, 200, 1e-14)
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
-    torch.testing.assert_close(flat(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
-    torch.testing.assert_close(flat(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
+    torch.testing.assert_close(vector(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(vector(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
 
 
 @pytest.mark.parametrize("leader", [0, 1])
@@ -279,10 +330,12 @@ def test_the_reference_backend_equals_explicit_solve(leader: int) -> None:
     from stackarena.agents.stackelberg import reference_game_gradients
 
     critic, actors, state, obs = tiny_game(seed=9)
-    grads, diag = reference_game_gradients(critic, actors, state, obs, leader, 0.5, 200, 1e-14)
+    grads, diag = reference_game_gradients(
+        *one(critic, actors, state, obs), leader, 0.5, 200, 1e-14
+    )
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
-    torch.testing.assert_close(flat(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
-    torch.testing.assert_close(flat(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
+    torch.testing.assert_close(vector(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
+    torch.testing.assert_close(vector(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
     assert set(diag) >= {"cg_iterations", "cg_residual", "implicit_ratio"}
 
 
@@ -300,14 +353,19 @@ def test_the_fast_path_refuses_networks_it_does_not_model() -> None:
         check_fast_path(actors[0])
     # a learner on the reference backend takes any network; its update equals the fast one
     spec = GameSpec(("a", "b"), (3, 4), (2, 3), (1.5, 0.7), 5)
-    fast = MADDPG(default_config("CompetitiveCartpoles-v0", "st-maddpg", hidden=(8, 8)), spec)
+    fast = MADDPG([default_config("CompetitiveCartpoles-v0", "st-maddpg", hidden=(8, 8))], spec)
     ref = MADDPG(
-        default_config(
-            "CompetitiveCartpoles-v0", "st-maddpg", hidden=(8, 8), stackelberg_backend="reference"
-        ),
+        [
+            default_config(
+                "CompetitiveCartpoles-v0",
+                "st-maddpg",
+                hidden=(8, 8),
+                stackelberg_backend="reference",
+            )
+        ],
         spec,
     )
-    ref.load_state_dict(fast.state_dict())
+    ref.load_member_states([fast.member_state(0)])
     g = torch.Generator().manual_seed(0)
     batch = {
         "state": torch.randn(32, 5, generator=g),
@@ -321,6 +379,7 @@ def test_the_fast_path_refuses_networks_it_does_not_model() -> None:
         "next_obs1": torch.randn(32, 4, generator=g),
         "done": torch.zeros(32),
     }
+    batch = {k: v.unsqueeze(0) for k, v in batch.items()}
     fast.update(batch), ref.update(batch)
     for a, b in zip(fast.actors, ref.actors, strict=True):
         for p, q in zip(a.parameters(), b.parameters(), strict=True):
