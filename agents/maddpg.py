@@ -192,8 +192,8 @@ class MADDPG:
             "critic": self.critic.net.member_state(k),
             "target_actors": [a.net.member_state(k) for a in self.target_actors],
             "target_critic": self.target_critic.net.member_state(k),
-            "actor_optims": [_member_optim(o, k) for o in self.actor_optims],
-            "critic_optim": _member_optim(self.critic_optim, k),
+            "actor_optims": [member_optim(o, k) for o in self.actor_optims],
+            "critic_optim": member_optim(self.critic_optim, k),
             "updates": self.updates,
         }
 
@@ -215,12 +215,12 @@ class MADDPG:
             self.critic.net.load_member(k, s["critic"])
             self.target_critic.net.load_member(k, s["target_critic"])
         for i in range(2):
-            _load_optim(self.actor_optims[i], [s["actor_optims"][i] for s in states])
-        _load_optim(self.critic_optim, [s["critic_optim"] for s in states])
+            load_optim(self.actor_optims[i], [s["actor_optims"][i] for s in states])
+        load_optim(self.critic_optim, [s["critic_optim"] for s in states])
         self.updates = updates.pop()
 
 
-def _member_optim(optim: torch.optim.Optimizer, k: int) -> dict:
+def member_optim(optim: torch.optim.Optimizer, k: int) -> dict:
     """Member k's slice of a stacked Adam, as a single network's Adam state dict."""
     saved = optim.state_dict()
     state = {
@@ -233,7 +233,7 @@ def _member_optim(optim: torch.optim.Optimizer, k: int) -> dict:
     return {"state": state, "param_groups": saved["param_groups"]}
 
 
-def _load_optim(optim: torch.optim.Optimizer, members: Sequence[dict]) -> None:
+def load_optim(optim: torch.optim.Optimizer, members: Sequence[dict]) -> None:
     """Stack the members' Adam state dicts (one step count: they update together)."""
     first = members[0]
     state = {

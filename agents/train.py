@@ -154,7 +154,7 @@ class Episodes:
         self.last_score: float | None = None
 
     def step(self, reward: float) -> None:
-        self.ret += reward
+        self.ret += float(reward)  # (a Python float: states load with weights_only)
         self.length += 1
 
     def end(self, step: int) -> None:
@@ -292,89 +292,103 @@ class ReplayCollector:
 
 
 class RolloutCollector:
-    """PPO's collector: a rollout of `rollout_steps` env steps a call (fewer at the end),
-    with GAE advantages and returns per player."""
+    """PPO's collector, for K members: a rollout of `rollout_steps` env steps of each
+    member's game a call (fewer at the end), with GAE advantages and returns per member
+    and player. Member k samples with its own generator, as a single run would."""
 
     def __init__(
         self,
         c: PPOConfig,
-        env: Any,
+        envs: Sequence[Any],
         learner: PPO,
         spec: GameSpec,
-        episodes: Episodes,
-        env_seed: int,
-        sampler: torch.Generator,
+        episodes: Sequence[Episodes],
+        env_seeds: Sequence[int],
+        samplers: Sequence[torch.Generator],
     ) -> None:
-        self.c, self.env, self.learner, self.spec, self.episodes = c, env, learner, spec, episodes
-        self.env_seed, self.sampler = env_seed, sampler
-        self.spaces = [env.action_space(a) for a in spec.agents]
+        self.c, self.envs, self.learner, self.spec = c, list(envs), learner, spec
+        self.episodes, self.env_seeds, self.samplers = list(episodes), env_seeds, samplers
+        self.spaces = [self.envs[0].action_space(a) for a in spec.agents]
         self.step = 0
 
     def start(self, saved: Sequence[dict[str, Any]] | None) -> None:
-        one = saved[0] if saved is not None else None
-        if one is not None:
-            self.sampler.set_state(one["rng"]["sampler"])
-        self.obs, self.step = _start_game(self.env, one, self.env_seed)
+        if saved is not None:
+            for sampler, s in zip(self.samplers, saved, strict=True):
+                sampler.set_state(s["rng"]["sampler"])
+        games = [
+            _start_game(env, saved[k] if saved is not None else None, self.env_seeds[k])
+            for k, env in enumerate(self.envs)
+        ]
+        self.obs = [obs for obs, _ in games]
+        self.step = games[0][1]
 
     def collect(self) -> list[dict[str, torch.Tensor]]:
-        c, spec, env, learner = self.c, self.spec, self.env, self.learner
+        c, spec, learner = self.c, self.spec, self.learner
         a0, a1 = spec.agents
+        members = range(len(self.envs))
         n = min(c.rollout_steps, c.steps - self.step)
-        rows: list[list[tuple]] = [[], []]  # per player: (obs, act, logp, value, reward)
-        # Episode pieces of the batch: (start, end, terminated, observation after the end).
-        segments: list[tuple[int, int, bool, dict[str, np.ndarray]]] = []
-        seg_start = 0
+        # per player: (obs, act, logp, value, reward), each (n, K, ·)
+        rows: list[dict[str, list]] = [{k: [] for k in ("o", "a", "logp", "v", "r")} for _ in range(2)]
+        # Episode pieces of each member's rollout: (start, end, terminated, obs after).
+        segments: list[list[tuple[int, int, bool, dict[str, np.ndarray]]]] = [[] for _ in members]
+        seg_start = [0 for _ in members]
         obs = self.obs
         for t in range(n):
             acts = []
             for i, agent in enumerate(spec.agents):
-                a, logp_a, value = learner.sample(i, obs[agent], self.sampler)
-                rows[i].append((obs[agent], a, logp_a, value))
+                o = np.stack([obs[k][agent] for k in members])
+                a, logp, value = learner.sample(i, o, self.samplers)
+                for key, x in (("o", o), ("a", a), ("logp", logp), ("v", value)):
+                    rows[i][key].append(x)
                 acts.append(np.clip(a, self.spaces[i].low, self.spaces[i].high).astype(np.float32))
-            obs, rewards, terms, truncs, _ = env.step({a0: acts[0], a1: acts[1]})
-            r = rewards[a0]
-            rows[0][-1] += (r,)
-            rows[1][-1] += (-r,)
+            reward = np.zeros(len(self.envs))
+            for k, env in enumerate(self.envs):
+                obs[k], rewards, terms, truncs, _ = env.step({a0: acts[0][k], a1: acts[1][k]})
+                reward[k] = rewards[a0]
+                self.episodes[k].step(reward[k])
+                ended = terms[a0] or truncs[a0]
+                if ended or t == n - 1:
+                    segments[k].append((seg_start[k], t + 1, bool(terms[a0]), obs[k]))
+                    seg_start[k] = t + 1
+                if ended:
+                    self.episodes[k].end(self.step + 1)
+                    obs[k], _ = env.reset()
+            rows[0]["r"].append(reward)
+            rows[1]["r"].append(-reward)
             self.step += 1
-            self.episodes.step(r)
-            ended = terms[a0] or truncs[a0]
-            if ended or t == n - 1:
-                segments.append((seg_start, t + 1, bool(terms[a0]), obs))
-                seg_start = t + 1
-            if ended:
-                self.episodes.end(self.step)
-                obs, _ = env.reset()
         self.obs = obs
-        device = learner.device
         batches = []
         for i, agent in enumerate(spec.agents):
-            o, a, logp, v, rew = (np.array(x, dtype=np.float64) for x in zip(*rows[i], strict=True))
-            adv, ret = np.zeros(n), np.zeros(n)
-            for s, e, terminated, after in segments:
-                with torch.no_grad():
-                    x = torch.as_tensor(after[agent], dtype=torch.float32, device=device)
-                    bootstrap = 0.0 if terminated else float(learner.players[i].v(x))
-                dones = np.zeros(e - s)
-                dones[-1] = float(terminated)
-                adv[s:e], ret[s:e] = gae(rew[s:e], v[s:e], bootstrap, dones, c.gamma, c.lam_gae)
+            o, a, logp, v, rew = (np.array(rows[i][key], dtype=np.float64).swapaxes(0, 1)
+                                  for key in ("o", "a", "logp", "v", "r"))  # fmt: skip
+            adv, ret = np.zeros((len(self.envs), n)), np.zeros((len(self.envs), n))
+            for k in members:
+                for s, e, terminated, after in segments[k]:
+                    bootstrap = 0.0 if terminated else self._value(i, k, after[agent])
+                    dones = np.zeros(e - s)
+                    dones[-1] = float(terminated)
+                    adv[k, s:e], ret[k, s:e] = gae(
+                        rew[k, s:e], v[k, s:e], bootstrap, dones, c.gamma, c.lam_gae
+                    )
             batches.append(
                 {
-                    k: torch.as_tensor(val, dtype=torch.float32, device=device)
-                    for k, val in [
-                        ("obs", o),
-                        ("act", a),
-                        ("logp", logp),
-                        ("adv", adv),
-                        ("ret", ret),
-                    ]
+                    key: torch.as_tensor(val, dtype=torch.float32, device=learner.device)
+                    for key, val in [("obs", o), ("act", a), ("logp", logp), ("adv", adv),
+                                     ("ret", ret)]  # fmt: skip
                 }
             )
         return batches
 
-    def state(self, k: int = 0) -> dict[str, Any]:
+    def _value(self, player: int, k: int, obs: np.ndarray) -> float:
+        """Member k's value of `obs` (each member's own network, one row at a time)."""
+        rows = np.repeat(obs[None], len(self.envs), axis=0)
+        return float(self.learner.values(player, rows)[k])
+
+    def state(self, k: int) -> dict[str, Any]:
+        """Member k's part of a resumable state."""
         return {
-            "rng": {"sampler": self.sampler.get_state(), "torch": torch.get_rng_state()},
-            "env": self.env.snapshot(),
+            "rng": {"sampler": self.samplers[k].get_state(), "torch": torch.get_rng_state()},
+            "env": self.envs[k].snapshot(),
         }
 
 
@@ -532,11 +546,11 @@ def train_population(
     learner: Any = learner_class(c.algo).for_game(configs, spec)  # seeds torch per member
     collector: ReplayCollector | RolloutCollector
     if entry.on_policy:
-        assert isinstance(c, PPOConfig) and len(members) == 1
-        sampler = torch.Generator().manual_seed(c.seed)
-        collector = RolloutCollector(c, members[0].env, learner, spec, episodes[0], rngs[0][2],
-                                     sampler)
-        logs = [MetricLog(None, emitter(0))]
+        assert isinstance(c, PPOConfig)
+        samplers = [torch.Generator().manual_seed(m.seed) for m in configs]
+        envs, env_seeds = [m.env for m in members], [r[2] for r in rngs]
+        collector = RolloutCollector(c, envs, learner, spec, episodes, env_seeds, samplers)
+        logs = [MetricLog(None, emitter(k)) for k in range(len(members))]
     else:
         assert isinstance(c, MADDPGConfig)
         for k, member in enumerate(configs):

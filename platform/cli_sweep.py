@@ -210,7 +210,7 @@ def sweep(
         typer.Option(
             help="Runs of one setting trained together in one task, as one population "
             "(stacked networks, batched updates; each run keeps its own files and rows). "
-            "Default: enough to keep every worker busy, at most 8; PPO trains one run a task."
+            "Default: enough to keep every worker busy, at most 8."
         ),
     ] = None,
 ) -> None:

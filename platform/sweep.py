@@ -563,17 +563,15 @@ def _one_line(error: BaseException) -> str:
 def plan_packs(engine: Engine, ids: list[int], pack: int | None, workers: int) -> list[list[int]]:
     """The runs to train, in packs of up to `pack` runs of one setting (a population
     each). None packs automatically: as many runs as keep every worker busy, at most
-    AUTO_PACK; on-policy algorithms (PPO) train one run per pack."""
-    from stackarena.agents.config import algorithm, population_key
+    AUTO_PACK."""
+    from stackarena.agents.config import population_key
 
     with Session(engine) as session:
         configs = {r.id: r.config for r in session.scalars(select(Run).where(Run.id.in_(ids)))}
     size = pack if pack is not None else min(AUTO_PACK, max(1, -(-len(ids) // workers)))
     groups: dict[str, list[int]] = {}
     for run_id in ids:
-        config = configs[run_id]
-        alone = algorithm(config.get("algo", "maddpg")).on_policy
-        group = f"run {run_id}" if alone else json.dumps(population_key(config), sort_keys=True)
+        group = json.dumps(population_key(configs[run_id]), sort_keys=True)
         groups.setdefault(group, []).append(run_id)
     return [
         members[i : i + size] for members in groups.values() for i in range(0, len(members), size)

@@ -199,3 +199,63 @@ def test_a_population_resumes_with_the_numbers_of_an_uninterrupted_one(tmp_path)
 
 def _log_to(log: list):
     return lambda step, metrics: log.extend((step, n, v) for n, v in sorted(metrics.items()))
+
+
+@pytest.mark.parametrize(("algo", "leader"), [("ppo", None), ("st-ppo", 0), ("st-ppo", 1)])
+@pytest.mark.parametrize("act_dims", [(1, 1), (7, 7)])
+def test_ppo_updates_of_k_members_equal_k_single_updates(
+    algo, leader, act_dims, double_precision
+) -> None:
+    from stackarena.agents.ppo import PPO, PPOConfig
+
+    base = PPOConfig(algo=algo, leader=leader, k=2, pi_iters=4, v_iters=3, hidden=(16, 12))
+    configs = [base.replace(seed=s) for s in (3, 4, 5)]
+    obs_dims, limits = (5, 6), (1.0, 2.0)
+    population = PPO(configs, obs_dims, act_dims, limits)
+    alone = [PPO([c], obs_dims, act_dims, limits) for c in configs]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(2):
+        batches = [
+            {
+                "obs": torch.randn(3, 40, obs_dims[i], generator=g),
+                "act": torch.randn(3, 40, act_dims[i], generator=g),
+                "logp": torch.randn(3, 40, generator=g),
+                "adv": torch.randn(3, 40, generator=g),
+                "ret": torch.randn(3, 40, generator=g),
+            }
+            for i in range(2)
+        ]
+        together = population.update(batches)
+        for k, single in enumerate(alone):
+            (metrics,) = single.update([{n: v[k : k + 1] for n, v in b.items()} for b in batches])
+            assert together[k] == pytest.approx(metrics, rel=1e-10, abs=1e-12)
+    for k, single in enumerate(alone):
+        got, expected = population.member_state(k), single.member_state(0)
+        for i in range(2):
+            for name, value in expected["players"][i].items():
+                torch.testing.assert_close(got["players"][i][name], value, rtol=1e-10, atol=1e-12)
+
+
+def test_a_ppo_population_trains_every_member_as_it_trains_alone(tmp_path) -> None:
+    from stackarena.agents.ppo import PPOConfig
+
+    configs = [
+        PPOConfig(algo="st-ppo", leader=0, k=2, steps=300, rollout_steps=150, pi_iters=4,
+                  v_iters=3, hidden=(16, 16), checkpoint_every=150, seed=s)  # fmt: skip
+        for s in (0, 1)
+    ]
+    logs: list[list] = [[], []]
+    members = [
+        Member(c, make("cartpoles"), tmp_path / "pop" / str(k), on_metrics=_log_to(logs[k]))
+        for k, c in enumerate(configs)
+    ]
+    for m in members:
+        m.run_dir.mkdir(parents=True)
+    train_population(members)
+    for k, c in enumerate(configs):
+        alone: list = []
+        train(c, make("cartpoles"), run_dir=tmp_path / "alone" / str(k), on_metrics=_log_to(alone))
+        assert [(s, n) for s, n, _ in logs[k]] == [(s, n) for s, n, _ in alone]
+        for (_, name, got), (_, _, expected) in zip(logs[k], alone, strict=True):
+            if not name.startswith("perf/"):
+                assert got == pytest.approx(expected, rel=1e-3, abs=1e-4), name
