@@ -29,7 +29,7 @@ from stackarena.envs import make
 def rate(game: str, algo: str, hidden: tuple[int, ...], batch: int, members: int,
          steps: int, device: str) -> float:  # fmt: skip
     """Total env steps per second of `members` members trained together for `steps` env
-    steps each (updates from the first full batch on; no random warm-up)."""
+    steps each, timed from the first update on (the first full batch; no random warm-up)."""
     env_id = make(game).metadata["name"]
     config = default_config(
         env_id,
@@ -39,15 +39,23 @@ def rate(game: str, algo: str, hidden: tuple[int, ...], batch: int, members: int
         update_after=batch,
         batch_size=batch,
         hidden=hidden,
-        log_every=batch + steps,
+        log_every=batch,
         checkpoint_every=0,
         buffer_size=batch + steps,
         device=device,
     )
-    population = [Member(config.replace(seed=k), make(game)) for k in range(members)]
-    start = time.perf_counter()
+    started: list[float] = []
+
+    def first_log(step: int, metrics: dict[str, float]) -> None:
+        if step == batch and not started:  # the first batch is in: updates begin
+            started.append(time.perf_counter())
+
+    population = [
+        Member(config.replace(seed=k), make(game), on_metrics=first_log if k == 0 else None)
+        for k in range(members)
+    ]
     train_population(population, resume=None)
-    return members * (batch + steps) / (time.perf_counter() - start)
+    return members * steps / (time.perf_counter() - started[0])
 
 
 def main() -> None:
@@ -66,7 +74,7 @@ def main() -> None:
         for h in ([64, 256] if args.hidden is None else [args.hidden])
     ]
     if not args.no_fencing:
-        cases.append(("fencing", (256, 256), 1024, max(args.steps // 12, 20)))
+        cases.append(("fencing", (256, 256), 1024, max(args.steps // 30, 10)))
     print(f"device {args.device}, one thread, best of {args.rounds} rounds; ratio: K members "
           "together against K single-member learners in turn")  # fmt: skip
     print(f"{'game':10} {'hidden':>8} {'batch':>5} {'algo':10} {'K':>3} "

@@ -50,9 +50,17 @@ def _register() -> None:
     if _registered:  # main() may run many times in one process (the tests do)
         return
     _registered.append(True)
-    from stackarena.platform import cli_demo, cli_exploit, cli_report, cli_sweep, cli_tournament
+    from stackarena.platform import (
+        cli_demo,
+        cli_exploit,
+        cli_report,
+        cli_study,
+        cli_sweep,
+        cli_tournament,
+    )
 
     cli_demo.register(app)
+    cli_study.register(app)
     cli_exploit.register(app)
     cli_report.register(app)
     cli_sweep.register(app)

@@ -34,6 +34,10 @@ def report(
             "independent unit) or game (as the paper). Every U table shows both."
         ),
     ] = "seed",
+    title: Annotated[str | None, typer.Option(help="The report's title (a study's).")] = None,
+    name: Annotated[
+        str | None, typer.Option(help="File name: report-NAME.html (default: the sweeps').")
+    ] = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -52,10 +56,19 @@ def report(
             raise GridError(f"--format: use html, pdf or html,pdf, got {format_!r}")
         if unit not in ("game", "seed"):
             raise GridError(f"--unit: use game or seed, got {unit!r}")
-        for name in sweeps:
-            check_name(name, "SWEEP")
+        for sweep in sweeps:
+            check_name(sweep, "SWEEP")
+        if name is not None:
+            check_name(name)
         paths = make_report(
-            _existing_store(root, db), sweeps, out or root / "reports", formats, tournament, unit
+            _existing_store(root, db),
+            sweeps,
+            out or root / "reports",
+            formats,
+            tournament,
+            unit,
+            title,
+            name,
         )
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None

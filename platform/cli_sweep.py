@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import contextlib
 import json
 import re
@@ -17,7 +19,9 @@ from stackarena.envs import UnknownEnvError, make, spec
 from stackarena.platform.grid import (
     Grid,
     GridError,
+    check_name,
     parse_assignments,
+    parse_axes,
     parse_env_options,
     parse_number_list,
     parse_overrides,
@@ -42,19 +46,6 @@ def register(app: typer.Typer) -> None:
     app.command("pretrain")(pretrain)
 
 
-NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
-
-
-def check_name(name: str, what: str = "--name") -> str:
-    """Refuse a name that could leave the root or be no file name: letters, digits,
-    '.', '_' and '-', at most 100 characters, not starting with a punctuation mark."""
-    if not NAME.fullmatch(name):
-        shown = name if len(name) <= 40 else name[:40] + "…"
-        raise GridError(
-            f"{what}: {shown!r} is not a valid name (letters, digits, '.', '_', '-'; "
-            "at most 100 characters; starting with a letter or digit)"
-        )
-    return name
 
 
 GpusOption = Annotated[
@@ -176,6 +167,14 @@ def sweep(
     env_option: Annotated[
         list[str] | None, typer.Option("--env-option", help="Game argument KEY=VALUE (repeatable).")
     ] = None,
+    axis: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--axis",
+            help="A grid axis KEY=V1,V2 (repeatable): a config key, or env.OPTION for a game "
+            "option; every setting is trained at each value (hidden=64,64/256,256).",
+        ),
+    ] = None,
     workers: Annotated[int, typer.Option(help="Runs trained at once (Ray workers).")] = 2,
     address: Annotated[
         str | None, typer.Option(help="Address of a running Ray cluster (default: local Ray).")
@@ -252,6 +251,10 @@ def sweep(
         placement = placement_from(gpus_per_task, task_resource, device)
         overrides = parse_overrides(set_ or [], algos)
         options = parse_env_options(env_option or [])
+        axes = parse_axes(axis or [], algos)
+        for key in axes:
+            if key in overrides or key.removeprefix("env.") in options:
+                raise GridError(f"--axis {key}: also given a single value (--set/--env-option)")
         try:
             make(env_spec.id, **options)
         except (TypeError, ValueError) as error:
@@ -266,7 +269,7 @@ def sweep(
             url = _existing_store(root, db)
             path, sha = pretrained_pair(url, init, env_spec.id)
             overrides = {"warmup_steps": 0, **overrides, "init": path, "init_sha256": sha}
-        grid = Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options)
+        grid = Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options, axes)
         sweep_name = check_name(name if name is not None else env_spec.short_name)
         specs = runs(grid, sweep_name, device)
         if dry_run:
@@ -277,7 +280,8 @@ def sweep(
         raise UsageError(str(error)) from None
 
     try:
-        check_grid(url, sweep_name, grid)
+        grid = check_grid(url, sweep_name, grid)
+        specs = runs(grid, sweep_name, device)
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
     command = shlex.join(["platform", *sys.argv[1:]])
@@ -313,20 +317,22 @@ def sweep(
         raise typer.Exit(1)
 
 
-def check_grid(url: str, name: str, grid: Grid) -> None:
-    """Refuse a sweep name that the store holds with another grid, or that another
-    driver is running (reading only)."""
+def check_grid(url: str, name: str, grid: Grid) -> Grid:
+    """The grid to train: `grid`, with the seed scheme of the sweep the store holds under
+    `name`. Refuse a change to what that sweep's runs share, or a sweep another driver is
+    running (reading only)."""
     from sqlalchemy import inspect, select
     from sqlalchemy.orm import Session
 
     from stackarena.platform.lease import check_free
     from stackarena.platform.store import Sweep, open_store
+    from stackarena.platform.grid import merge_grids
     from stackarena.platform.sweep import grid_conflict
 
     try:
         engine = open_store(url, create=False)
     except StoreError:
-        return  # a new store: no sweep yet
+        return grid  # a new store: no sweep yet
     try:
         with Session(engine) as session:
             stored = session.scalar(select(Sweep.grid).where(Sweep.name == name))
@@ -334,8 +340,15 @@ def check_grid(url: str, name: str, grid: Grid) -> None:
             check_free(engine, f"sweep:{name}", f"sweep {name!r}")
     finally:
         engine.dispose()
-    if stored is not None and stored != grid.to_json():
+    if stored is None:
+        return grid
+    if "pretrain" in stored or "exploit_of" in stored or "algos" not in stored:
         raise GridError(grid_conflict(name, stored))
+    try:
+        merge_grids(stored, grid)
+    except GridError as error:
+        raise GridError(grid_conflict(name, stored, str(error))) from None
+    return dataclasses.replace(grid, seed_scheme=stored.get("seed_scheme", "sweep"))
 
 
 def print_grid(name: str, grid: Grid, specs: list) -> None:

@@ -1,8 +1,12 @@
 """Sweep grids: parsing the CLI's lists and enumerating runs (pure, no I/O).
 
-The grid of a sweep is the MADDPG baseline plus ST-MADDPG for each leader × λ, each for
-every seed. Run seeds derive from the sweep name, the setting and the seed index; a run
-is identified by the sha256 of its resolved config.
+The grid of a sweep is each algorithm once per point of the axes it spans (ST-MADDPG:
+leader × λ) and of the grid's own axes (any config key, or a game option, with a list of
+values), each for every seed. A run's seed derives from its setting and seed index (so
+the same setting and seed index train the same run in any sweep; sweeps of earlier
+releases keep the sweep name in it); a run is identified by the sha256 of its resolved
+config. A stored grid grows: more seeds, settings or axis values add runs; a change to
+what its runs share is refused with the difference.
 """
 
 from __future__ import annotations
@@ -62,6 +66,26 @@ def parse_number_list(text: str, what: str, integer: bool = False) -> list[float
             raise GridError(f"{what}: {item!r} appears twice")
         values.append(value)
     return values
+
+
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
+
+
+def check_name(name: str, what: str = "--name") -> str:
+    """Refuse a name that could leave the root or be no file name: letters, digits,
+    '.', '_' and '-', at most 100 characters, not starting with a punctuation mark."""
+    if not NAME.fullmatch(name):
+        shown = name if len(name) <= 40 else name[:40] + "…"
+        raise GridError(
+            f"{what}: {shown!r} is not a valid name (letters, digits, '.', '_', '-'; "
+            "at most 100 characters; starting with a letter or digit)"
+        )
+    return name
+
+
+def tuple_keys() -> set[str]:
+    """Config keys whose value is a tuple (hidden): a list is their value, not an axis."""
+    return {k for k, t in _field_types().items() if t == tuple[int, ...]}
 
 
 def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
@@ -144,6 +168,32 @@ def _coerce(key: str, raw: str, kind: Any) -> Any:
     raise GridError(f"--set {key}: cannot be set from the command line")
 
 
+def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple[Any, ...]]:
+    """`--axis KEY=V1,V2` pairs: a config key (or `env.OPTION`, a game option) and the
+    values the grid spans along it. Values of a tuple-valued key (hidden) are separated by
+    '/' (`hidden=64,64/256,256`), others by ','."""
+    types = _field_types()
+    out: dict[str, tuple[Any, ...]] = {}
+    for key, raw in parse_assignments(pairs, "--axis").items():
+        if key.startswith(ENV_AXIS):
+            if not key.removeprefix(ENV_AXIS):
+                raise GridError(f"--axis {key}: name the game option, e.g. env.force_ratio")
+            items = raw.split(",")
+            values = tuple(parse_env_options([f"x={v.strip()}"])["x"] for v in items)
+        else:
+            if key in MANAGED:
+                raise GridError(f"--axis {key}: the grid sets {key} itself (--algo, --leader, "
+                                "--lambda, --seeds, --steps)")  # fmt: skip
+            items = raw.split("/") if types.get(key) == tuple[int, ...] else raw.split(",")
+            values = tuple(
+                parse_overrides([f"{key}={v.strip()}"], algos)[key] for v in items
+            )
+        if len(values) < 2 or len(set(values)) != len(values):
+            raise GridError(f"--axis {key}: give two or more different values, got {raw!r}")
+        out[key] = values
+    return out
+
+
 def parse_env_options(pairs: list[str]) -> dict[str, Any]:
     """`--env-option KEY=VALUE` pairs; numbers become numbers."""
     out: dict[str, Any] = {}
@@ -158,19 +208,36 @@ def parse_env_options(pairs: list[str]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class Setting:
-    """One algorithm setting of the grid."""
+    """One algorithm setting of the grid, with its values of the grid's own axes."""
 
     algo: str
     leader: int | None = None
     lam: float | None = None
+    extra: tuple[tuple[str, Any], ...] = ()  # (axis, value) of the grid's own axes
 
     @property
     def name(self) -> str:
         if self.leader is None:
-            return self.algo
-        if self.lam is None:
-            return f"{self.algo}-leader{self.leader}"
-        return f"{self.algo}-leader{self.leader}-lam{self.lam:g}"
+            base = self.algo
+        elif self.lam is None:
+            base = f"{self.algo}-leader{self.leader}"
+        else:
+            base = f"{self.algo}-leader{self.leader}-lam{self.lam:g}"
+        return base + "".join(f"-{_axis_label(k)}{_value_label(v)}" for k, v in self.extra)
+
+
+ENV_AXIS = "env."  # an axis over a game option: "env.force_ratio"
+SEED_SCHEMES = ("setting", "sweep")  # a run's seed from its setting (or, before, its sweep)
+
+
+def _axis_label(axis: str) -> str:
+    return axis.removeprefix(ENV_AXIS)
+
+
+def _value_label(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return "x".join(map(str, value))
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 @dataclass(frozen=True)
@@ -204,23 +271,100 @@ class Grid:
     steps: int
     overrides: dict[str, Any]
     env_options: dict[str, Any]
+    # the grid's own axes: a config key or "env.<game option>" → its values
+    axes: dict[str, tuple[Any, ...]] = dataclasses.field(default_factory=dict)
+    seed_scheme: str = "setting"
 
     def settings(self) -> list[Setting]:
-        """Each algorithm once per point of the axes it spans (its registry entry)."""
+        """Each algorithm once per point of the axes it spans (its registry entry) and of
+        the grid's own axes."""
         out = []
+        points: list[tuple[tuple[str, Any], ...]] = [()]
+        for axis, values in self.axes.items():
+            points = [(*p, (axis, v)) for p in points for v in values]
         for algo in self.algos:
             axes = algorithm(algo).axes
             leaders: tuple[int | None, ...] = self.leaders if "leader" in axes else (None,)
             lambdas: tuple[float | None, ...] = self.lambdas if "lam" in axes else (None,)
-            out += [Setting(algo, leader, lam) for leader in leaders for lam in lambdas]
+            out += [
+                Setting(algo, leader, lam, point)
+                for leader in leaders
+                for lam in lambdas
+                for point in points
+            ]
         return out
 
     def to_json(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
-        out["overrides"] = {
-            k: list(v) if isinstance(v, tuple) else v for k, v in self.overrides.items()
-        }
+        out["overrides"] = _plain(self.overrides)
+        out["axes"] = {k: [_plain(v) for v in vs] for k, vs in self.axes.items()}
         return json.loads(json.dumps(out))
+
+    @classmethod
+    def from_json(cls, stored: dict[str, Any]) -> Grid:
+        """A stored grid (`to_json`; an earlier release's lacks axes and seed_scheme)."""
+        return cls(
+            stored["env_id"],
+            tuple(stored["algos"]),
+            tuple(int(x) for x in stored["leaders"]),
+            tuple(float(x) for x in stored["lambdas"]),
+            int(stored["seeds"]),
+            int(stored["steps"]),
+            _typed(stored["overrides"]),
+            dict(stored["env_options"]),
+            {k: tuple(_typed({k: v})[k] for v in vs) for k, vs in stored.get("axes", {}).items()},
+            stored.get("seed_scheme", "sweep"),
+        )
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _typed(overrides: dict[str, Any]) -> dict[str, Any]:
+    """Stored override values back as their config types (lists → tuples)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+
+
+def merge_grids(stored: dict[str, Any], grid: Grid) -> Grid:
+    """The stored grid grown by `grid`: more seeds, algorithms, leaders, λs or axis values
+    are added (the stored grid's seed scheme kept). A change to what the existing runs
+    share is refused with the difference: GridError."""
+    old = Grid.from_json(stored)
+    new = dataclasses.replace(grid, seed_scheme=old.seed_scheme)
+    differences = [
+        f"{label}: {before!r} → {after!r}"
+        for label, before, after in [
+            ("game", old.env_id, new.env_id),
+            ("steps", old.steps, new.steps),
+            ("axes", sorted(old.axes), sorted(new.axes)),
+        ]
+        if before != after
+    ]
+    for what, before, after in [("--set", old.overrides, new.overrides),
+                                ("game option", old.env_options, new.env_options)]:  # fmt: skip
+        for key in sorted(set(before) | set(after)):
+            if before.get(key) != after.get(key):
+                differences.append(
+                    f"{what} {key}: {before.get(key, '(default)')!r} → "
+                    f"{after.get(key, '(default)')!r}"
+                )
+    if differences:
+        raise GridError("; ".join(differences))
+    return dataclasses.replace(
+        old,
+        algos=_union(old.algos, new.algos),
+        leaders=_union(old.leaders, new.leaders),
+        lambdas=_union(old.lambdas, new.lambdas),
+        seeds=max(old.seeds, new.seeds),
+        axes={k: _union(v, new.axes[k]) for k, v in old.axes.items()},
+    )
+
+
+def _union(a: tuple, b: tuple) -> tuple:
+    return tuple(dict.fromkeys((*a, *b)))
 
 
 def single_grid_json(
@@ -255,13 +399,19 @@ def derive_seed(*parts: object) -> int:
 def runs(grid: Grid, sweep_name: str, device: str = "cpu") -> list[RunSpec]:
     out = []
     for setting in grid.settings():
+        config_axes = {k: v for k, v in setting.extra if not k.startswith(ENV_AXIS)}
+        env_axes = {_axis_label(k): v for k, v in setting.extra if k.startswith(ENV_AXIS)}
         for index in range(grid.seeds):
+            seed_of = (setting.name, index)
+            if grid.seed_scheme == "sweep":
+                seed_of = (sweep_name, *seed_of)
             values: dict[str, Any] = {
                 **grid.overrides,
+                **config_axes,
                 "steps": grid.steps,
-                "seed": derive_seed(sweep_name, setting.name, index),
+                "seed": derive_seed(*seed_of),
                 "device": device,
-                "env_options": dict(grid.env_options),
+                "env_options": {**grid.env_options, **env_axes},
             }
             if setting.leader is not None:
                 values["leader"] = setting.leader

@@ -23,7 +23,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from stackarena.agents.failpoints import failpoint
-from stackarena.platform.grid import Grid, GridError, RunSpec, runs
+from stackarena.platform.grid import Grid, GridError, RunSpec, merge_grids, runs
 from stackarena.platform.lease import lease
 from stackarena.platform.progress import Progress
 from stackarena.platform.ray_session import Placement, ray_session
@@ -185,6 +185,11 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
         )
         session.add(sweep)
         session.flush()
+    elif isinstance(request.grid, Grid):  # a grid grows; what its runs share stays
+        try:
+            sweep.grid = merge_grids(sweep.grid, request.grid).to_json()
+        except GridError as error:
+            raise GridError(grid_conflict(request.name, sweep.grid, str(error))) from None
     elif sweep.grid != grid_json:
         raise GridError(grid_conflict(request.name, sweep.grid))
     known = {run.key for run in sweep.runs}
@@ -208,11 +213,14 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
     return sweep
 
 
-def grid_conflict(name: str, stored: dict[str, Any]) -> str:
+def grid_conflict(name: str, stored: dict[str, Any], difference: str = "") -> str:
+    what = f"differs in what its runs share ({difference})" if difference else (
+        f"exists with another grid ({describe(stored)})"
+    )
     return (
-        f"sweep {name!r} exists with another grid ({describe(stored)}); rerun it with that "
-        f"grid to resume it, or give the new grid a new name with --name (e.g. --name "
-        f"{name}-2)"
+        f"sweep {name!r} {what}; rerun it with that grid to resume or grow it (more seeds, "
+        f"settings or axis values), or give the new grid a new name with --name (e.g. "
+        f"--name {name}-2)"
     )
 
 

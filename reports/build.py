@@ -701,9 +701,12 @@ def make_report(
     formats: tuple[str, ...] = ("html", "pdf"),
     tournaments: list[int] | None = None,
     unit: str = "seed",
+    title: str | None = None,
+    label: str | None = None,
 ) -> list[Path]:
     """Write the report of one sweep, or of several sweeps of one game (an ablation:
-    their settings are named `<sweep>:<setting>`), as HTML and/or PDF under `out`."""
+    their settings are named `<sweep>:<setting>`), as HTML and/or PDF under `out`
+    (`report-<label>.html`; the label defaults to the sweeps' names)."""
     names = [sweeps] if isinstance(sweeps, str) else list(sweeps)
     engine = open_store(url, create=False)
     try:
@@ -711,9 +714,9 @@ def make_report(
     finally:
         engine.dispose()
     sections = build(data, unit)
-    label = names[0] if len(names) == 1 else "+".join(names)
+    label = label or (names[0] if len(names) == 1 else "+".join(names))
     what = f"sweep {names[0]}" if len(names) == 1 else f"sweeps {', '.join(names)}"
-    title = f"StackArena report: {what} ({data.sweep['env_id']})"
+    title = f"{title or 'StackArena report'}: {what} ({data.sweep['env_id']})"
     out.mkdir(parents=True, exist_ok=True)
     written = []
     page = to_html(title, sections)

@@ -90,12 +90,17 @@ def test_tiny_sweep_through_the_cli_on_ray(tmp_path: Path) -> None:
     assert "0 runs trained, 4 already done" in again.stdout
     assert counts(root / "arena.db") == c
     listed = cli("runs", "--json", "--root", str(root))
-    rows = json.loads(listed.stdout)
+    rows = listed_rows = json.loads(listed.stdout)
     assert {r["setting"] for r in rows} == {"maddpg", "st-maddpg-leader0-lam1"}
     assert all(r["steps_done"] == 300 for r in rows)
-    other = cli(*[a if a != "2" else "3" for a in args])
-    assert other.returncode == 2 and "exists with another grid" in other.stderr
+    other = cli(*[a if a != "300" else "400" for a in args])  # what the runs share
+    assert other.returncode == 2 and "steps: 300 → 400" in other.stderr, other.stderr
     assert "--name" in other.stderr and counts(root / "arena.db") == c
+    grown = cli(*[a if a != "2" else "3" for a in args])  # a third seed: two new runs
+    assert "2 runs trained, 4 already done, 0 failed" in grown.stdout, grown.stderr
+    rows = json.loads(cli("runs", "--json", "--root", str(root)).stdout)
+    assert sorted(r["seed_index"] for r in rows) == [0, 0, 1, 1, 2, 2]
+    assert {r["key"] for r in listed_rows} <= {r["key"] for r in rows}  # the first four stay
 
 
 def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_path: Path) -> None:

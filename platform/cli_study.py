@@ -1,0 +1,120 @@
+"""`platform study run|status|check FILE`: the paper's experiments from study files."""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from stackarena.platform.cli_sweep import DbOption, RootOption
+
+study_app = typer.Typer(
+    help="The paper's experiments as study files (studies/*.toml): one resumable command each.",
+    no_args_is_help=True,
+)
+StudyFile = Annotated[Path, typer.Argument(help="Study file (TOML), e.g. studies/cartpoles.toml.")]
+Scale = Annotated[
+    str, typer.Option(help="paper (the study as written) or quick (minutes: a smoke test).")
+]
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(study_app, name="study")
+
+
+def _load(file: Path, scale: str):
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.study import StudyError, load_study
+
+    try:
+        return load_study(file, scale)
+    except StudyError as error:
+        raise UsageError(str(error)) from None
+
+
+@study_app.command("run")
+def run(
+    file: StudyFile,
+    scale: Scale = "paper",
+    workers: Annotated[
+        int | None, typer.Option(help="Runs or chunks at once (Ray workers; default: each command's).")
+    ] = None,
+    no_ray: Annotated[
+        bool, typer.Option("--no-ray", help="Every step in this process, one after another.")
+    ] = False,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the steps' command lines; run nothing.")
+    ] = False,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Run every step of a study in order — pre-trainings, sweeps, tournaments, the
+    report — each as its `platform` command. Rerun it to resume: finished work is skipped,
+    interrupted work continues, and a grown study trains only what is new.
+
+    Example: platform study run studies/cartpoles.toml --scale quick --no-ray
+    """
+    from stackarena.platform.cli import main
+    from stackarena.platform.study import commands
+
+    study = _load(file, scale)
+    lines = commands(study, workers, no_ray)
+    where = ["--root", str(root), *(["--db", db] if db else [])]
+    for i, line in enumerate(lines, 1):
+        typer.echo(f"study {study.name} [{i}/{len(lines)}]: platform {shlex.join(line)}", err=True)
+        if dry_run:
+            continue
+        try:
+            main([*line, *where])
+            code = 0
+        except SystemExit as exit_:
+            code = exit_.code if isinstance(exit_.code, int) else 1
+        if code:
+            typer.echo(
+                f"error: study {study.name}: step {i} ({line[0]}) exited {code}; rerun the "
+                "study to resume once it is fixed",
+                err=True,
+            )
+            raise typer.Exit(code)
+    if not dry_run:
+        typer.echo(f"study {study.name}: all {len(lines)} steps done")
+
+
+@study_app.command("status")
+def status(
+    file: StudyFile,
+    scale: Scale = "paper",
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Each step of a study and how far the store has it (reads only).
+
+    Example: platform study status studies/cartpoles.toml --scale quick
+    """
+    from rich.console import Console
+    from rich.table import Table
+
+    from stackarena.platform.store import default_url
+    from stackarena.platform.study import study_status
+
+    study = _load(file, scale)
+    url = db if db is not None else (default_url(root) if (root / "arena.db").exists() else None)
+    table = Table("step", "what", "progress", "state", title=f"study {study.name} ({scale})")
+    for row in study_status(study, url, root):
+        table.add_row(row["step"], row["what"], row["progress"], row["state"])
+    Console(width=120).print(table)
+
+
+@study_app.command("check")
+def check(file: StudyFile, scale: Scale = "paper") -> None:
+    """Validate a study file; print its steps' command lines.
+
+    Example: platform study check studies/hopper.toml
+    """
+    from stackarena.platform.study import commands
+
+    study = _load(file, scale)
+    for line in commands(study):
+        typer.echo(f"platform {shlex.join(line)}")

@@ -1,0 +1,492 @@
+"""Studies: one of the paper's experiments as one TOML file and one resumable command.
+
+A study file names its pre-trainings, sweeps, tournaments and report:
+
+    [study]
+    name = "cartpoles"
+    title = "Competitive cartpoles (paper §5.1)"
+
+    [[sweep]]                       # any number; `platform sweep` with these options
+    name = "cartpoles-symmetric"
+    game = "cartpoles"
+    algos = ["maddpg", "st-maddpg"]
+    leaders = [0]
+    lambdas = [1]
+    seeds = 4
+    steps = 100000
+    set = { hidden = [64, 64], cg_iters = [5, 20] }   # a list of values: a grid axis
+    env = { force_ratio = 1.0 }                        # game options (a list: an axis)
+
+    [[tournament]]                  # `platform tournament KIND SWEEP` with these options
+    kind = "round-robin"
+    sweep = "cartpoles-symmetric"
+    games = 20
+
+    [report]                        # `platform report` over the study's sweeps
+    unit = "game"
+
+    [scale.quick]                   # `--scale quick`: minutes instead of hours
+    steps = 600
+    seeds = 2
+    games = 2
+    set = { hidden = [16, 16], warmup_steps = 100 }
+
+Each step is the command line of the CLI command it corresponds to, run in this process
+(`commands` lists them), so a study checks, stores and resumes exactly as those
+commands do: rerunning a study trains and plays only what is missing, and a grown study
+(more seeds or settings) trains only what is new. At a scale other than `paper`, every
+sweep and pre-training is named `<name>-<scale>`, so that a smoke test never mixes with
+the real runs in one store.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from stackarena.platform.errors import GridError
+
+SCALES = ("paper", "quick")
+
+
+class StudyError(GridError):
+    """A study file that does not validate: the message names the file, line and key."""
+
+
+@dataclass(frozen=True)
+class SweepStep:
+    name: str
+    game: str
+    algos: tuple[str, ...]
+    leaders: tuple[int, ...]
+    lambdas: tuple[float, ...] | None
+    seeds: int
+    steps: int
+    values: dict[str, Any]  # config values (--set)
+    axes: dict[str, tuple[Any, ...]]  # grid axes (--axis), game options as env.NAME
+    env: dict[str, Any]  # game options (--env-option)
+    init: str | None  # a pre-training of the study that every run starts from
+    pack: int | None
+
+
+@dataclass(frozen=True)
+class PretrainStep:
+    name: str
+    game: str
+    rounds: int
+    steps: int
+    values: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TournamentStep:
+    kind: str
+    sweep: str
+    options: dict[str, Any]  # the kind's parameters
+
+
+@dataclass(frozen=True)
+class Study:
+    path: Path
+    name: str
+    title: str
+    scale: str
+    pretrains: list[PretrainStep] = field(default_factory=list)
+    sweeps: list[SweepStep] = field(default_factory=list)
+    tournaments: list[TournamentStep] = field(default_factory=list)
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+# Reading and checking ---------------------------------------------------------------------
+class _Where:
+    """Line numbers of keys in a TOML text (tomllib gives values, not positions)."""
+
+    def __init__(self, path: Path, text: str) -> None:
+        self.path, self.lines = path, text.splitlines()
+
+    def line(self, table: str | None, index: int | None, key: str | None) -> int:
+        """The line of `key` in the `index`-th `[[table]]` (or `[table]`), else the table's."""
+        seen, start = -1, 0
+        if table is not None:
+            header = re.compile(rf"^\s*\[\[?\s*{re.escape(table)}\s*\]\]?\s*(#.*)?$")
+            for n, text in enumerate(self.lines):
+                if header.match(text):
+                    seen += 1
+                    if index is None or seen == index:
+                        start = n
+                        break
+        if key is not None:
+            pattern = re.compile(rf"(^|[\s{{,]){re.escape(key)}\s*=")
+            for n in range(start + (1 if table else 0), len(self.lines)):
+                text = self.lines[n]
+                if table is not None and n > start and text.lstrip().startswith("["):
+                    break
+                if pattern.search(text.split("#")[0]):
+                    return n + 1
+        return start + 1
+
+    def error(self, message: str, table: str | None, index: int | None, key: str | None):
+        where = f"{table}[{index}]" if index is not None else (table or "")
+        label = ".".join(p for p in (where, key or "") if p)
+        return StudyError(f"{self.path}:{self.line(table, index, key)}: {label}: {message}")
+
+
+def _take(
+    where: _Where,
+    table: dict[str, Any],
+    name: str,
+    index: int | None,
+    schema: dict[str, tuple[type | tuple[type, ...], Any]],
+) -> dict[str, Any]:
+    """The table's values by `schema` (key → (types, default; REQUIRED: must be there))."""
+    unknown = sorted(set(table) - set(schema))
+    if unknown:
+        known = ", ".join(schema)
+        raise where.error(f"unknown key (known: {known})", name, index, unknown[0])
+    out = {}
+    for key, (types, default) in schema.items():
+        if key not in table:
+            if default is _REQUIRED:
+                raise where.error("missing", name, index, key)
+            out[key] = default
+            continue
+        value = table[key]
+        allowed = types if isinstance(types, tuple) else (types,)
+        if not isinstance(value, allowed) or (isinstance(value, bool) and bool not in allowed):
+            raise where.error(f"expected {_type_names(types)}, got {value!r}", name, index, key)
+        out[key] = value
+    return out
+
+
+_REQUIRED = object()
+
+
+def _type_names(types: type | tuple[type, ...]) -> str:
+    names = {str: "a string", int: "an integer", float: "a number", list: "a list",
+             dict: "a table", bool: "true or false"}  # fmt: skip
+    return " or ".join(names.get(t, t.__name__) for t in (types if isinstance(types, tuple) else (types,)))
+
+
+def load_study(path: str | Path, scale: str = "paper") -> Study:
+    """Read and check a study file; `scale` applies its `[scale.<name>]` table."""
+    path = Path(path)
+    if scale not in SCALES:
+        raise StudyError(f"--scale must be one of {', '.join(SCALES)}, got {scale!r}")
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise StudyError(f"{path}: cannot read ({error.strerror or error})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise StudyError(f"{path}: not valid TOML: {error}") from None
+    where = _Where(path, text)
+    top = _take(where, data, "", None, {
+        "study": (dict, _REQUIRED), "sweep": (list, []), "pretrain": (list, []),
+        "tournament": (list, []), "report": (dict, {}), "scale": (dict, {}),
+    })  # fmt: skip
+    head = _take(where, top["study"], "study", None, {
+        "name": (str, _REQUIRED), "title": (str, ""), "description": (str, ""),
+    })  # fmt: skip
+    scales = top["scale"]
+    for name in scales:
+        if name not in SCALES or name == "paper":
+            raise where.error(f"unknown scale (known: {', '.join(SCALES[1:])})", "scale", None, name)
+    shrink = _take(where, scales.get(scale, {}), f"scale.{scale}", None, {
+        "steps": (int, None), "seeds": (int, None), "games": (int, None),
+        "trials": (int, None), "max_steps": (int, None), "pretrain_steps": (int, None),
+        "set": (dict, {}),
+    })  # fmt: skip
+    suffix = "" if scale == "paper" else f"-{scale}"
+    study = Study(path, _name(where, head["name"], "study", None), head["title"], scale)
+
+    for i, table in enumerate(top["pretrain"]):
+        p = _take(where, table, "pretrain", i, {
+            "name": (str, _REQUIRED), "game": (str, _REQUIRED), "rounds": (int, 2),
+            "steps": (int, 20_000), "set": (dict, {}),
+        })  # fmt: skip
+        values = {**p["set"], **shrink["set"]}
+        steps = shrink["pretrain_steps"] or p["steps"]
+        _positive(where, "pretrain", i, rounds=p["rounds"], steps=steps)
+        study.pretrains.append(PretrainStep(_name(where, p["name"], "pretrain", i) + suffix,
+                                            _game(where, p["game"], "pretrain", i), p["rounds"],
+                                            steps, values))  # fmt: skip
+    pretrains = {p.name.removesuffix(suffix) for p in study.pretrains}
+
+    for i, table in enumerate(top["sweep"]):
+        s = _take(where, table, "sweep", i, {
+            "name": (str, _REQUIRED), "game": (str, _REQUIRED), "algos": (list, ["maddpg", "st-maddpg"]),
+            "leaders": (list, [0, 1]), "lambdas": (list, None), "seeds": (int, 3),
+            "steps": (int, 100_000), "set": (dict, {}), "env": (dict, {}), "init": (str, None),
+            "pack": (int, None),
+        })  # fmt: skip
+        game = _game(where, s["game"], "sweep", i)
+        values, axes = _split_axes({**s["set"], **shrink["set"]})
+        env, env_axes = _split_axes(s["env"])
+        axes.update({f"env.{k}": v for k, v in env_axes.items()})
+        seeds = min(s["seeds"], shrink["seeds"]) if shrink["seeds"] else s["seeds"]
+        steps = shrink["steps"] or s["steps"]
+        _positive(where, "sweep", i, seeds=seeds, steps=steps)
+        if s["init"] is not None and s["init"] not in pretrains:
+            raise where.error(f"no pre-training named {s['init']!r} in this study", "sweep", i, "init")
+        step = SweepStep(
+            _name(where, s["name"], "sweep", i) + suffix, game, tuple(map(str, s["algos"])),
+            tuple(s["leaders"]), tuple(s["lambdas"]) if s["lambdas"] is not None else None,
+            seeds, steps, values, axes, env, s["init"] + suffix if s["init"] else None, s["pack"],
+        )  # fmt: skip
+        _check_sweep(where, i, step)
+        study.sweeps.append(step)
+    sweeps = {s.name.removesuffix(suffix) for s in study.sweeps}
+
+    for i, table in enumerate(top["tournament"]):
+        kind_name = table.get("kind")
+        t = _take(where, {k: v for k, v in table.items() if k in ("kind", "sweep")}, "tournament",
+                  i, {"kind": (str, _REQUIRED), "sweep": (str, _REQUIRED)})  # fmt: skip
+        if t["sweep"] not in sweeps:
+            raise where.error(f"no sweep named {t['sweep']!r} in this study", "tournament", i, "sweep")
+        options = {k: v for k, v in table.items() if k not in ("kind", "sweep")}
+        options = _check_tournament(where, i, str(kind_name), options, shrink)
+        study.tournaments.append(TournamentStep(t["kind"], t["sweep"] + suffix, options))
+
+    report = _take(where, top["report"], "report", None, {
+        "sweeps": (list, None), "unit": (str, "seed"), "format": (str, "html,pdf"),
+    })  # fmt: skip
+    if report["unit"] not in ("seed", "game"):
+        raise where.error("must be seed or game", "report", None, "unit")
+    for name in report["sweeps"] or []:
+        if name not in sweeps:
+            raise where.error(f"no sweep named {name!r} in this study", "report", None, "sweeps")
+    names = report["sweeps"] or [s.name.removesuffix(suffix) for s in study.sweeps]
+    study.report.update(report, sweeps=[n + suffix for n in names])
+    return study
+
+
+def _name(where: _Where, value: str, table: str, index: int | None) -> str:
+    from stackarena.platform.grid import check_name
+
+    try:
+        return check_name(value)
+    except GridError as error:
+        raise where.error(str(error), table, index, "name") from None
+
+
+def _game(where: _Where, value: str, table: str, index: int) -> str:
+    from stackarena.envs import UnknownEnvError, spec
+
+    try:
+        return spec(value).id
+    except UnknownEnvError as error:
+        raise where.error(str(error), table, index, "game") from None
+
+
+def _positive(where: _Where, table: str, index: int, **values: int) -> None:
+    for key, value in values.items():
+        if value < 1:
+            raise where.error(f"must be ≥ 1, got {value}", table, index, key)
+
+
+def _split_axes(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, tuple[Any, ...]]]:
+    """Values and axes: a list is an axis, except a list of numbers for a tuple-valued
+    key (hidden = [64, 64]), whose axis is a list of lists."""
+    from stackarena.platform.grid import tuple_keys
+
+    single, axes = {}, {}
+    for key, value in values.items():
+        if key in tuple_keys():
+            if value and all(isinstance(v, list) for v in value):
+                axes[key] = tuple(tuple(v) for v in value)
+            else:
+                single[key] = tuple(value) if isinstance(value, list) else value
+        elif isinstance(value, list):
+            axes[key] = tuple(value)
+        else:
+            single[key] = value
+    return single, axes
+
+
+def _check_sweep(where: _Where, index: int, step: SweepStep) -> None:
+    """The sweep's values as the CLI checks them (the same parsers), before anything runs."""
+    from stackarena.agents.config import ALGORITHMS
+    from stackarena.platform.grid import parse_axes, parse_overrides
+
+    for algo in step.algos:
+        if algo not in ALGORITHMS:
+            raise where.error(f"unknown algorithm {algo!r}; known: {', '.join(ALGORITHMS)}",
+                              "sweep", index, "algos")  # fmt: skip
+    if any(x not in (0, 1) for x in step.leaders):
+        raise where.error("leaders are 0 and 1", "sweep", index, "leaders")
+    try:
+        parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()], step.algos)
+    except GridError as error:
+        key = next((k for k in step.values if f" {k}" in str(error) or f"{k!r}" in str(error)),
+                   None)  # fmt: skip
+        raise where.error(str(error), "sweep", index, key or "set") from None
+    try:
+        parse_axes([f"{k}={_cli_axis(v)}" for k, v in step.axes.items()], step.algos)
+    except GridError as error:
+        raise where.error(str(error), "sweep", index, "set") from None
+
+
+def _check_tournament(
+    where: _Where, index: int, kind_name: str, options: dict[str, Any], shrink: dict[str, Any]
+) -> dict[str, Any]:
+    from stackarena.tournaments.kinds import KINDS
+
+    kind = KINDS.get(kind_name)
+    if kind is None or not kind.on_cli:
+        known = ", ".join(k for k, v in KINDS.items() if v.on_cli)
+        raise where.error(f"unknown kind {kind_name!r}; known: {known}", "tournament", index, "kind")
+    params = {p.name: p for p in kind.params}
+    for key, value in options.items():
+        param = params.get(key)
+        if param is None:
+            raise where.error(f"{kind_name} takes no {key!r} (it takes {', '.join(params)})",
+                              "tournament", index, key)  # fmt: skip
+        expected = (list,) if param.type == list[str] else (str, list) if key == "forces" else (
+            param.type,
+        )
+        if not isinstance(value, expected) or isinstance(value, bool):
+            raise where.error(f"expected {_type_names(expected)}, got {value!r}",
+                              "tournament", index, key)  # fmt: skip
+    for name in ("games", "trials", "max_steps"):
+        if shrink.get(name) and name in params:
+            options[name] = min(options.get(name, params[name].default), shrink[name])
+    return options
+
+
+# Command lines ----------------------------------------------------------------------------
+def _cli_value(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return ",".join(map(str, value))
+    return str(value)
+
+
+def _cli_axis(values: tuple[Any, ...]) -> str:
+    if values and isinstance(values[0], tuple):
+        return "/".join(",".join(map(str, v)) for v in values)
+    return ",".join(map(str, values))
+
+
+def commands(study: Study, workers: int | None = None, no_ray: bool = False) -> list[list[str]]:
+    """The study's steps as `platform` command lines, in order: pre-trainings, then each
+    sweep followed by its tournaments, then the report (without --root/--db)."""
+    from stackarena.envs import spec
+
+    run = (["--no-ray"] if no_ray else []) + ([f"--workers={workers}"] if workers else [])
+    out = []
+    for p in study.pretrains:
+        out.append(["pretrain", spec(p.game).short_name, "--name", p.name, "--rounds",
+                    str(p.rounds), "--steps", str(p.steps),
+                    *(f"--set={k}={_cli_value(v)}" for k, v in p.values.items())])  # fmt: skip
+    for s in study.sweeps:  # each sweep, then the tournaments of its agents
+        line = ["sweep", spec(s.game).short_name, "--name", s.name, "--algo", ",".join(s.algos),
+                "--leader", ",".join(map(str, s.leaders)), "--seeds", str(s.seeds),
+                "--steps", str(s.steps)]  # fmt: skip
+        if s.lambdas is not None:
+            line += ["--lambda", ",".join(f"{x:g}" for x in s.lambdas)]
+        line += [f"--set={k}={_cli_value(v)}" for k, v in s.values.items()]
+        line += [f"--axis={k}={_cli_axis(v)}" for k, v in s.axes.items()]
+        line += [f"--env-option={k}={v}" for k, v in s.env.items()]
+        line += ["--init", s.init] if s.init else []
+        line += ["--pack", str(s.pack)] if s.pack else []
+        out.append(line + run)
+        for t in study.tournaments:
+            if t.sweep != s.name:
+                continue
+            line = ["tournament", t.kind, t.sweep]
+            for key, value in t.options.items():
+                flag = "--" + key.replace("_", "-")
+                if isinstance(value, list) and key != "forces":
+                    line += [f"{flag}={v}" for v in value]
+                else:
+                    line += [f"{flag}={_cli_value(value)}"]
+            out.append(line + run)
+    report = study.report
+    out.append(["report", *report["sweeps"], "--unit", report["unit"], "--format",
+                report["format"], "--title", study.title or study.name, "--name",
+                study.name + ("" if study.scale == "paper" else f"-{study.scale}")])  # fmt: skip
+    return out
+
+
+# Where a study stands -------------------------------------------------------------------
+def study_status(study: Study, url: str | None, root: Path) -> list[dict[str, Any]]:
+    """Each step: what it is, and how far the store has it (nothing is written)."""
+    from sqlalchemy import select
+    from sqlalchemy.orm import Session
+
+    from stackarena.platform.store import Run, StoreError, Sweep, open_store
+
+    engine = None
+    if url is not None:
+        try:
+            engine = open_store(url, create=False)
+        except StoreError:
+            engine = None
+    rows: list[dict[str, Any]] = []
+    try:
+        stored: dict[str, Any] = {}
+        if engine is not None:
+            with Session(engine) as session:
+                for sweep in session.scalars(select(Sweep)):
+                    done = session.scalars(
+                        select(Run.key).where(Run.sweep_id == sweep.id, Run.status == "done")
+                    ).all()
+                    stored[sweep.name] = (sweep.grid, set(done))
+        for p in study.pretrains:
+            _, done = stored.get(p.name, ({}, set()))
+            rows.append(_row("pretrain", p.name, len(done), 2 * p.rounds, "stages"))
+        for s in study.sweeps:
+            keys = {spec.key for spec in _sweep_runs(s, stored.get(s.name, (None, set()))[0])}
+            done = stored.get(s.name, ({}, set()))[1] & keys
+            rows.append(_row("sweep", s.name, len(done), len(keys), "runs"))
+        tables = _tournaments(url) if engine is not None else []
+        for t in study.tournaments:
+            mine = [r for r in tables if r["kind"] == t.kind and r["sweep"] == t.sweep]
+            stored_games = max((r["games_stored"] for r in mine), default=0)
+            expected = max((r["games_expected"] for r in mine), default=0)
+            row = _row("tournament", f"{t.kind} {t.sweep}", stored_games, expected, "games")
+            if not mine:
+                row["state"] = "to do"
+            rows.append(row)
+        label = study.name + ("" if study.scale == "paper" else f"-{study.scale}")
+        report = root / "reports" / f"report-{label}.html"
+        rows.append({"step": "report", "what": str(report), "progress": "",
+                     "state": "done" if report.is_file() else "to do"})  # fmt: skip
+    finally:
+        if engine is not None:
+            engine.dispose()
+    return rows
+
+
+def _row(step: str, what: str, done: int, total: int, unit: str) -> dict[str, Any]:
+    state = "done" if total and done >= total else ("to do" if done == 0 else "partly done")
+    return {"step": step, "what": what, "progress": f"{done}/{total} {unit}", "state": state}
+
+
+def _sweep_runs(step: SweepStep, stored_grid: dict[str, Any] | None) -> list[Any]:
+    """The runs `platform sweep` makes of this step (the stored sweep's seed scheme)."""
+    import dataclasses
+
+    from stackarena.envs import spec
+    from stackarena.platform.grid import Grid, parse_axes, parse_overrides, runs
+
+    lambdas = step.lambdas if step.lambdas is not None else spec(step.game).lambdas
+    overrides = parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()],
+                                step.algos)  # fmt: skip
+    axes = parse_axes([f"{k}={_cli_axis(v)}" for k, v in step.axes.items()], step.algos)
+    grid = Grid(step.game, step.algos, step.leaders, tuple(float(x) for x in lambdas),
+                step.seeds, step.steps, overrides, dict(step.env), axes)  # fmt: skip
+    if stored_grid is not None and "algos" in stored_grid:
+        grid = dataclasses.replace(grid, seed_scheme=stored_grid.get("seed_scheme", "sweep"))
+    if step.init:
+        return []  # the starting pair's hash is part of each run: known once it is trained
+    return runs(grid, step.name)
+
+
+def _tournaments(url: str | None) -> list[dict[str, Any]]:
+    from stackarena.tournaments.run import tournament_table
+
+    return tournament_table(url) if url is not None else []
