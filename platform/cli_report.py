@@ -38,6 +38,14 @@ def report(
     name: Annotated[
         str | None, typer.Option(help="File name: report-NAME.html (default: the sweeps').")
     ] = None,
+    separate: Annotated[
+        bool,
+        typer.Option(
+            "--separate",
+            help="Report each sweep on its own (different games: a study), under a first "
+            "section that gathers their results; without it, several sweeps pool.",
+        ),
+    ] = False,
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
@@ -48,7 +56,7 @@ def report(
     """
     from stackarena.platform.cli import UsageError
     from stackarena.platform.cli_sweep import _existing_store, check_name
-    from stackarena.reports.build import make_report
+    from stackarena.reports.build import make_report, make_study_report
 
     try:
         formats = tuple(f.strip() for f in format_.split(","))
@@ -60,16 +68,29 @@ def report(
             check_name(sweep, "SWEEP")
         if name is not None:
             check_name(name)
-        paths = make_report(
-            _existing_store(root, db),
-            sweeps,
-            out or root / "reports",
-            formats,
-            tournament,
-            unit,
-            title,
-            name,
-        )
+        if separate:
+            if tournament:
+                raise GridError("--separate reports every tournament of each sweep: no --tournament")
+            paths = make_study_report(
+                _existing_store(root, db),
+                sweeps,
+                out or root / "reports",
+                formats,
+                unit,
+                title or "StackArena report",
+                name or "+".join(sweeps),
+            )
+        else:
+            paths = make_report(
+                _existing_store(root, db),
+                sweeps,
+                out or root / "reports",
+                formats,
+                tournament,
+                unit,
+                title,
+                name,
+            )
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
     for path in paths:

@@ -185,9 +185,10 @@ def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple
                 raise GridError(f"--axis {key}: the grid sets {key} itself (--algo, --leader, "
                                 "--lambda, --seeds, --steps)")  # fmt: skip
             items = raw.split("/") if types.get(key) == tuple[int, ...] else raw.split(",")
-            values = tuple(
-                parse_overrides([f"{key}={v.strip()}"], algos)[key] for v in items
-            )
+            try:
+                values = tuple(parse_overrides([f"{key}={v.strip()}"], algos)[key] for v in items)
+            except GridError as error:  # said as the axis's, not as a --set's
+                raise GridError(f"--axis {key}: {str(error).split(': ', 1)[-1]}") from None
         if len(values) < 2 or len(set(values)) != len(values):
             raise GridError(f"--axis {key}: give two or more different values, got {raw!r}")
         out[key] = values

@@ -324,10 +324,11 @@ def _check_sweep(where: _Where, index: int, step: SweepStep) -> None:
         key = next((k for k in step.values if f" {k}" in str(error) or f"{k!r}" in str(error)),
                    None)  # fmt: skip
         raise where.error(str(error), "sweep", index, key or "set") from None
-    try:
-        parse_axes([f"{k}={_cli_axis(v)}" for k, v in step.axes.items()], step.algos)
-    except GridError as error:
-        raise where.error(str(error), "sweep", index, "set") from None
+    for key, values in step.axes.items():
+        try:
+            parse_axes([f"{key}={_cli_axis(values)}"], step.algos)
+        except GridError as error:
+            raise where.error(str(error), "sweep", index, key.removeprefix("env.")) from None
 
 
 def _check_tournament(
@@ -405,7 +406,7 @@ def commands(study: Study, workers: int | None = None, no_ray: bool = False) -> 
                     line += [f"{flag}={_cli_value(value)}"]
             out.append(line + run)
     report = study.report
-    out.append(["report", *report["sweeps"], "--unit", report["unit"], "--format",
+    out.append(["report", *report["sweeps"], "--separate", "--unit", report["unit"], "--format",
                 report["format"], "--title", study.title or study.name, "--name",
                 study.name + ("" if study.scale == "paper" else f"-{study.scale}")])  # fmt: skip
     return out

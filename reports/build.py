@@ -732,3 +732,62 @@ def make_report(
         for _, fig in s.figures:
             plt.close(fig)
     return written
+
+
+def make_study_report(
+    url: str,
+    sweeps: list[str],
+    out: Path,
+    formats: tuple[str, ...] = ("html", "pdf"),
+    unit: str = "seed",
+    title: str = "StackArena study",
+    label: str = "study",
+) -> list[Path]:
+    """One report over a study's sweeps, each reported on its own (its settings compared
+    within it, never across games), under a first section that gathers the experiment's
+    result as the paper shows it: per sweep, the scores of its first tournament by
+    setting, its U tests and its score distributions."""
+    engine = open_store(url, create=False)
+    try:
+        loaded = [(name, load_many(engine, [name])) for name in sweeps]
+    finally:
+        engine.dispose()
+    top = Section("The experiment")
+    top.notes.append(
+        "Per sweep (one game each), its first tournament: scores by setting, the U tests "
+        f"against the baseline at both units (verdicts at the {unit} unit), and the score "
+        "distributions. The sweeps' own sections follow."
+    )
+    sections: list[Section] = [top]
+    provenance: Section | None = None
+    for name, data in loaded:
+        built = build(data, unit)
+        first = next((s for s in built if s.title.startswith("Tournament ")), None)
+        if first is not None:
+            top.tables += [(f"{name}: {caption}", rows, sql) for caption, rows, sql in first.tables]
+            top.figures += [(f"{name}: {caption}", fig) for caption, fig in first.figures]
+        else:
+            top.notes.append(f"{name}: no tournament stored yet.")
+        for s in built:
+            if s.title == "Provenance":
+                provenance = s
+                continue
+            s.title = f"{name}: {s.title}"
+            sections.append(s)
+    if provenance is not None:
+        sections.append(provenance)
+    out.mkdir(parents=True, exist_ok=True)
+    page = to_html(f"{title} ({', '.join(sweeps)})", sections)
+    written = []
+    if "html" in formats:
+        path = out / f"report-{label}.html"
+        path.write_text(page, encoding="utf-8")
+        written.append(path)
+    if "pdf" in formats:
+        path = out / f"report-{label}.pdf"
+        to_pdf(path, page)
+        written.append(path)
+    for s in sections:
+        for _, fig in s.figures:
+            plt.close(fig)
+    return written

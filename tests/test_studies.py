@@ -1,0 +1,183 @@
+"""Study files: validation with file, line and key; a quick study end to end through the
+CLI, resumed and grown; seeds that derive from the setting, not the sweep's name."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from stackarena.platform.cli import main
+from stackarena.platform.study import StudyError, commands, load_study
+
+STUDIES = Path(__file__).resolve().parent.parent / "studies"
+
+
+def cli(capsys, *args: str) -> tuple[int, str, str]:
+    try:
+        main(list(args))
+        code = 0
+    except SystemExit as exit_:
+        code = int(exit_.code or 0)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("name", ["cartpoles", "hopper", "fencing"])
+@pytest.mark.parametrize("scale", ["paper", "quick"])
+def test_the_shipped_studies_validate_and_make_the_clis_commands(name, scale) -> None:
+    study = load_study(STUDIES / f"{name}.toml", scale)
+    lines = commands(study)
+    assert lines[-1][0] == "report" and "--separate" in lines[-1]
+    kinds = [line[0] for line in lines]
+    assert kinds.count("sweep") == len(study.sweeps) >= 1
+    if scale == "quick":
+        assert all(s.name.endswith("-quick") for s in study.sweeps)
+        assert all(s.steps <= 600 for s in study.sweeps)
+
+
+def test_the_paper_studies_hold_the_papers_settings() -> None:
+    cartpoles = load_study(STUDIES / "cartpoles.toml")
+    symmetric, force30, ablation = cartpoles.sweeps
+    assert symmetric.seeds == force30.seeds == 4 and symmetric.steps >= 100_000
+    assert symmetric.values["warmup_steps"] == 10_000 and force30.env == {"force_ratio": 0.3}
+    assert ablation.axes == {"cg_iters": (5, 20)}
+    assert [t.options["games"] for t in cartpoles.tournaments] == [20, 20, 20]
+    hopper = load_study(STUDIES / "hopper.toml")
+    assert hopper.sweeps[0].algos == ("maddpg", "st-maddpg", "ppo", "st-ppo")
+    assert hopper.sweeps[0].lambdas == (5000,) and hopper.sweeps[0].seeds == 20
+    disturbance = hopper.tournaments[0].options
+    assert disturbance == {"forces": "0,0.1,10", "trials": 100, "max_steps": 3000}
+    fencing = load_study(STUDIES / "fencing.toml")
+    assert fencing.pretrains[0].rounds == 2 and fencing.sweeps[0].init == "fencing-pretrain"
+    assert fencing.sweeps[0].lambdas == (50, 500, 1000) and fencing.sweeps[0].seeds == 10
+    assert fencing.tournaments[0].options["games"] == 100
+
+
+GOOD = """[study]
+name = "s"
+
+[[sweep]]
+name = "a"
+game = "cartpoles"
+seeds = 2
+steps = 300
+set = { hidden = [16, 16], batch_size = 16 }
+
+[[tournament]]
+kind = "round-robin"
+sweep = "a"
+games = 2
+"""
+
+
+@pytest.mark.parametrize(
+    ("change", "line", "message"),
+    [
+        (("seeds = 2", "seeds = \"two\""), 7, "sweep[0].seeds: expected an integer"),
+        (("steps = 300", "steps = 300\nstep = 5"), 9, "sweep[0].step: unknown key"),
+        (("batch_size = 16", "batch_size = -3"), 9, "sweep[0].batch_size: --set batch_size=-3"),
+        (("batch_size = 16", "lr = [0.001, -1]"), 9, "sweep[0].lr: --axis lr"),
+        (('game = "cartpoles"', 'game = "chess"'), 6, "sweep[0].game: unknown"),
+        (('sweep = "a"', 'sweep = "b"'), 13, "tournament[0].sweep: no sweep named 'b'"),
+        (("games = 2", "games = 2\nopponent = \"x\""), 15, "tournament[0].opponent: round-robin"),
+        (('kind = "round-robin"', 'kind = "melee"'), 12, "tournament[0].kind: unknown kind"),
+        (('name = "a"', 'name = "../a"'), 5, "sweep[0].name:"),
+        (('[study]\nname = "s"', '[study]\ntitle = "t"'), 1, "study.name: missing"),
+        (("[[tournament]]", "[[tournament]"), 0, "not valid TOML"),
+    ],
+)
+def test_a_bad_study_file_names_its_file_line_and_key(tmp_path, change, line, message) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(GOOD.replace(*change))
+    with pytest.raises(StudyError) as error:
+        load_study(path)
+    text = str(error.value)
+    assert text.startswith(f"{path}:{line}: " if line else f"{path}: "), text
+    assert message in text and "\n" not in text
+
+
+def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) -> None:
+    root = tmp_path / "arena"
+    study = STUDIES / "cartpoles.toml"
+    code, out, err = cli(capsys, "study", "run", str(study), "--scale", "quick", "--no-ray",
+                         "--root", str(root))  # fmt: skip
+    assert code == 0, err
+    assert "all 7 steps done" in out
+    report = root / "reports" / "report-cartpoles-quick.html"
+    assert report.is_file() and (root / "reports" / "report-cartpoles-quick.pdf").is_file()
+    page = report.read_text()
+    assert page.index("The experiment") < page.index("cartpoles-symmetric-quick: Headline")
+    with sqlite3.connect(root / "arena.db") as c:
+        counts = [c.execute(f"select count(*) from {t}").fetchone()[0] for t in
+                  ("runs", "checkpoints", "metrics", "games")]  # fmt: skip
+        assert counts[0] == 12 and counts[3] == 3 * 2 * 2 * 2 * 2
+    code, out, err = cli(capsys, "study", "run", str(study), "--scale", "quick", "--no-ray",
+                         "--root", str(root))  # fmt: skip
+    assert code == 0 and "0 runs trained, 4 already done" in out
+    with sqlite3.connect(root / "arena.db") as c:
+        again = [c.execute(f"select count(*) from {t}").fetchone()[0] for t in
+                 ("runs", "checkpoints", "metrics", "games")]  # fmt: skip
+    assert again == counts  # nothing twice
+    code, out, _ = cli(capsys, "study", "status", str(study), "--scale", "quick",
+                       "--root", str(root))  # fmt: skip
+    assert code == 0 and out.count("done") >= 7 and "to do" not in out
+
+    # a third seed: the sweep grows by one run per setting, the others stay as they are
+    grown = tmp_path / "grown.toml"
+    text = study.read_text().replace("seeds = 2\ngames = 2", "seeds = 3\ngames = 2")
+    grown.write_text(text)
+    code, out, err = cli(capsys, "study", "run", str(grown), "--scale", "quick", "--no-ray",
+                         "--root", str(root))  # fmt: skip
+    assert code == 0, err
+    assert "2 runs trained, 4 already done" in out
+    # a change to what the runs share is refused with the difference, storing nothing
+    changed = tmp_path / "changed.toml"
+    changed.write_text(study.read_text().replace("steps = 600", "steps = 700"))
+    code, _, err = cli(capsys, "study", "run", str(changed), "--scale", "quick", "--no-ray",
+                       "--root", str(root))  # fmt: skip
+    assert code == 2 and "steps: 600 → 700" in err
+
+
+def test_a_runs_seed_and_key_follow_its_setting_not_its_sweeps_name(tmp_path, capsys) -> None:
+    root = tmp_path / "arena"
+    base = ["sweep", "cartpoles", "--algo", "maddpg", "--seeds", "2", "--steps", "200",
+            "--dry-run", "--root", str(root), "--set=hidden=8,8"]  # fmt: skip
+    _, first, _ = cli(capsys, *base, "--name", "one")
+    _, second, _ = cli(capsys, *base, "--name", "two")
+    seeds = [line.split()[1:] for line in first.splitlines()[1:]]
+    assert seeds and seeds == [line.split()[1:] for line in second.splitlines()[1:]]
+
+
+def test_an_axis_spans_config_keys_and_game_options(tmp_path, capsys) -> None:
+    code, out, err = cli(capsys, "sweep", "cartpoles", "--algo", "st-maddpg", "--leader", "0",
+                         "--lambda", "1", "--seeds", "1", "--steps", "100", "--dry-run",
+                         "--axis", "cg_iters=5,20", "--axis", "env.force_ratio=1,0.3",
+                         "--root", str(tmp_path))  # fmt: skip
+    assert code == 0, err
+    settings = [line.split()[0] for line in out.splitlines()[1:]]
+    assert settings == [
+        "st-maddpg-leader0-lam1-cg_iters5-force_ratio1",
+        "st-maddpg-leader0-lam1-cg_iters5-force_ratio0.3",
+        "st-maddpg-leader0-lam1-cg_iters20-force_ratio1",
+        "st-maddpg-leader0-lam1-cg_iters20-force_ratio0.3",
+    ]
+    code, _, err = cli(capsys, "sweep", "cartpoles", "--axis", "cg_iters=5", "--dry-run",
+                       "--root", str(tmp_path))  # fmt: skip
+    assert code == 2 and "two or more different values" in err
+
+
+def test_an_earlier_releases_sweep_keeps_its_seeds(tmp_path) -> None:
+    """A stored grid without a seed scheme (release 3) derives seeds from its name."""
+    from stackarena.platform.grid import Grid, derive_seed, merge_grids, runs
+
+    grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (0,), (1.0,), 2, 100, {}, {})
+    stored = {k: v for k, v in grid.to_json().items() if k not in ("axes", "seed_scheme")}
+    merged = merge_grids(stored, grid)
+    assert merged.seed_scheme == "sweep"
+    assert [r.config.seed for r in runs(merged, "old")] == [
+        derive_seed("old", "maddpg", i) for i in range(2)
+    ]
+    assert json.dumps(merged.to_json()["axes"]) == "{}"
