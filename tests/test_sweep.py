@@ -354,3 +354,46 @@ def test_progress_shows_no_rate_before_any_run_has_reported_a_step() -> None:
     progress.step("b", 60)
     assert "| - env steps/s |" not in progress.summary()
     assert "runs 1/2 done, 1 running, 0 failed" in progress.summary()
+
+
+def _stored_runs(db: Path) -> dict:
+    """Per run key: its row, its checkpoints' steps and files, its metrics."""
+    with sqlite3.connect(db) as c:
+        out = {}
+        for run_id, key, *row in c.execute(
+            "select id, key, setting, seed_index, seed, status, steps_done from runs"
+        ):
+            files = c.execute(
+                "select step, path from checkpoints where run_id=? order by step", (run_id,)
+            ).fetchall()
+            metrics = c.execute(
+                "select step, name, value from metrics where run_id=? and name not like "
+                "'perf/%' order by step, name",
+                (run_id,),
+            ).fetchall()
+            out[key] = (row, files, metrics)
+    return out
+
+
+def test_a_packed_sweep_stores_what_an_unpacked_one_does(tmp_path: Path) -> None:
+    """8 seeds of 2 settings trained as 2 populations of 4 on Ray, against one run at a
+    time in-process: the same runs, keys, seeds, checkpoint steps and files, metric names
+    and steps. Values agree to float32 rounding: a batched product of 4 members sums in
+    another order than 4 products of one (bit-equal in float64, see test_population)."""
+    base = ["sweep", "cartpoles", "--algo", "maddpg,st-maddpg", "--leader", "0", "--lambda",
+            "1", "--seeds", "4", "--steps", "300", "--set", "checkpoint_every=150", *TINY,
+            "--name", "same"]  # fmt: skip
+    packed = cli(*base, "--pack", "4", "--workers", "2", "--root", str(tmp_path / "packed"))
+    assert packed.returncode == 0, packed.stderr
+    alone = cli(*base, "--pack", "1", "--no-ray", "--root", str(tmp_path / "alone"))
+    assert alone.returncode == 0, alone.stderr
+    a, b = _stored_runs(tmp_path / "packed" / "arena.db"), _stored_runs(tmp_path / "alone" / "arena.db")
+    assert len(a) == 8 and a.keys() == b.keys()
+    for key in a:
+        (row_a, files_a, metrics_a), (row_b, files_b, metrics_b) = a[key], b[key]
+        assert row_a == row_b and files_a == files_b
+        assert [(s, n) for s, n, _ in metrics_a] == [(s, n) for s, n, _ in metrics_b]
+        for (_, name, x), (_, _, y) in zip(metrics_a, metrics_b, strict=True):
+            assert x == pytest.approx(y, rel=2e-3, abs=1e-4), (key[:8], name)
+        for _, path in files_a:
+            assert (tmp_path / "packed" / path).is_file() and (tmp_path / "alone" / path).is_file()

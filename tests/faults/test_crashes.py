@@ -319,3 +319,47 @@ def test_a_full_disk_fails_cleanly_and_the_run_resumes_after_space_is_freed(
         assert stored(disk, db) == reference
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+PACKED = [*[a if a != "1" else "2" for a in SWEEP], "--pack", "2"]  # 2 settings × 2 seeds
+
+
+@pytest.fixture(scope="module")
+def packed_reference(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("packed")
+    done = cli([*PACKED, "--no-ray"], root)
+    assert done.returncode == 0, done.stderr
+    assert cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], root).returncode == 0
+    return stored(root)
+
+
+@pytest.mark.parametrize(
+    "point",
+    [
+        "train:metrics@7",  # mid-training, between checkpoints
+        "sweep:committed@3",  # between the members' commits of one checkpoint
+    ],
+)
+def test_a_killed_packed_sweep_resumes_to_the_uninterrupted_numbers(
+    point: str, packed_reference: dict, tmp_path: Path
+) -> None:
+    """Killed between two members' commits, the member ahead goes back to the other's
+    step, so the pack resumes whole and ends with the numbers of an uninterrupted one."""
+    killed = cli([*PACKED, "--no-ray"], tmp_path, failpoint=point)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    assert cli([*PACKED, "--no-ray"], tmp_path).returncode == 0
+    done = cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert stored(tmp_path) == packed_reference
+
+
+def test_a_diverged_member_of_a_pack_fails_alone(tmp_path: Path) -> None:
+    done = cli([*PACKED, "--no-ray"], tmp_path, failpoint="train:nan@30")
+    assert done.returncode == 1
+    assert "3 runs trained, 0 already done, 1 failed" in done.stdout
+    assert "diverged at env step" in done.stderr and "critic_loss" in done.stderr
+    with sqlite3.connect(tmp_path / "arena.db") as c:
+        rows = c.execute("select status, steps_done, error from runs order by id").fetchall()
+    assert sorted(status for status, _, _ in rows) == ["done", "done", "done", "failed"]
+    assert all(steps == 600 for status, steps, _ in rows if status == "done")
+    assert cli([*PACKED, "--no-ray"], tmp_path).returncode == 0  # a rerun trains it again
