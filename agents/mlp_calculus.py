@@ -311,5 +311,5 @@ class _RankOneTail:
         )
         if self.f is None:
             return r
-        t = self.w_a * u_t + dw * self.w_t
+        t = torch.addcmul(self.w_a * u_t, dw, self.w_t)
         return torch.baddbmm(r * self.f, self.ms, t)

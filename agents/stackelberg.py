@@ -69,14 +69,14 @@ def conjugate_gradient(
 
     A member stops after `iters` steps, when ‖r‖ ≤ tol·‖b‖, or when pᵀAp ≤ 0 (A_k is not
     positive definite along p: the step would not be a descent step); a stopped member's
-    step size is 0 from then on, so its x, r and p stay as they were. x = Σ αₖ pₖ:
+    step size is 0 from then on, so its x and r stay as they were (its p only feeds steps of size 0). x = Σ αₖ pₖ:
     `on_step(α)` ((K,) step sizes) follows each step along the last `matvec`'s
     direction, so that callers can accumulate any linear image of x (e.g. J x from the
     J p of each product) and skip x itself (`solution=False`: `x` is then empty).
     """
     x = torch.zeros_like(b) if solution else b.new_empty(0)
-    r, p = b, b
-    rs = (b * b).sum(1)
+    r, p = b.clone(), b.clone()  # updated in place: a small working set, no temporaries
+    rs = _dots(b, b)
     pp = rs
     b_norm = rs.sqrt()
     active = (b_norm > 0) & (b_norm > tol * b_norm)
@@ -86,25 +86,31 @@ def conjugate_gradient(
         if not bool(active.any()):
             break
         ap = matvec(p)
-        p_ap = (p * ap).sum(1)
+        p_ap = _dots(p, ap)
         min_curvature = torch.where(active, torch.minimum(min_curvature, p_ap / pp), min_curvature)
         active = active & (p_ap > 0)
         alpha = torch.where(active, rs / torch.where(active, p_ap, 1.0), 0.0)
+        step = alpha.unsqueeze(1)  # 0 for a stopped member: its x and r stay as they were
         if solution:
-            x = x + alpha.unsqueeze(1) * p
+            x.addcmul_(step, p)
         if on_step is not None:
             on_step(alpha)
-        r = torch.where(active.unsqueeze(1), r - alpha.unsqueeze(1) * ap, r)
-        rs_new = (r * r).sum(1)
+        r.addcmul_(step, ap, value=-1.0)
+        rs_new = torch.where(active, _dots(r, r), rs)
         done = done + active
         # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
         beta = torch.where(active, rs_new / rs, 0.0)
-        p = torch.where(active.unsqueeze(1), r + beta.unsqueeze(1) * p, p)
+        p.mul_(beta.unsqueeze(1)).add_(r)
         pp = torch.where(active, rs_new + beta * beta * pp, pp)
         rs = rs_new
         active = active & (rs.sqrt() > tol * b_norm)
     residual = torch.where(b_norm > 0, rs.sqrt() / torch.where(b_norm > 0, b_norm, 1.0), 0.0)
     return CGResult(x, done, residual, min_curvature)
+
+
+def _dots(a: Tensor, b: Tensor) -> Tensor:
+    """Each member's dot product of two (K, N) matrices' rows, (K,), with no temporary."""
+    return torch.bmm(a.unsqueeze(1), b.unsqueeze(2)).view(-1)
 
 
 def flat(tensors: Sequence[Tensor], members: int = 1) -> Tensor:
@@ -349,7 +355,7 @@ def critic_game_gradients(
         return flat(product, members)
 
     def on_step(alpha: Tensor) -> None:
-        u.sub_(alpha.view(-1, 1, 1) * jv[0])
+        u.addcmul_(alpha.view(-1, 1, 1), jv[0], value=-1.0)
 
     cg = conjugate_gradient(matvec, grad_f, cg_iters, cg_tol, on_step, solution=False)
     # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so both parts
