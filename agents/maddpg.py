@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from stackarena.agents.config import MADDPGConfig, population_key
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
@@ -78,12 +77,22 @@ class MADDPG:
             torch.manual_seed(member.seed)
             for i in range(2):
                 actors[i].append(
-                    Actor(spec.obs_dims[i], spec.act_dims[i], c.hidden, spec.act_limits[i],
-                          c.activation)
+                    Actor(
+                        spec.obs_dims[i],
+                        spec.act_dims[i],
+                        c.hidden,
+                        spec.act_limits[i],
+                        c.activation,
+                    )
                 )
             critics.append(
-                Critic(spec.state_dim, spec.act_dims, c.hidden, c.critic_activation,
-                       warn_piecewise_linear=c.stackelberg and not critics)
+                Critic(
+                    spec.state_dim,
+                    spec.act_dims,
+                    c.hidden,
+                    c.critic_activation,
+                    warn_piecewise_linear=c.stackelberg and not critics,
+                )
             )
         if c.stackelberg and c.stackelberg_backend == "fast":
             for net in [actors[0][0], actors[1][0], critics[0]]:
@@ -155,8 +164,7 @@ class MADDPG:
         names = list(metrics)
         values = torch.stack([metrics[n].to(torch.float64) for n in names]).cpu().tolist()
         return [
-            {n: row[k] for n, row in zip(names, values, strict=True)}
-            for k in range(self.members)
+            {n: row[k] for n, row in zip(names, values, strict=True)} for k in range(self.members)
         ]
 
     def _update_critic(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -225,8 +233,7 @@ def member_optim(optim: torch.optim.Optimizer, k: int) -> dict:
     saved = optim.state_dict()
     state = {
         index: {
-            name: value if name == "step" else value[k].clone()
-            for name, value in entry.items()
+            name: value if name == "step" else value[k].clone() for name, value in entry.items()
         }
         for index, entry in saved["state"].items()
     }

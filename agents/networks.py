@@ -7,7 +7,7 @@ action cross-derivative ∂²Q/∂a1∂a2, which is zero almost everywhere for a
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -20,7 +20,7 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
 }
 PIECEWISE_LINEAR = {"relu"}
-FUNCTIONAL = {
+FUNCTIONAL: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "silu": nn.functional.silu,
     "tanh": torch.tanh,
     "elu": nn.functional.elu,
@@ -96,9 +96,7 @@ class StackedMLP(nn.Module):
     def __init__(self, members: Sequence[nn.Sequential], activation: str) -> None:
         super().__init__()
         linears = [[m for m in member if isinstance(m, nn.Linear)] for member in members]
-        self.names = [
-            name for name, m in members[0].named_children() if isinstance(m, nn.Linear)
-        ]
+        self.names = [name for name, m in members[0].named_children() if isinstance(m, nn.Linear)]
         self.params = nn.ParameterList()
         for i in range(len(linears[0])):
             for part in ("weight", "bias"):
@@ -109,7 +107,7 @@ class StackedMLP(nn.Module):
         # small networks feel); `to()` and `load_state_dict` keep the same objects.
         self._pairs = list(zip(self.params[0::2], self.params[1::2], strict=True))
 
-    def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
+    def _apply(self, fn, recurse=True):
         out = super()._apply(fn, recurse)  # (to(), half(): the parameters may be new)
         self._pairs = list(zip(self.params[0::2], self.params[1::2], strict=True))
         return out

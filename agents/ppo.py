@@ -178,8 +178,7 @@ class PPO:
         names = list(metrics)
         values = torch.stack([metrics[n].to(torch.float64) for n in names]).cpu().tolist()
         return [
-            {n: row[k] for n, row in zip(names, values, strict=True)}
-            for k in range(self.members)
+            {n: row[k] for n, row in zip(names, values, strict=True)} for k in range(self.members)
         ]
 
     @torch.no_grad()

@@ -34,6 +34,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
+
 import torch
 from torch import nn
 
@@ -42,8 +43,6 @@ from stackarena.agents.networks import ACTIVATIONS, StackedActor, StackedCritic
 
 Tensor = torch.Tensor
 Params = Sequence[Tensor]
-
-
 
 
 @dataclass(frozen=True)
@@ -69,10 +68,11 @@ def conjugate_gradient(
 
     A member stops after `iters` steps, when ‖r‖ ≤ tol·‖b‖, or when pᵀAp ≤ 0 (A_k is not
     positive definite along p: the step would not be a descent step); a stopped member's
-    step size is 0 from then on, so its x and r stay as they were (its p only feeds steps of size 0). x = Σ αₖ pₖ:
-    `on_step(α)` ((K,) step sizes) follows each step along the last `matvec`'s
-    direction, so that callers can accumulate any linear image of x (e.g. J x from the
-    J p of each product) and skip x itself (`solution=False`: `x` is then empty).
+    step size is 0 from then on, so its x and r stay as they were (its p only feeds
+    steps of size 0). x = Σ αₖ pₖ: `on_step(α)` ((K,) step sizes) follows each step
+    along the last `matvec`'s direction, so that callers can accumulate any linear
+    image of x (e.g. J x from the J p of each product) and skip x itself
+    (`solution=False`: `x` is then empty).
     """
     x = torch.zeros_like(b) if solution else b.new_empty(0)
     r, p = b.clone(), b.clone()  # updated in place: a small working set, no temporaries
@@ -134,9 +134,7 @@ def diagnostics(cg: CGResult, direct_norm: Tensor, implicit_norm: Tensor) -> dic
     return {
         "cg_iterations": cg.iterations,
         "cg_residual": cg.residual,
-        "cg_min_curvature": torch.where(
-            torch.isfinite(cg.min_curvature), cg.min_curvature, 0.0
-        ),
+        "cg_min_curvature": torch.where(torch.isfinite(cg.min_curvature), cg.min_curvature, 0.0),
         "cg_nonpositive": (cg.min_curvature <= 0.0).to(direct_norm.dtype),
         "direct_grad_norm": direct_norm,
         "implicit_norm": implicit_norm,
@@ -176,7 +174,10 @@ def total_derivative(
         grad_ff_flat, leader_params, cg.x, retain_graph=True, allow_unused=True
     )
     implicit = flat(
-        [torch.zeros_like(p) if m is None else m for p, m in zip(leader_params, mixed, strict=True)],
+        [
+            torch.zeros_like(p) if m is None else m
+            for p, m in zip(leader_params, mixed, strict=True)
+        ],
         k,
     )
     grads = (direct - implicit).detach()

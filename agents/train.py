@@ -328,7 +328,9 @@ class RolloutCollector:
         members = range(len(self.envs))
         n = min(c.rollout_steps, c.steps - self.step)
         # per player: (obs, act, logp, value, reward), each (n, K, ·)
-        rows: list[dict[str, list]] = [{k: [] for k in ("o", "a", "logp", "v", "r")} for _ in range(2)]
+        rows: list[dict[str, list]] = [
+            {k: [] for k in ("o", "a", "logp", "v", "r")} for _ in range(2)
+        ]
         # Episode pieces of each member's rollout: (start, end, terminated, obs after).
         segments: list[list[tuple[int, int, bool, dict[str, np.ndarray]]]] = [[] for _ in members]
         seg_start = [0 for _ in members]
@@ -373,8 +375,13 @@ class RolloutCollector:
             batches.append(
                 {
                     key: torch.as_tensor(val, dtype=torch.float32, device=learner.device)
-                    for key, val in [("obs", o), ("act", a), ("logp", logp), ("adv", adv),
-                                     ("ret", ret)]  # fmt: skip
+                    for key, val in [
+                        ("obs", o),
+                        ("act", a),
+                        ("logp", logp),
+                        ("adv", adv),
+                        ("ret", ret),
+                    ]
                 }
             )
         return batches
@@ -554,6 +561,7 @@ def train_population(
     else:
         assert isinstance(c, MADDPGConfig)
         for k, member in enumerate(configs):
+            assert isinstance(member, MADDPGConfig)
             if member.init and init_root is not None:
                 saved_init = load_checkpoint(init_root / member.init, member.init_sha256)
                 learner.load_actors(k, saved_init["learner"]["actors"])
@@ -590,8 +598,7 @@ def train_population(
                     if not all(math.isfinite(v) for v in metrics.values()):
                         bad = sorted(n for n, v in metrics.items() if not math.isfinite(v))
                         failed[k] = (
-                            f"diverged at env step {collector.step}: non-finite "
-                            f"{', '.join(bad)}"
+                            f"diverged at env step {collector.step}: non-finite {', '.join(bad)}"
                         )
                         if isinstance(collector, ReplayCollector):
                             collector.alive[k] = False
@@ -624,7 +631,6 @@ def train_population(
         if ep.last_score is not None:
             final["episode/score"] = ep.last_score
         results.append(
-            TrainResult(collector.step, ep.count, seconds, last_checkpoint[k], final,
-                        failed.get(k))
+            TrainResult(collector.step, ep.count, seconds, last_checkpoint[k], final, failed.get(k))
         )
     return results

@@ -70,7 +70,9 @@ def report(
             check_name(name)
         if separate:
             if tournament:
-                raise GridError("--separate reports every tournament of each sweep: no --tournament")
+                raise GridError(
+                    "--separate reports every tournament of each sweep: no --tournament"
+                )
             paths = make_study_report(
                 _existing_store(root, db),
                 sweeps,

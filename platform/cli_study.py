@@ -39,7 +39,8 @@ def run(
     file: StudyFile,
     scale: Scale = "paper",
     workers: Annotated[
-        int | None, typer.Option(help="Runs or chunks at once (Ray workers; default: each command's).")
+        int | None,
+        typer.Option(help="Runs or chunks at once (Ray workers; default: each command's)."),
     ] = None,
     no_ray: Annotated[
         bool, typer.Option("--no-ray", help="Every step in this process, one after another.")

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import contextlib
+import dataclasses
 import json
-import re
 import shlex
 import sys
 from pathlib import Path
@@ -44,8 +42,6 @@ def register(app: typer.Typer) -> None:
     app.command("sweep")(sweep)
     app.command("runs")(list_runs)
     app.command("pretrain")(pretrain)
-
-
 
 
 GpusOption = Annotated[
@@ -221,7 +217,7 @@ def sweep(
 
     Example: platform sweep cartpoles --seeds 2 --steps 2000 --no-ray --name quick
 
-    Example: platform sweep cartpoles --seeds 8 --pack 8 --algo st-maddpg --leader 0 --lambda 1 --steps 2000 --name packed
+    Example: platform sweep cartpoles --seeds 8 --pack 8 --steps 2000 --name packed
     """
     from stackarena.platform.cli import UsageError
     from stackarena.platform.sweep import SweepRequest, run_sweep
@@ -324,9 +320,9 @@ def check_grid(url: str, name: str, grid: Grid) -> Grid:
     from sqlalchemy import inspect, select
     from sqlalchemy.orm import Session
 
+    from stackarena.platform.grid import merge_grids
     from stackarena.platform.lease import check_free
     from stackarena.platform.store import Sweep, open_store
-    from stackarena.platform.grid import merge_grids
     from stackarena.platform.sweep import grid_conflict
 
     try:

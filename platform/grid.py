@@ -403,7 +403,7 @@ def runs(grid: Grid, sweep_name: str, device: str = "cpu") -> list[RunSpec]:
         config_axes = {k: v for k, v in setting.extra if not k.startswith(ENV_AXIS)}
         env_axes = {_axis_label(k): v for k, v in setting.extra if k.startswith(ENV_AXIS)}
         for index in range(grid.seeds):
-            seed_of = (setting.name, index)
+            seed_of: tuple[object, ...] = (setting.name, index)
             if grid.seed_scheme == "sweep":
                 seed_of = (sweep_name, *seed_of)
             values: dict[str, Any] = {

@@ -42,10 +42,11 @@ the real runs in one store.
 from __future__ import annotations
 
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from stackarena.platform.errors import GridError
 
@@ -167,7 +168,9 @@ _REQUIRED = object()
 def _type_names(types: type | tuple[type, ...]) -> str:
     names = {str: "a string", int: "an integer", float: "a number", list: "a list",
              dict: "a table", bool: "true or false"}  # fmt: skip
-    return " or ".join(names.get(t, t.__name__) for t in (types if isinstance(types, tuple) else (types,)))
+    return " or ".join(
+        names.get(t, t.__name__) for t in (types if isinstance(types, tuple) else (types,))
+    )
 
 
 def load_study(path: str | Path, scale: str = "paper") -> Study:
@@ -194,7 +197,9 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     scales = top["scale"]
     for name in scales:
         if name not in SCALES or name == "paper":
-            raise where.error(f"unknown scale (known: {', '.join(SCALES[1:])})", "scale", None, name)
+            raise where.error(
+                f"unknown scale (known: {', '.join(SCALES[1:])})", "scale", None, name
+            )
     shrink = _take(where, scales.get(scale, {}), f"scale.{scale}", None, {
         "steps": (int, None), "seeds": (int, None), "games": (int, None),
         "trials": (int, None), "max_steps": (int, None), "pretrain_steps": (int, None),
@@ -218,8 +223,9 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
 
     for i, table in enumerate(top["sweep"]):
         s = _take(where, table, "sweep", i, {
-            "name": (str, _REQUIRED), "game": (str, _REQUIRED), "algos": (list, ["maddpg", "st-maddpg"]),
-            "leaders": (list, [0, 1]), "lambdas": (list, None), "seeds": (int, 3),
+            "name": (str, _REQUIRED), "game": (str, _REQUIRED),
+            "algos": (list, ["maddpg", "st-maddpg"]), "leaders": (list, [0, 1]),
+            "lambdas": (list, None), "seeds": (int, 3),
             "steps": (int, 100_000), "set": (dict, {}), "env": (dict, {}), "init": (str, None),
             "pack": (int, None),
         })  # fmt: skip
@@ -231,7 +237,9 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
         steps = shrink["steps"] or s["steps"]
         _positive(where, "sweep", i, seeds=seeds, steps=steps)
         if s["init"] is not None and s["init"] not in pretrains:
-            raise where.error(f"no pre-training named {s['init']!r} in this study", "sweep", i, "init")
+            raise where.error(
+                f"no pre-training named {s['init']!r} in this study", "sweep", i, "init"
+            )
         step = SweepStep(
             _name(where, s["name"], "sweep", i) + suffix, game, tuple(map(str, s["algos"])),
             tuple(s["leaders"]), tuple(s["lambdas"]) if s["lambdas"] is not None else None,
@@ -246,7 +254,9 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
         t = _take(where, {k: v for k, v in table.items() if k in ("kind", "sweep")}, "tournament",
                   i, {"kind": (str, _REQUIRED), "sweep": (str, _REQUIRED)})  # fmt: skip
         if t["sweep"] not in sweeps:
-            raise where.error(f"no sweep named {t['sweep']!r} in this study", "tournament", i, "sweep")
+            raise where.error(
+                f"no sweep named {t['sweep']!r} in this study", "tournament", i, "sweep"
+            )
         options = {k: v for k, v in table.items() if k not in ("kind", "sweep")}
         options = _check_tournament(where, i, str(kind_name), options, shrink)
         study.tournaments.append(TournamentStep(t["kind"], t["sweep"] + suffix, options))
@@ -339,15 +349,21 @@ def _check_tournament(
     kind = KINDS.get(kind_name)
     if kind is None or not kind.on_cli:
         known = ", ".join(k for k, v in KINDS.items() if v.on_cli)
-        raise where.error(f"unknown kind {kind_name!r}; known: {known}", "tournament", index, "kind")
+        raise where.error(
+            f"unknown kind {kind_name!r}; known: {known}", "tournament", index, "kind"
+        )
     params = {p.name: p for p in kind.params}
     for key, value in options.items():
         param = params.get(key)
         if param is None:
             raise where.error(f"{kind_name} takes no {key!r} (it takes {', '.join(params)})",
                               "tournament", index, key)  # fmt: skip
-        expected = (list,) if param.type == list[str] else (str, list) if key == "forces" else (
-            param.type,
+        expected = (
+            (list,)
+            if param.type == list[str]
+            else (str, list)
+            if key == "forces"
+            else (param.type,)
         )
         if not isinstance(value, expected) or isinstance(value, bool):
             raise where.error(f"expected {_type_names(expected)}, got {value!r}",

@@ -214,8 +214,10 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
 
 
 def grid_conflict(name: str, stored: dict[str, Any], difference: str = "") -> str:
-    what = f"differs in what its runs share ({difference})" if difference else (
-        f"exists with another grid ({describe(stored)})"
+    what = (
+        f"differs in what its runs share ({difference})"
+        if difference
+        else (f"exists with another grid ({describe(stored)})")
     )
     return (
         f"sweep {name!r} {what}; rerun it with that grid to resume or grow it (more seeds, "
@@ -631,9 +633,7 @@ def _run_on_ray(
                     drain(board, driver)
                     for job in jobs:
                         failures[job["key"]] = _one_line(cause)
-                        driver.finish(
-                            job["key"], None, "".join(traceback.format_exception(cause))
-                        )
+                        driver.finish(job["key"], None, "".join(traceback.format_exception(cause)))
                     continue
                 drain(board, driver)
                 _finish_pack(driver, results, failures)

@@ -105,7 +105,9 @@ def test_the_reference_backend_trains_a_population_as_the_fast_one(double_precis
         for a, b in zip(fast.update(batch), reference.update(batch), strict=True):
             assert a == pytest.approx(b, rel=1e-8, abs=1e-12)
     for k in range(2):
-        for got, expected in zip(member_numbers(fast, k), member_numbers(reference, k), strict=True):
+        for got, expected in zip(
+            member_numbers(fast, k), member_numbers(reference, k), strict=True
+        ):
             torch.testing.assert_close(got, expected, rtol=1e-8, atol=1e-12)
 
 
@@ -240,8 +242,18 @@ def test_a_ppo_population_trains_every_member_as_it_trains_alone(tmp_path) -> No
     from stackarena.agents.ppo import PPOConfig
 
     configs = [
-        PPOConfig(algo="st-ppo", leader=0, k=2, steps=300, rollout_steps=150, pi_iters=4,
-                  v_iters=3, hidden=(16, 16), checkpoint_every=150, seed=s)  # fmt: skip
+        PPOConfig(
+            algo="st-ppo",
+            leader=0,
+            k=2,
+            steps=300,
+            rollout_steps=150,
+            pi_iters=4,
+            v_iters=3,
+            hidden=(16, 16),
+            checkpoint_every=150,
+            seed=s,
+        )
         for s in (0, 1)
     ]
     logs: list[list] = [[], []]

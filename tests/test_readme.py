@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 README = Path(__file__).resolve().parent.parent / "README.md"
+STUDIES = README.parent / "studies"
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
 TINY_SET = {
     "hidden": "16,16",
@@ -87,6 +88,12 @@ def tiny(argv: list[str]) -> list[str]:
             out.append("--no-ray")
     if command == "tournament" and argv[2] != "list" and "--no-ray" not in out:
         out.append("--no-ray")
+    if command == "study":  # the shipped study files, at their quick scale, in-process
+        out = [str(STUDIES / Path(w).name) if w.startswith("studies/") else w for w in out]
+        if argv[2] in ("run", "status") and "--scale" not in out:
+            out += ["--scale", "quick"]
+        if argv[2] == "run" and "--no-ray" not in out:
+            out.append("--no-ray")
     return out
 
 

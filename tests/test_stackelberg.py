@@ -12,7 +12,6 @@ from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
 from stackarena.agents.stackelberg import (
     conjugate_gradient,
-    flat,
     plain_game_gradients,
     total_derivative,
 )

@@ -76,13 +76,13 @@ games = 2
 @pytest.mark.parametrize(
     ("change", "line", "message"),
     [
-        (("seeds = 2", "seeds = \"two\""), 7, "sweep[0].seeds: expected an integer"),
+        (("seeds = 2", 'seeds = "two"'), 7, "sweep[0].seeds: expected an integer"),
         (("steps = 300", "steps = 300\nstep = 5"), 9, "sweep[0].step: unknown key"),
         (("batch_size = 16", "batch_size = -3"), 9, "sweep[0].batch_size: --set batch_size=-3"),
         (("batch_size = 16", "lr = [0.001, -1]"), 9, "sweep[0].lr: --axis lr"),
         (('game = "cartpoles"', 'game = "chess"'), 6, "sweep[0].game: unknown"),
         (('sweep = "a"', 'sweep = "b"'), 13, "tournament[0].sweep: no sweep named 'b'"),
-        (("games = 2", "games = 2\nopponent = \"x\""), 15, "tournament[0].opponent: round-robin"),
+        (("games = 2", 'games = 2\nopponent = "x"'), 15, "tournament[0].opponent: round-robin"),
         (('kind = "round-robin"', 'kind = "melee"'), 12, "tournament[0].kind: unknown kind"),
         (('name = "a"', 'name = "../a"'), 5, "sweep[0].name:"),
         (('[study]\nname = "s"', '[study]\ntitle = "t"'), 1, "study.name: missing"),

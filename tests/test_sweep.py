@@ -387,7 +387,10 @@ def test_a_packed_sweep_stores_what_an_unpacked_one_does(tmp_path: Path) -> None
     assert packed.returncode == 0, packed.stderr
     alone = cli(*base, "--pack", "1", "--no-ray", "--root", str(tmp_path / "alone"))
     assert alone.returncode == 0, alone.stderr
-    a, b = _stored_runs(tmp_path / "packed" / "arena.db"), _stored_runs(tmp_path / "alone" / "arena.db")
+    a, b = (
+        _stored_runs(tmp_path / "packed" / "arena.db"),
+        _stored_runs(tmp_path / "alone" / "arena.db"),
+    )
     assert len(a) == 8 and a.keys() == b.keys()
     for key in a:
         (row_a, files_a, metrics_a), (row_b, files_b, metrics_b) = a[key], b[key]
