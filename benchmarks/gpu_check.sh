@@ -20,11 +20,15 @@ TINY=(--set warmup_steps=200 --set update_after=100 --set batch_size=64 --set hi
       --set checkpoint_every=1000 --set log_every=500)
 time "$PLATFORM" sweep cartpoles --lambda 1 --leader 0 --seeds 2 --steps 2000 "${TINY[@]}" \
   --device cuda --gpus-per-task 0.5 --workers 2 --root "$ROOT" --name gpu
+time "$PLATFORM" sweep cartpoles --lambda 1 --leader 0 --seeds 8 --pack 8 --steps 2000 \
+  "${TINY[@]}" --device cuda --workers 2 --root "$ROOT" --name gpu-packed
 time "$PLATFORM" tournament round-robin gpu --games 5 --device cuda --gpus-per-task 0.5 --root "$ROOT"
 "$PLATFORM" runs gpu --root "$ROOT"
 
 "$PY" benchmarks/leader_update.py --device cuda
 "$PY" benchmarks/leader_update.py --device cpu
+"$PY" benchmarks/population_throughput.py --device cuda --hidden 256 --ks 1,8,16,32,64 \
+  --rounds 1 --no-fencing
 if "$PY" -c "import stable_baselines3" 2>/dev/null; then
   "$PY" benchmarks/train_throughput.py --device cuda --rounds 1
 fi
