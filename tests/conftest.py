@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, whichever test imports first
 
@@ -71,3 +74,27 @@ TINY_SET = [
 ]
 TINY_SWEEP = ["sweep", "cartpoles", "--name", "k", "--lambda", "1", "--leader", "0",
               "--seeds", "1", "--steps", "600", "--checkpoint-minutes", "0", *TINY_SET]  # fmt: skip
+
+
+def end_processes_of(*marks: str) -> None:
+    """End the processes whose command line names one of `marks` (this test's cluster:
+    its session folder or its port), not `ray stop`, which ends every Ray here."""
+
+    def ours() -> list[int]:
+        pids = []
+        for proc in Path("/proc").glob("[0-9]*"):
+            try:
+                line = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if int(proc.name) != os.getpid() and any(m in line for m in marks):
+                pids.append(int(proc.name))
+        return pids
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid in ours():
+            with contextlib.suppress(OSError):
+                os.kill(pid, sig)
+        deadline = time.monotonic() + 15
+        while ours() and time.monotonic() < deadline:
+            time.sleep(0.5)

@@ -11,17 +11,19 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import signal
 import socket
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
 
 import pytest
-from conftest import TINY_SET, TINY_SWEEP
+from conftest import TINY_SET, TINY_SWEEP, end_processes_of
 
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
 RAY = str(Path(sys.executable).with_name("ray"))
@@ -59,9 +61,13 @@ def cluster(tmp_path: Path):
     root = tmp_path / "arena"
     root.mkdir()
     port = free_port()
+    # a session folder of its own (short: Ray's socket paths are bounded), so that the
+    # teardown ends this cluster's processes only, never another Ray on the machine
+    session = tempfile.mkdtemp(prefix="rt", dir="/tmp")
     head = subprocess.run(
         [RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=0",
-         '--resources={"driver_node": 1}', "--include-dashboard=false", "--disable-usage-stats"],
+         '--resources={"driver_node": 1}', "--include-dashboard=false", "--disable-usage-stats",
+         f"--temp-dir={session}"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert head.returncode == 0, head.stderr
@@ -92,7 +98,8 @@ def cluster(tmp_path: Path):
     finally:
         os.killpg(worker.pid, signal.SIGTERM)
         worker.wait(timeout=60)
-        subprocess.run([RAY, "stop"], capture_output=True, timeout=120)
+        end_processes_of(session, f":{port}")
+        shutil.rmtree(session, ignore_errors=True)
 
 
 def stored_files_match(root: Path) -> int:

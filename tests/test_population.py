@@ -129,7 +129,8 @@ def tiny(algo: str = "st-maddpg", **changes):
 
 def test_a_population_trains_every_member_as_it_trains_alone(tmp_path) -> None:
     """Same files, same metric names and steps; values equal up to float32 rounding of
-    the batched products (the kernels sum in another order)."""
+    the batched products (the kernels sum in another order), by which CG's early stop
+    (‖r‖ ≤ 1e-10‖b‖) may come one iteration apart in an update."""
     configs = [tiny(seed=s) for s in (0, 1, 2)]
     logs: list[list] = [[], [], []]
     members = [
@@ -151,7 +152,12 @@ def test_a_population_trains_every_member_as_it_trains_alone(tmp_path) -> None:
         assert [(s, n) for s, n, _ in logs[k]] == [(s, n) for s, n, _ in alone]
         for (_, name, got), (_, _, expected) in zip(logs[k], alone, strict=True):
             if not name.startswith("perf/"):
-                assert got == pytest.approx(expected, rel=2e-3, abs=1e-4), name
+                assert got == pytest.approx(expected, **tolerance(name)), name
+
+
+def tolerance(name: str) -> dict[str, float]:
+    """float32 rounding; CG's averaged diagnostics may differ by an iteration's share."""
+    return {"rel": 2e-3, "abs": 0.05 if name.startswith("update/cg_") else 1e-4}
 
 
 def test_a_diverged_member_fails_alone(tmp_path, monkeypatch) -> None:

@@ -55,9 +55,9 @@ def test_each_stage_changes_only_the_player_it_trains(tmp_path: Path) -> None:
     stage0 = actors(tmp_path / specs[1].config.init)
     # stage 0 trained player 0 only: player 1 is still its seeded initialization
     seed_everything(specs[0].config.seed)
-    fresh = MADDPG(specs[0].config, GameSpec.from_env(make("cartpoles")))
-    assert same(stage0[1], fresh.actors[1].state_dict())
-    assert not same(stage0[0], fresh.actors[0].state_dict())
+    fresh = MADDPG([specs[0].config], GameSpec.from_env(make("cartpoles"))).member_actors(0)
+    assert same(stage0[1], fresh[1])
+    assert not same(stage0[0], fresh[0])
     final = actors(tmp_path / path)
     assert same(final[0], stage0[0]) and not same(final[1], stage0[1])
     again, _ = run_pretrain(request)  # resumable: a finished one trains nothing more

@@ -98,7 +98,7 @@ def tiny(argv: list[str]) -> list[str]:
 
 
 def with_root(argv: list[str], root: Path) -> list[str]:
-    if argv[1:2] in (["--help"], ["demo"]) or "--help" in argv:
+    if argv[1:2] in (["--help"], ["demo"]) or "--help" in argv or argv[1:3] == ["study", "check"]:
         return argv
     return [*argv, "--root", str(root)]
 

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
 
 import pytest
-from conftest import tiny_runs
+from conftest import end_processes_of, tiny_runs
 from typer.testing import CliRunner
 
 from stackarena.platform.cli import app, main
@@ -294,6 +296,7 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
 def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
     ray_cli = Path(sys.executable).with_name("ray")
     port = "6388"
+    session = tempfile.mkdtemp(prefix="rt", dir="/tmp")
     started = subprocess.run(
         [
             str(ray_cli),
@@ -304,6 +307,7 @@ def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
             "--num-cpus=2",
             "--include-dashboard=false",
             "--disable-usage-stats",
+            f"--temp-dir={session}",  # its own: the teardown ends this cluster only
         ],
         capture_output=True,
         text=True,
@@ -340,7 +344,8 @@ def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
         assert status.returncode == 0  # the cluster outlives the sweep that joined it
         assert counts(root / "arena.db")["checkpoints"] == 2
     finally:
-        subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, timeout=120)
+        end_processes_of(session, f":{port}")
+        shutil.rmtree(session, ignore_errors=True)
 
 
 def test_progress_shows_no_rate_before_any_run_has_reported_a_step() -> None:
@@ -379,7 +384,8 @@ def test_a_packed_sweep_stores_what_an_unpacked_one_does(tmp_path: Path) -> None
     """8 seeds of 2 settings trained as 2 populations of 4 on Ray, against one run at a
     time in-process: the same runs, keys, seeds, checkpoint steps and files, metric names
     and steps. Values agree to float32 rounding: a batched product of 4 members sums in
-    another order than 4 products of one (bit-equal in float64, see test_population)."""
+    another order than 4 products of one (bit-equal in float64, see test_population), by
+    which CG's early stop may come one iteration apart in an update."""
     base = ["sweep", "cartpoles", "--algo", "maddpg,st-maddpg", "--leader", "0", "--lambda",
             "1", "--seeds", "4", "--steps", "300", "--set", "checkpoint_every=150", *TINY,
             "--name", "same"]  # fmt: skip
@@ -397,6 +403,7 @@ def test_a_packed_sweep_stores_what_an_unpacked_one_does(tmp_path: Path) -> None
         assert row_a == row_b and files_a == files_b
         assert [(s, n) for s, n, _ in metrics_a] == [(s, n) for s, n, _ in metrics_b]
         for (_, name, x), (_, _, y) in zip(metrics_a, metrics_b, strict=True):
-            assert x == pytest.approx(y, rel=2e-3, abs=1e-4), (key[:8], name)
+            cg = name.startswith("update/cg_")  # its early stop may fall an iteration apart
+            assert x == pytest.approx(y, rel=2e-3, abs=0.05 if cg else 1e-4), (key[:8], name)
         for _, path in files_a:
             assert (tmp_path / "packed" / path).is_file() and (tmp_path / "alone" / path).is_file()
