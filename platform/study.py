@@ -448,15 +448,17 @@ def study_status(study: Study, url: str | None, root: Path) -> list[dict[str, An
         if engine is not None:
             with Session(engine) as session:
                 for sweep in session.scalars(select(Sweep)):
-                    done = session.scalars(
-                        select(Run.key).where(Run.sweep_id == sweep.id, Run.status == "done")
+                    done = session.execute(
+                        select(Run.setting, Run.seed_index).where(
+                            Run.sweep_id == sweep.id, Run.status == "done"
+                        )
                     ).all()
-                    stored[sweep.name] = (sweep.grid, set(done))
+                    stored[sweep.name] = (sweep.grid, {tuple(row) for row in done})
         for p in study.pretrains:
             _, done = stored.get(p.name, ({}, set()))
             rows.append(_row("pretrain", p.name, len(done), 2 * p.rounds, "stages"))
         for s in study.sweeps:
-            keys = {spec.key for spec in _sweep_runs(s, stored.get(s.name, (None, set()))[0])}
+            keys = {(r.setting.name, r.seed_index) for r in _sweep_runs(s)}
             done = stored.get(s.name, ({}, set()))[1] & keys
             rows.append(_row("sweep", s.name, len(done), len(keys), "runs"))
         tables = _tournaments(url) if engine is not None else []
@@ -483,10 +485,9 @@ def _row(step: str, what: str, done: int, total: int, unit: str) -> dict[str, An
     return {"step": step, "what": what, "progress": f"{done}/{total} {unit}", "state": state}
 
 
-def _sweep_runs(step: SweepStep, stored_grid: dict[str, Any] | None) -> list[Any]:
-    """The runs `platform sweep` makes of this step (the stored sweep's seed scheme)."""
-    import dataclasses
-
+def _sweep_runs(step: SweepStep) -> list[Any]:
+    """The runs `platform sweep` makes of this step (a run is known here by its setting
+    and seed index: its seed scheme and starting pair are the store's)."""
     from stackarena.envs import spec
     from stackarena.platform.grid import Grid, parse_axes, parse_overrides, runs
 
@@ -496,10 +497,6 @@ def _sweep_runs(step: SweepStep, stored_grid: dict[str, Any] | None) -> list[Any
     axes = parse_axes([f"{k}={_cli_axis(v)}" for k, v in step.axes.items()], step.algos)
     grid = Grid(step.game, step.algos, step.leaders, tuple(float(x) for x in lambdas),
                 step.seeds, step.steps, overrides, dict(step.env), axes)  # fmt: skip
-    if stored_grid is not None and "algos" in stored_grid:
-        grid = dataclasses.replace(grid, seed_scheme=stored_grid.get("seed_scheme", "sweep"))
-    if step.init:
-        return []  # the starting pair's hash is part of each run: known once it is trained
     return runs(grid, step.name)
 
 

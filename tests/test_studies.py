@@ -181,3 +181,16 @@ def test_an_earlier_releases_sweep_keeps_its_seeds(tmp_path) -> None:
         derive_seed("old", "maddpg", i) for i in range(2)
     ]
     assert json.dumps(merged.to_json()["axes"]) == "{}"
+
+
+@pytest.mark.parametrize("name", ["hopper", "fencing"])
+def test_the_other_studies_run_at_their_quick_scale(name, tmp_path, capsys) -> None:
+    study = STUDIES / f"{name}.toml"
+    root = tmp_path / "arena"
+    code, out, err = cli(capsys, "study", "run", str(study), "--scale", "quick", "--no-ray",
+                         "--root", str(root))  # fmt: skip
+    assert code == 0, err
+    assert (root / "reports" / f"report-{name}-quick.html").is_file()
+    code, out, _ = cli(capsys, "study", "status", str(study), "--scale", "quick",
+                       "--root", str(root))  # fmt: skip
+    assert code == 0 and "to do" not in out and "partly" not in out
