@@ -205,7 +205,8 @@ def sweep(
         typer.Option(
             help="Runs of one setting trained together in one task, as one population "
             "(stacked networks, batched updates; each run keeps its own files and rows). "
-            "Default: enough to keep every worker busy, at most 8."
+            "Default: where a population is faster (a GPU; on a CPU, hidden ≤ 128 and batch "
+            "≤ 256), enough to keep every worker busy, at most 8; else 1."
         ),
     ] = None,
 ) -> None:

@@ -572,23 +572,38 @@ def _one_line(error: BaseException) -> str:
 
 def plan_packs(engine: Engine, ids: list[int], pack: int | None, workers: int) -> list[list[int]]:
     """The runs to train, in packs of up to `pack` runs of one setting (a population
-    each). None packs automatically: as many runs as keep every worker busy, at most
-    AUTO_PACK."""
+    each). None packs automatically where a population is faster than its members one
+    after another (`packs_well`): as many runs as keep every worker busy, at most
+    AUTO_PACK; elsewhere one run a pack."""
     from stackarena.agents.config import population_key
 
     with Session(engine) as session:
         configs = {r.id: r.config for r in session.scalars(select(Run).where(Run.id.in_(ids)))}
-    size = pack if pack is not None else min(AUTO_PACK, max(1, -(-len(ids) // workers)))
+    auto = min(AUTO_PACK, max(1, -(-len(ids) // workers)))
     groups: dict[str, list[int]] = {}
     for run_id in ids:
         group = json.dumps(population_key(configs[run_id]), sort_keys=True)
         groups.setdefault(group, []).append(run_id)
-    return [
-        members[i : i + size] for members in groups.values() for i in range(0, len(members), size)
-    ]
+    out = []
+    for members in groups.values():
+        size = pack if pack is not None else (auto if packs_well(configs[members[0]]) else 1)
+        out += [members[i : i + size] for i in range(0, len(members), size)]
+    return out
 
 
 AUTO_PACK = 8
+
+
+def packs_well(config: dict[str, Any]) -> bool:
+    """Whether stacking members speeds a run of this config up. On a GPU, always (one
+    run leaves it idle). On a CPU, where the products are small (hidden ≤ 128 units,
+    batch ≤ 256) and per-call overhead dominates: at 2×256 or batch 1024 the products
+    dominate, and a population's larger working set made it 0.75–0.98× as fast as its
+    members in turn (benchmarks/population_throughput.py)."""
+    if str(config.get("device", "cpu")).startswith("cuda"):
+        return True
+    small = max(config.get("hidden", [256])) <= 128
+    return small and int(config.get("batch_size", 4000)) <= 256
 
 
 def _finish_pack(driver: Driver, results: list[dict], failures: dict[str, str]) -> None:
