@@ -20,7 +20,7 @@ networks are small and each call's overhead dominates.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -223,43 +223,66 @@ class ParameterHessian:
             and point.d2[-2] is None
         )
         self.tail = _RankOneTail(point) if rank_one else None
+        self._kept: dict[str, Tensor] = {}
 
-    def apply(self, v: Sequence[Tensor]) -> tuple[list[Tensor], Tensor]:
-        """(H + λI) v as a per-parameter list (W_1, b_1, W_2, ...), and J v."""
+    def _buffer(self, name: str, like: Tensor) -> Tensor:
+        """A scratch tensor shaped as `like`, made once per point and reused by every
+        `apply` (the CG loop's products allocate nothing after the first)."""
+        kept = self._kept.get(name)
+        if kept is None:
+            kept = self._kept[name] = torch.empty_like(like)
+        return kept
+
+    def apply(
+        self, v: Sequence[Tensor], out: Sequence[Tensor] | None = None
+    ) -> tuple[list[Tensor], Tensor]:
+        """(H + λI) v as a per-parameter list (W_1, b_1, W_2, ...), and J v. `out`, where
+        given, are the tensors to write the products to (e.g. views of one flat row per
+        member); both results are overwritten by the next `apply`."""
         p, lam, n = self.point, self.lam, len(self.point.layers)
+        if out is None:
+            out = [self._buffer(f"o{j}", t) for j, t in enumerate(v)]
+        slots = list(out)
         rz: list[Tensor] = []
         rh: list[Tensor | None] = [None]  # R{h_0} = 0: the input does not move
         for i, (w, _) in enumerate(p.layers):
-            z = _affine(v[2 * i + 1], p.h[i], v[2 * i])
+            z = self._buffer(f"rz{i}", p.h[i + 1])
+            torch.baddbmm(v[2 * i + 1].unsqueeze(1), p.h[i], _t(v[2 * i]), out=z)
             previous = rh[-1]
             if previous is not None:
-                z = z.baddbmm(previous, _t(w))
+                z.baddbmm_(previous, _t(w))
             rz.append(z)
-            rh.append(_times(z, p.d1[i]))
+            d1 = p.d1[i]
+            rh.append(z if d1 is None else torch.mul(z, d1, out=self._buffer(f"rh{i}", z)))
         jv = rh[-1]
         assert jv is not None
         r_g = (self.k @ rz[-1].unsqueeze(-1)).squeeze(-1)  # R{gz} of the output layer
-        out: list[Tensor] = [v[0]] * (2 * n)
         tail = self.tail
         for i in reversed(range(n)):
             if tail is not None and i == n - 2:  # r_g is still R{gz} of the output layer
-                r_g = tail.apply(v, rh[i], r_g, out, lam)  # R{gh_a}
+                r_g = tail.apply(v, rh[i], r_g, slots, lam, self._buffer)  # R{gh_a}
                 continue
             if i < n - 1:  # R{gz_i} = R{gh_{i+1}} ⊙ σ' + gh_{i+1} ⊙ σ'' ⊙ R{z_i}
-                r_g = _times(r_g, p.d1[i])
+                d1 = p.d1[i]
+                if d1 is not None:
+                    r_g = torch.mul(r_g, d1, out=self._buffer(f"rgz{i}", r_g))
                 curvature = self.curvature[i]
                 if curvature is not None:
-                    r_g = r_g + curvature * rz[i]
+                    r_g = (
+                        r_g.addcmul(curvature, rz[i])
+                        if d1 is None
+                        else r_g.addcmul_(curvature, rz[i])
+                    )
             # R{∂W_i} = gz_iᵀ R{h_i} + R{gz_i}ᵀ h_i; R{∂b_i} = Σ_b R{gz_i}; + λ v.
-            o_w = torch.baddbmm(v[2 * i], _t(r_g), p.h[i], beta=lam)
+            o_w = torch.baddbmm(v[2 * i], _t(r_g), p.h[i], beta=lam, out=slots[2 * i])
             r_h = rh[i]
             if r_h is not None:
-                o_w = o_w.baddbmm(_t(p._gz[i]), r_h)
-            out[2 * i] = o_w
-            out[2 * i + 1] = torch.add(r_g.sum(-2), v[2 * i + 1], alpha=lam)
+                o_w.baddbmm_(_t(p._gz[i]), r_h)
+            torch.add(r_g.sum(-2), v[2 * i + 1], alpha=lam, out=slots[2 * i + 1])
             if i > 0 and not (tail is not None and i == n - 1):
-                r_g = torch.baddbmm(p._gz[i] @ v[2 * i], r_g, p.layers[i][0])  # R{gh_i}
-        return out, jv
+                r_gh = torch.bmm(p._gz[i], v[2 * i], out=self._buffer(f"rgh{i}", p.h[i]))
+                r_g = r_gh.baddbmm_(r_g, p.layers[i][0])  # R{gh_i}
+        return slots, jv
 
 
 class _RankOneTail:
@@ -298,18 +321,21 @@ class _RankOneTail:
         r: Tensor,
         out: list[Tensor],
         lam: float,
+        buffer: Callable[[str, Tensor], Tensor],
     ) -> Tensor:
-        """Layer a's (H + λI) v into `out`; returns R{gh_a} (r where a is the first)."""
+        """Layer a's (H + λI) v into `out`; returns R{gh_a} (r where a is the first).
+        `buffer(name, like)` gives the scratch tensors."""
         a = self.a
         dw, db, u_t = v[2 * a], v[2 * a + 1], _t(v[2 * a + 2])  # u_t (K, H, 1)
-        y = r * self.h
+        y = torch.mul(r, self.h, out=buffer("tail y", self.h))
         if r_h is not None:
-            y = y + self.s * r_h
-        out[2 * a] = torch.baddbmm(dw, self.m_w_t, y, beta=lam) + u_t * self.g
-        out[2 * a + 1] = (
-            torch.add((self.m_w_t @ r).squeeze(-1), db, alpha=lam) + u_t.squeeze(-1) * self.m_bar
+            y.addcmul_(self.s, r_h)
+        torch.baddbmm(dw, self.m_w_t, y, beta=lam, out=out[2 * a]).addcmul_(u_t, self.g)
+        torch.add((self.m_w_t @ r).squeeze(-1), db, alpha=lam, out=out[2 * a + 1]).addcmul_(
+            u_t.squeeze(-1), self.m_bar
         )
         if self.f is None:
             return r
-        t = torch.addcmul(self.w_a * u_t, dw, self.w_t)
-        return torch.baddbmm(r * self.f, self.ms, t)
+        t = torch.mul(self.w_a, u_t, out=buffer("tail t", self.w_a)).addcmul_(dw, self.w_t)
+        rgh = torch.mul(r, self.f, out=buffer("tail rgh", self.f))
+        return rgh.baddbmm_(self.ms, t)

@@ -353,11 +353,13 @@ def critic_game_gradients(
     hessian = ParameterHessian(point_f, deriv.q_ff * (-sign_l / batch), lam)
     jv: list[Tensor] = []
     u = torch.zeros_like(point_f.output)
+    product = torch.empty_like(grad_f)  # the products go straight into its rows
+    product_parts = unflat(product, like_f)
 
     def matvec(p: Tensor) -> Tensor:
-        product, output = hessian.apply(unflat(p, like_f))
+        _, output = hessian.apply(unflat(p, like_f), out=product_parts)
         jv[:] = [output]
-        return flat(product, members)
+        return product
 
     def on_step(alpha: Tensor) -> None:
         u.addcmul_(alpha.view(-1, 1, 1), jv[0], value=-1.0)
