@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from stackarena.agents.config import MADDPGConfig, population_key
-from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
+from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic, per_member
 from stackarena.agents.stackelberg import (
     check_fast_path,
     critic_game_gradients,
@@ -161,11 +161,7 @@ class MADDPG:
         with torch.no_grad():
             torch._foreach_lerp_(self._targets, self._online, c.tau)
         self.updates += 1
-        names = list(metrics)
-        values = torch.stack([metrics[n].to(torch.float64) for n in names]).cpu().tolist()
-        return [
-            {n: row[k] for n, row in zip(names, values, strict=True)} for k in range(self.members)
-        ]
+        return per_member(metrics, self.members)
 
     def _update_critic(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         c = self.config

@@ -84,6 +84,13 @@ class Critic(nn.Module):
         return self.net(torch.cat((state, a1, a2), dim=-1)).squeeze(-1)
 
 
+def per_member(metrics: dict[str, torch.Tensor], members: int) -> list[dict[str, float]]:
+    """(K,) metric tensors as one dict of floats per member, in one transfer."""
+    names = list(metrics)
+    values = torch.stack([metrics[n].to(torch.float64) for n in names]).cpu().tolist()
+    return [{n: row[k] for n, row in zip(names, values, strict=True)} for k in range(members)]
+
+
 class StackedMLP(nn.Module):
     """K independent MLPs of one architecture, as one module: layer i's weights are
     (K, out, in) and its biases (K, out), and `forward` maps (K, B, in) to (K, B, out)

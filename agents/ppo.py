@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from stackarena.agents.config import PPOConfig
-from stackarena.agents.networks import Actor, StackedActor, StackedMLP, mlp
+from stackarena.agents.networks import Actor, StackedActor, StackedMLP, mlp, per_member
 
 
 def gae(
@@ -175,11 +175,7 @@ class PPO:
             metrics[f"pi_loss_{i}"] = loss.detach()
             metrics[f"v_loss_{i}"] = v_loss.detach()
             metrics[f"policy_steps_{i}"] = torch.full_like(loss.detach(), float(iters))
-        names = list(metrics)
-        values = torch.stack([metrics[n].to(torch.float64) for n in names]).cpu().tolist()
-        return [
-            {n: row[k] for n, row in zip(names, values, strict=True)} for k in range(self.members)
-        ]
+        return per_member(metrics, self.members)
 
     @torch.no_grad()
     def corrupt_member(self, k: int) -> None:

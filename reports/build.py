@@ -694,6 +694,28 @@ def to_pdf(path: Path, page: str) -> None:
     weasyprint.HTML(string=page).write_pdf(path)
 
 
+def write_report(
+    title: str, sections: list[Section], out: Path, label: str, formats: tuple[str, ...]
+) -> list[Path]:
+    """`report-<label>.html` and/or `.pdf` under `out`, from one page; the figures are
+    closed once written."""
+    out.mkdir(parents=True, exist_ok=True)
+    page = to_html(title, sections)
+    written = []
+    if "html" in formats:
+        path = out / f"report-{label}.html"
+        path.write_text(page, encoding="utf-8")
+        written.append(path)
+    if "pdf" in formats:
+        path = out / f"report-{label}.pdf"
+        to_pdf(path, page)
+        written.append(path)
+    for s in sections:
+        for _, fig in s.figures:
+            plt.close(fig)
+    return written
+
+
 def make_report(
     url: str,
     sweeps: str | list[str],
@@ -717,21 +739,7 @@ def make_report(
     label = label or (names[0] if len(names) == 1 else "+".join(names))
     what = f"sweep {names[0]}" if len(names) == 1 else f"sweeps {', '.join(names)}"
     title = f"{title or 'StackArena report'}: {what} ({data.sweep['env_id']})"
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    page = to_html(title, sections)
-    if "html" in formats:
-        path = out / f"report-{label}.html"
-        path.write_text(page, encoding="utf-8")
-        written.append(path)
-    if "pdf" in formats:
-        path = out / f"report-{label}.pdf"
-        to_pdf(path, page)
-        written.append(path)
-    for s in sections:
-        for _, fig in s.figures:
-            plt.close(fig)
-    return written
+    return write_report(title, sections, out, label, formats)
 
 
 def make_study_report(
@@ -776,18 +784,4 @@ def make_study_report(
             sections.append(s)
     if provenance is not None:
         sections.append(provenance)
-    out.mkdir(parents=True, exist_ok=True)
-    page = to_html(f"{title} ({', '.join(sweeps)})", sections)
-    written = []
-    if "html" in formats:
-        path = out / f"report-{label}.html"
-        path.write_text(page, encoding="utf-8")
-        written.append(path)
-    if "pdf" in formats:
-        path = out / f"report-{label}.pdf"
-        to_pdf(path, page)
-        written.append(path)
-    for s in sections:
-        for _, fig in s.figures:
-            plt.close(fig)
-    return written
+    return write_report(f"{title} ({', '.join(sweeps)})", sections, out, label, formats)
