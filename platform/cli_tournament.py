@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import sys
@@ -95,11 +96,12 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **opti
 
 
 def kind_command(k: Any) -> Any:
-    """`platform tournament <kind>`, made from the kind's registry entry: its own options
-    (`Kind.params`), then the options every kind takes."""
+    """`platform tournament <kind>`, made from the kind's registry entry: its parameters
+    (`Kind.parameters`: required ones, its own, then games and settings), then the
+    options every kind takes."""
     from inspect import Parameter, Signature
 
-    from stackarena.tournaments.kinds import REQUIRED
+    from stackarena.tournaments.kinds import REQUIRED, Params
 
     arg = Parameter.POSITIONAL_OR_KEYWORD
     params = [
@@ -107,11 +109,20 @@ def kind_command(k: Any) -> Any:
             "sweep", arg, annotation=Annotated[str, typer.Argument(help="Sweep whose agents play.")]
         )
     ]
-    for p in sorted(k.params, key=lambda p: p.default is not REQUIRED):  # required first
-        kind_type = p.type if p.default is not None else p.type | None
-        annotation = Annotated[kind_type, typer.Option(help=p.help)]  # type: ignore[valid-type]
-        default = Parameter.empty if p.default is REQUIRED else p.default
-        params.append(Parameter(p.name, arg, default=default, annotation=annotation))
+    common_fields = [f.name for f in dataclasses.fields(Params)]  # games, settings: last
+    options = sorted(
+        k.options(),
+        key=lambda o: (
+            o.default is not REQUIRED,
+            common_fields.index(o.field) if o.field in common_fields else -1,
+        ),
+    )
+    for o in options:
+        annotation = Annotated[o.type, typer.Option(help=o.help)]  # type: ignore[name-defined]
+        default = Parameter.empty if o.default is REQUIRED else o.default
+        if isinstance(default, tuple):  # a repeatable option: None when not given
+            default = None
+        params.append(Parameter(o.name, arg, default=default, annotation=annotation))
     common = [
         ("trajectories", Trajectories, k.trajectories),
         ("workers", Workers, 2),
@@ -130,14 +141,15 @@ def kind_command(k: Any) -> Any:
 
         sweep, root, db = values.pop("sweep"), values.pop("root"), values.pop("db")
         no_ray = values.pop("no_ray")
-        options: dict[str, Any] = {}
-        for p in k.params:
-            value = values.pop(p.name)
-            try:
-                options[p.field or p.name] = p.parse(value) if p.parse else value
-            except GridError as error:
-                raise UsageError(str(error)) from None
-        _run(k.name, sweep, root, db, no_ray, **options, **values)
+        chosen: dict[str, Any] = {}
+        try:
+            for o in options:
+                value = values.pop(o.name)
+                chosen[o.field] = o.parse(value) if o.parse else value
+            kind_params = k.make_params(**chosen)
+        except GridError as error:
+            raise UsageError(str(error)) from None
+        _run(k.name, sweep, root, db, no_ray, params=kind_params, **values)
 
     command.__signature__ = Signature(params)  # type: ignore[attr-defined]
     command.__annotations__ = {p.name: p.annotation for p in params}

@@ -352,7 +352,7 @@ def _check_tournament(
         raise where.error(
             f"unknown kind {kind_name!r}; known: {known}", "tournament", index, "kind"
         )
-    params = {p.name: p for p in kind.params}
+    params = {o.name: o for o in kind.options()}
     for key, value in options.items():
         param = params.get(key)
         if param is None:
@@ -360,7 +360,7 @@ def _check_tournament(
                               "tournament", index, key)  # fmt: skip
         expected = (
             (list,)
-            if param.type == list[str]
+            if param.field == "settings"
             else (str, list)
             if key == "forces"
             else (param.type,)

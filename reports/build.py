@@ -13,7 +13,7 @@ import datetime as dt
 import html
 import io
 import subprocess
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -24,8 +24,10 @@ from matplotlib.figure import Figure
 
 from stackarena.platform.store import open_store
 from stackarena.reports import figures
-from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, load_many
+from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, load_many, with_agents
+from stackarena.reports.parts import Section, TournamentView, fmt, num
 from stackarena.reports.stats import UTest, comparisons, per_seed, summarize, u_table
+from stackarena.tournaments.kinds import KINDS, kind
 
 PACKAGES = [
     "stackarena",
@@ -42,12 +44,11 @@ PACKAGES = [
 ]
 
 
-@dataclass
-class Section:
-    title: str
-    notes: list[str] = field(default_factory=list)
-    tables: list[tuple[str, pd.DataFrame, str]] = field(default_factory=list)  # caption, rows, SQL
-    figures: list[tuple[str, Figure]] = field(default_factory=list)
+def _kinds(rated: bool) -> str:
+    """The kinds whose games rate agents (`Kind.rated`), or those whose games do not."""
+    names = [name for name, k in KINDS.items() if k.rated == rated]
+    last = " and " if rated else " or "
+    return ", ".join(names[:-1]) + last + names[-1] if len(names) > 1 else names[0]
 
 
 def code_version() -> str:
@@ -94,7 +95,7 @@ class Finding:
             "higher": higher,
             "than": lower,
             "by (mean)": abs(head.mean_difference),
-            "95% CI": f"{_num(low)} to {_num(high)}",
+            "95% CI": f"{num(low)} to {num(high)}",
             "A12": 1 - head.a12 if flip else head.a12,
         }
         for name, t in (("per seed", s), ("per game", g)):
@@ -102,7 +103,7 @@ class Finding:
                 out[f"{name}: p (Holm)"] = "–"
                 out[f"{name}: verdict"] = "–"
                 continue
-            out[f"{name}: p (Holm)"] = f"{_num(t.p)} ({_num(t.p_holm)})"
+            out[f"{name}: p (Holm)"] = f"{num(t.p)} ({num(t.p_holm)})"
             verdict = "significant" if t.p_holm < alpha else "not significant"
             if not t.can_reach:
                 verdict += " (cannot reach 0.05)"
@@ -113,10 +114,6 @@ class Finding:
     def units_disagree(self) -> bool:
         s, g = self.per_seed, self.per_game
         return s is not None and (s.p_holm < 0.05) != (g.p_holm < 0.05)
-
-
-def _num(value: float) -> str:
-    return "–" if value is None or np.isnan(value) else _fmt(float(value))
 
 
 def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
@@ -137,7 +134,7 @@ def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
             "game: U": g.u,
             "game: p": g.p,
             "game: p_holm": g.p_holm,
-            "game: ci95": f"{_num(g.ci_low)} to {_num(g.ci_high)}",
+            "game: ci95": f"{num(g.ci_low)} to {num(g.ci_high)}",
             "game: method": g.method,
         }
         if s is not None:
@@ -146,7 +143,7 @@ def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
                 "seed: U": s.u,
                 "seed: p": s.p,
                 "seed: p_holm": s.p_holm,
-                "seed: ci95": f"{_num(s.ci_low)} to {_num(s.ci_high)}",
+                "seed: ci95": f"{num(s.ci_low)} to {num(s.ci_high)}",
                 "seed: method": s.method,
                 "seed: can reach 0.05": "yes" if s.can_reach else "no",
             }
@@ -154,14 +151,14 @@ def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def tournament_section(
-    t: TournamentData, agents: dict[str, int], baseline: str, checkpoints: dict | None = None
-) -> tuple[Section, list[Finding]]:
-    checkpoints = checkpoints or {}
-    role = t.trained_role
-    sign = -1.0 if role == 1 else 1.0  # scores of the trained player
-    opponent = f" against {t.config.get('opponent')}" if t.kind == "heuristic" else ""
-    section = Section(f"Tournament {t.id}: {t.kind}{opponent}")
+def tournament_section(t: TournamentData, baseline: str) -> tuple[Section, list[Finding]]:
+    """A tournament's section: its scores by group and its U tests at both units, with
+    what its kind adds (`Kind.layout` before them, `Kind.report` after)."""
+    k = kind(t.kind)
+    params = k.params_of(t.config)
+    role = k.trained_role(params)
+    title = k.title(params)
+    section = Section(f"Tournament {t.id}: {title}")
     section.notes.append(f"{t.name}; command: {t.command or '-'}")
     stored = len(t.games)
     if stored == 0:
@@ -172,29 +169,21 @@ def tournament_section(
             f"Half-finished: {stored} of {t.games_expected} games stored; "
             "the statistics cover the stored games only."
         )
+    sign = -1.0 if role == 1 else 1.0  # scores of the trained player
     games = t.games.assign(score=sign * t.games["score"])
+    games["setting"], levels = k.groups(games, params)
     who = "player 1's" if role == 1 else "player 0's"
     section.notes.append(f"Scores are the trained agents' ({who} return per game; zero-sum).")
-    levels: dict[str, float] = {}
-    if t.kind == "disturbance":  # one group per setting and strength, as the paper's table
-        force = games["stats"].map(lambda s: float(_json_dict(s).get("max_force", 0.0)))
-        games["setting"] = games["setting"] + force.map(lambda f: f" @ {f:g} N")
-        levels = dict(zip(games["setting"], force, strict=True))
-        section.tables.append(
-            (
-                "Score per strength, mean ± std (the paper's layout)",
-                disturbance_layout(games, force),
-                t.query,
-            )
-        )
+    agent = f"p{role}"
+    view = TournamentView(t.id, title, params, games, agent, section, t.query)
+    k.layout(view)
     summary = pd.DataFrame(
         [{"setting": s, **summarize(g["score"].to_numpy())} for s, g in games.groupby("setting")]
     )
     section.tables.append(("Score per game, by setting", summary, t.query))
-    agent = "p1" if role == 1 else "p0"
     by_game = {s: g["score"].to_numpy() for s, g in games.groupby("setting")}
     by_seed = {s: g["score"].to_numpy() for s, g in per_seed(games, agent).groupby("setting")}
-    if levels:  # compare settings at the same strength only
+    if levels:  # compare groups at the same level only
         pairs = [
             p
             for f in sorted(set(levels.values()))
@@ -205,7 +194,7 @@ def tournament_section(
     else:
         pairs = comparisons(sorted(by_game), baseline=baseline)
     game_tests = u_table(by_game, pairs)
-    seed_tests = u_table(by_seed, pairs) if t.kind != "cross-setting" else []
+    seed_tests = u_table(by_seed, pairs) if k.per_seed else []
     findings = []
     if game_tests:
         section.tables.append(
@@ -219,7 +208,7 @@ def tournament_section(
             )
         )
         seed_of = {(x.a, x.b): x for x in seed_tests}
-        label = f"{t.id} ({t.kind}{opponent})"
+        label = f"{t.id} ({title})"
         findings = [Finding(label, g.a, g.b, g, seed_of.get((g.a, g.b))) for g in game_tests]
         small = [x for x in seed_tests if not x.can_reach]
         if small:
@@ -238,126 +227,16 @@ def tournament_section(
                 section.notes.append(f"{x.a} vs {x.b}: {x.note}.")
     else:
         section.notes.append("One setting only: no comparison to test.")
-    if t.kind == "all-pairs":
-        section.figures.append(
-            (f"Cross-play matrix, tournament {t.id}", cross_play_figure(t, checkpoints))
-        )
-    if t.kind == "ladder":
-        notes, figs = ladder_findings(t, checkpoints)
-        section.notes += notes
-        section.figures += [(f"Ladder matrix, tournament {t.id}", f) for f in figs]
-    attacks = games["stats"].map(lambda s: _json_dict(s).get("attacks"))
-    if t.kind == "heuristic" and attacks.notna().all():
-        per_agent = (
-            games.assign(attacks=attacks.astype(float), agent=games[agent])
-            .groupby(["setting", "agent"], as_index=False)[["score", "attacks"]]
-            .mean()
-        )
-        per_agent["seed_index"] = per_agent["agent"].map(agents).fillna(-1).astype(int)
-        top = per_agent.nlargest(5, "score")[["setting", "seed_index", "score", "attacks"]]
-        section.tables.append(
-            ("The five best agents: average score and attacks per game", top, t.query)
-        )
-        title = f"{t.kind}{opponent}: each agent's average over its games"
-        section.figures.append(
-            (
-                f"Score against aggressiveness, tournament {t.id}",
-                figures.aggressiveness(per_agent, title),
-            )
-        )
+    k.report(view)
     section.figures.append(
         (
             f"Score distributions, tournament {t.id} ({stored} games)",
             figures.score_distributions(
-                games, f"Tournament {t.id}, {t.kind}{opponent}: the trained player's score"
+                games, f"Tournament {t.id}, {title}: the trained player's score"
             ),
         )
     )
     return section, findings
-
-
-def _json_dict(value: object) -> dict:
-    import json
-
-    return json.loads(value) if isinstance(value, str) else dict(value or {})  # type: ignore[call-overload]
-
-
-def disturbance_layout(games: pd.DataFrame, force: pd.Series) -> pd.DataFrame:
-    """Rows: settings; columns: strengths; cells: mean ± std of the trained player's score."""
-    base = games["setting"].str.replace(r" @ .* N$", "", regex=True)
-    frame = pd.DataFrame({"setting": base, "force": force, "score": games["score"]})
-    cells = frame.groupby(["setting", "force"])["score"].agg(["mean", "std"]).reset_index()
-    cells["cell"] = [
-        f"{m:.1f} ± {'–' if np.isnan(s) else f'{s:.1f}'}"
-        for m, s in zip(cells["mean"], cells["std"], strict=True)
-    ]
-    table = cells.pivot(index="setting", columns="force", values="cell")
-    table.columns = [f"{f:g} N" for f in table.columns]
-    return table.reset_index()
-
-
-def agent_label(
-    label: str, checkpoints: dict[str, tuple[str, int, int]], step: bool = False
-) -> str:
-    if label in checkpoints:
-        setting, seed, at = checkpoints[label]
-        return f"{setting} #{seed}" + (f" @{at}" if step else "")
-    return label.removeprefix("scripted:")
-
-
-def cross_play_figure(t: TournamentData, checkpoints: dict) -> Figure:
-    """All-pairs: player 0's mean score for every (player 0, player 1) agent pair."""
-    g = t.games.assign(
-        row=t.games["p0"].map(lambda p: agent_label(p, checkpoints)),
-        col=t.games["p1"].map(lambda p: agent_label(p, checkpoints)),
-    )
-    table = g.pivot_table(index="row", columns="col", values="score", aggfunc="mean")
-    return figures.matrix(
-        table,
-        f"Tournament {t.id}, all pairs: player 0's mean score",
-        "player 1 (setting #seed)",
-        "player 0 (setting #seed)",
-        "player 0's mean score per game",
-    )
-
-
-def ladder_findings(t: TournamentData, checkpoints: dict) -> tuple[list[str], list[Figure]]:
-    """Per setting: the mean i × j matrix over its runs, and whether later checkpoints
-    of player 0 beat earlier ones of player 1 (Spearman ρ of score against i − j)."""
-    from scipy import stats
-
-    g = t.games[t.games["p0"].isin(checkpoints) & t.games["p1"].isin(checkpoints)].copy()
-    g["i"] = g["p0"].map(lambda p: checkpoints[p][2])
-    g["j"] = g["p1"].map(lambda p: checkpoints[p][2])
-    notes, figs = [], []
-    for setting, part in g.groupby("setting"):
-        cells = part.groupby(["i", "j"], as_index=False)["score"].mean()
-        table = cells.pivot(index="i", columns="j", values="score")
-        figs.append(
-            figures.matrix(
-                table,
-                f"Tournament {t.id}, ladder of {setting}\n(mean over its runs)",
-                "player 1's checkpoint (env steps)",
-                "player 0's checkpoint (env steps)",
-                "player 0's mean score per game",
-            )
-        )
-        gap = cells["i"] - cells["j"]
-        if gap.nunique() < 3:
-            notes.append(f"Ladder, {setting}: too few checkpoints to judge progress.")
-            continue
-        rho, p = stats.spearmanr(gap, cells["score"])
-        if p < 0.05 and rho > 0:
-            verdict = "later checkpoints of player 0 beat earlier ones of player 1: progress"
-        elif p < 0.05 and rho < 0:
-            verdict = "earlier checkpoints of player 0 do better against later ones: regress"
-        else:
-            verdict = "no trend with training time (the curriculum cycles or stalls)"
-        notes.append(
-            f"Ladder, {setting}: Spearman ρ = {rho:.2f} (p = {_num(float(p))}) between player "
-            f"0's score and its lead in training steps (i − j): {verdict}."
-        )
-    return notes, figs
 
 
 def ratings_section(data: ReportData) -> Section | None:
@@ -365,16 +244,13 @@ def ratings_section(data: ReportData) -> Section | None:
         return None
     from stackarena.reports.ratings import ratings
 
-    table = ratings(data.rated, data.pools)
-    parts = table["agent"].str.extract(r"^(?P<setting>\S+) #(?P<seed>\d+) p(?P<role>\d) @")
-    table = pd.concat([table, parts], axis=1)
+    table = with_agents(ratings(data.rated, data.pools), data.rated_agents)
     section = Section("Ratings")
     section.notes.append(
         f"Bradley–Terry strengths with draws as ties (Davidson's model), fitted by maximum "
-        f"likelihood on all {len(data.rated)} rated games (round-robins, heuristic, "
-        "cross-setting, all-pairs and ladder tournaments; not disturbance trials), on the Elo "
-        "scale (400 points: 10:1 odds), with 95% CIs from 200 bootstrap resamples of the "
-        "games. "
+        f"likelihood on all {len(data.rated)} rated games ({_kinds(rated=True)} tournaments; "
+        f"not {_kinds(rated=False)}), on the Elo scale (400 points: 10:1 odds), with 95% CIs "
+        "from 200 bootstrap resamples of the games. "
         + (
             "Roles are centred separately (they are not interchangeable)."
             if any(data.pools.values())
@@ -444,8 +320,8 @@ def exploit_section(data: ReportData, baseline: str) -> Section | None:
                 less = t.a if t.mean_a < t.mean_b else t.b
                 verdict = "significant" if t.p_holm < 0.05 else "not significant"
                 section.notes.append(
-                    f"Role {role}: {less} is less exploitable ({t.a} {_num(t.mean_a)} vs "
-                    f"{t.b} {_num(t.mean_b)}; p = {_num(t.p)}, Holm {_num(t.p_holm)}, {verdict})."
+                    f"Role {role}: {less} is less exploitable ({t.a} {num(t.mean_a)} vs "
+                    f"{t.b} {num(t.mean_b)}; p = {num(t.p)}, Holm {num(t.p_holm)}, {verdict})."
                 )
     return section
 
@@ -547,11 +423,9 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
     tournaments: list[Section] = []
     findings: list[Finding] = []
     for t in data.tournaments:
-        section, found = tournament_section(t, data.agents, data.baseline, data.checkpoints)
+        section, found = tournament_section(t, data.baseline)
         tournaments.append(section)
-        # a ladder spans training time and `self` plays best responses: neither compares
-        # the settings' final agents, which is what the headline is about
-        if t.kind not in ("ladder", "self"):
+        if kind(t.kind).headline:  # it compares the settings' final agents
             findings += found
     if not data.tournaments:
         tournaments.append(
@@ -613,15 +487,6 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
 
 
 # Rendering ----------------------------------------------------------------------------
-def _fmt(value: object) -> str:
-    if isinstance(value, float | np.floating):
-        number = float(value)
-        if np.isnan(number):
-            return "–"
-        if number != 0 and abs(number) < 1e-2:
-            return f"{number:.3g}"
-        return f"{number:.3f}".rstrip("0").rstrip(".")
-    return str(value)
 
 
 def _png(fig: Figure) -> str:
@@ -664,7 +529,7 @@ def to_html(title: str, sections: list[Section]) -> str:
         for caption, frame, sql in s.tables:
             head = "".join(f"<th>{html.escape(str(c))}</th>" for c in frame.columns)
             body = "".join(
-                "<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in row) + "</tr>"
+                "<tr>" + "".join(f"<td>{html.escape(fmt(v))}</td>" for v in row) + "</tr>"
                 for row in frame.itertuples(index=False)
             )
             parts.append(

@@ -10,6 +10,8 @@ from sqlalchemy import text
 from sqlalchemy.engine import Engine
 
 from stackarena.platform.errors import GridError
+from stackarena.reports.parts import json_dict
+from stackarena.tournaments.kinds import KINDS, SelfPlay
 
 SWEEP_SQL = (
     "SELECT id, name, env_id, grid, command, code_version, created FROM sweeps WHERE name = :sweep"
@@ -33,8 +35,12 @@ TOURNAMENTS_SQL = (
     "WHERE sweep_id = :sweep_id ORDER BY id"
 )
 GAMES_SQL = (
-    "SELECT id, p0, p1, setting, game_index, score, length, outcome, stats FROM games "
-    "WHERE tournament_id = :tournament_id ORDER BY id"
+    "SELECT g.id, g.p0, g.p1, g.setting, r0.setting AS p0_setting, r0.seed_index AS p0_seed, "
+    "c0.step AS p0_step, r1.setting AS p1_setting, r1.seed_index AS p1_seed, c1.step AS "
+    "p1_step, g.game_index, g.score, g.length, g.outcome, g.stats FROM games g "
+    "LEFT JOIN checkpoints c0 ON c0.id = g.p0_checkpoint_id LEFT JOIN runs r0 ON r0.id = "
+    "c0.run_id LEFT JOIN checkpoints c1 ON c1.id = g.p1_checkpoint_id LEFT JOIN runs r1 ON "
+    "r1.id = c1.run_id WHERE g.tournament_id = :tournament_id ORDER BY g.id"
 )
 
 
@@ -43,15 +49,11 @@ class TournamentData:
     id: int
     name: str
     kind: str
-    config: dict
+    config: dict  # the kind's parameters as stored (`Kind.record`)
     games_expected: int
     command: str
-    games: pd.DataFrame
+    games: pd.DataFrame  # GAMES_SQL's rows, `stats` as dicts
     query: str = GAMES_SQL
-
-    @property
-    def trained_role(self) -> int:
-        return int(self.config.get("role", 0)) if self.kind == "heuristic" else 0
 
 
 @dataclass
@@ -66,7 +68,7 @@ class ReportData:
     extra_provenance: list[str] = field(default_factory=list)
     rated: pd.DataFrame | None = None  # games that rate agents: first, second, score
     pools: dict[str, str] = field(default_factory=dict)  # agent → rating pool
-    checkpoints: dict[str, tuple[str, int, int]] = field(default_factory=dict)  # label → …
+    rated_agents: pd.DataFrame | None = None  # agent → setting, seed_index, role, step
     exploit: dict[int, pd.DataFrame] = field(default_factory=dict)  # role → exploitability
 
 
@@ -98,6 +100,7 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
             if tournament_ids and t["id"] not in tournament_ids:
                 continue
             games = pd.read_sql(text(GAMES_SQL), c, params={"tournament_id": t["id"]})
+            games["stats"] = games["stats"].map(json_dict)
             tournaments.append(
                 TournamentData(
                     t["id"],
@@ -121,9 +124,7 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         "agents": AGENTS_SQL,
     }
     data = ReportData(sweep_row, runs, metrics, tournaments, queries, agents)
-    data.rated, data.pools = rated_games(engine, sweep)
-    with engine.connect() as c:
-        data.checkpoints = agent_names(c, sweep_row["id"])
+    data.rated, data.pools, data.rated_agents = rated_games(engine, sweep)
     for role in (0, 1):
         frame = exploitability(engine, sweep, role)
         if not frame.empty:
@@ -164,7 +165,8 @@ def load_many(
         p.runs["setting"] = prefix + p.runs["setting"]
         p.metrics["setting"] = prefix + p.metrics["setting"]
         for t in p.tournaments:
-            t.games["setting"] = prefix + t.games["setting"]
+            for column in ("setting", "p0_setting", "p1_setting"):
+                t.games[column] = prefix + t.games[column]
     # Tournaments of the same kind and parameters in several sweeps pool their games,
     # so that the sweeps' settings are compared with each other.
     pooled: dict[str, TournamentData] = {}
@@ -193,11 +195,6 @@ def load_many(
         extra_provenance=[
             f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
         ],
-        checkpoints={
-            label: (f"{p.sweep['name']}:{setting}", seed, step)
-            for p in parts
-            for label, (setting, seed, step) in p.checkpoints.items()
-        },
     )
 
 
@@ -208,7 +205,7 @@ CHECKPOINTS_SQL = (
 SWEEP_GAMES_SQL = (
     "SELECT g.p0, g.p1, g.score, t.kind, t.id AS tournament FROM games g JOIN tournaments t "
     "ON t.id = g.tournament_id WHERE t.sweep_id = :sweep_id AND t.kind NOT IN "
-    "('disturbance', 'self')"
+    f"({', '.join(repr(name) for name, k in KINDS.items() if not k.rated)})"
 )
 
 
@@ -227,30 +224,39 @@ def agent_names(c, sweep_id: int) -> dict[str, tuple[str, int, int]]:
     }
 
 
-def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str]]:
-    """Every game of the sweep's tournaments that rates agents (not disturbance trials,
-    whose opponent is a force, nor best responses), as `first` (player 0's agent),
-    `second`, `score`; and each agent's pool (its role where roles differ)."""
+def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str], pd.DataFrame]:
+    """Every game of the sweep's tournaments that rates agents (`Kind.rated`: not
+    disturbance trials, whose opponent is a force, nor best responses), as `first`
+    (player 0's agent), `second`, `score`; each agent's pool (its role where roles
+    differ); and who each agent is (setting, seed_index, role, step; none if scripted)."""
     from stackarena.envs import spec
 
     with engine.connect() as c:
         sweep_id, env_id = _sweep_id(c, sweep)
         names = agent_names(c, sweep_id)
         games = pd.read_sql(text(SWEEP_GAMES_SQL), c, params={"sweep_id": sweep_id})
+    who: dict[str, dict[str, object]] = {}
 
     def name(label: str, role: int) -> str:
         if label in names:
             setting, seed, step = names[label]
-            return f"{setting} #{seed} p{role} @{step}"
-        return f"{label.removeprefix('scripted:')} p{role}"
+            agent = f"{setting} #{seed} p{role} @{step}"
+            who[agent] = {"setting": setting, "seed": seed, "role": role, "step": step}
+        else:
+            agent = f"{label.removeprefix('scripted:')} p{role}"
+            who[agent] = {"setting": None, "seed": None, "role": role, "step": None}
+        return agent
 
     first = [name(p, 0) for p in games["p0"]]
     second = [name(p, 1) for p in games["p1"]]
     frame = pd.DataFrame({"first": first, "second": second, "score": games["score"]})
     symmetric = spec(env_id).symmetric_roles
-    pools = {a: ("" if symmetric else a.rsplit(" p", 1)[1][:1]) for a in set(first) | set(second)}
-    pools = {a: (f"role {p}" if p else "") for a, p in pools.items()}
-    return frame, pools
+    pools = {a: ("" if symmetric else f"role {w['role']}") for a, w in who.items()}
+    agents = pd.DataFrame(
+        [{"agent": a, **w} for a, w in who.items()],
+        columns=["agent", "setting", "seed", "role", "step"],
+    )
+    return frame, pools, agents
 
 
 def sweep_ratings(url: str, sweep: str, resamples: int = 200) -> pd.DataFrame:
@@ -260,16 +266,22 @@ def sweep_ratings(url: str, sweep: str, resamples: int = 200) -> pd.DataFrame:
 
     engine = open_store(url, create=False)
     try:
-        games, pools = rated_games(engine, sweep)
+        games, pools, agents = rated_games(engine, sweep)
     finally:
         engine.dispose()
     if games.empty:
         raise GridError(f"sweep {sweep!r} has no rated games yet (play a tournament first)")
-    table = ratings(games, pools, resamples=resamples)
-    parts = table["agent"].str.extract(
-        r"^(?P<setting>\S+) #(?P<seed>\d+) p(?P<role>\d) @(?P<step>\d+)$"
-    )
-    return pd.concat([table, parts], axis=1)
+    return with_agents(ratings(games, pools, resamples=resamples), agents)
+
+
+def with_agents(table: pd.DataFrame, agents: pd.DataFrame) -> pd.DataFrame:
+    """A ratings table with each agent's setting, seed, role and step (as text; None for
+    a scripted player's setting, seed and step)."""
+    out = table.merge(agents, on="agent", how="left")
+    for column in ("seed", "role", "step"):
+        out[column] = out[column].map(lambda v: None if pd.isna(v) else str(int(v)))
+    out["setting"] = out["setting"].where(out["setting"].notna(), None)
+    return out
 
 
 def exploitability(engine: Engine, sweep: str, role: int) -> pd.DataFrame:
@@ -285,7 +297,7 @@ def exploitability(engine: Engine, sweep: str, role: int) -> pd.DataFrame:
         games = pd.read_sql(
             text(
                 "SELECT g.p0, g.score FROM games g JOIN tournaments t ON t.id = "
-                "g.tournament_id WHERE t.sweep_id = :s AND t.kind = 'self'"
+                f"g.tournament_id WHERE t.sweep_id = :s AND t.kind = '{SelfPlay.name}'"
             ),
             c,
             params={"s": sweep_id},

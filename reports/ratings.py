@@ -69,6 +69,8 @@ def fit(
     j = np.array([index[a] for a in second])
     outcome = np.asarray(outcome, dtype=int)
     n = len(agents)
+    if start is not None and len(start) != n + 1:
+        raise ValueError(f"start has {len(start)} values for {n} agents and the draw rate")
     x0 = start if start is not None else np.zeros(n + 1)
     if start is None:
         x0[n] = np.log(max(np.mean(outcome == 0), 1e-3))  # a start near the draw rate
@@ -109,10 +111,12 @@ def ratings(
     rng = np.random.default_rng(seed)
     index = {a: k for k, a in enumerate(point.agents)}
     draws = []
-    start = np.append(point.theta, point.log_nu)
     for _ in range(resamples):
         pick = rng.integers(0, len(outcome), len(outcome))
-        boot = fit([first[k] for k in pick], [second[k] for k in pick], outcome[pick], start)
+        firsts, seconds = [first[k] for k in pick], [second[k] for k in pick]
+        present = sorted(set(firsts) | set(seconds))  # the agents `fit` numbers, in its order
+        start = np.append(point.theta[[index[a] for a in present]], point.log_nu)
+        boot = fit(firsts, seconds, outcome[pick], start)
         theta = np.full(len(point.agents), np.nan)
         for a, t in zip(boot.agents, boot.theta, strict=True):
             theta[index[a]] = t

@@ -67,11 +67,13 @@ def checkpointed(tmp_path_factory) -> Path:
 
 
 def test_a_ladder_plays_every_pair_of_checkpoints_and_resumes(checkpointed: Path) -> None:
-    request = TournamentRequest("lad", "ladder", checkpointed, default_url(checkpointed), games=2)
+    request = TournamentRequest.of(
+        "lad", "ladder", checkpointed, default_url(checkpointed), games=2
+    )
     first = run_tournament(request, use_ray=False)
     assert (first.expected, first.played) == (3 * 3 * 2, 18)
     assert run_tournament(request, use_ray=False).played == 0  # resumable, nothing twice
-    thinned = TournamentRequest(
+    thinned = TournamentRequest.of(
         "lad", "ladder", checkpointed, default_url(checkpointed), games=2, every=400
     )
     assert run_tournament(thinned, use_ray=False).expected == 2 * 2 * 2  # steps 400 and 600
@@ -89,7 +91,7 @@ def test_a_ladder_plays_every_pair_of_checkpoints_and_resumes(checkpointed: Path
 def test_all_pairs_is_the_full_cross_play_matrix(copy_trained) -> None:
     root = copy_trained("all-pairs")
     outcome = run_tournament(
-        TournamentRequest("tiny", "all-pairs", root, default_url(root), games=1), use_ray=False
+        TournamentRequest.of("tiny", "all-pairs", root, default_url(root), games=1), use_ray=False
     )
     assert outcome.expected == 4 * 4  # 2 settings × 2 seeds, each p0 against each p1
 
@@ -97,7 +99,9 @@ def test_all_pairs_is_the_full_cross_play_matrix(copy_trained) -> None:
 def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path) -> None:
     from stackarena.reports.build import make_report
 
-    request = TournamentRequest("lad", "ladder", checkpointed, default_url(checkpointed), games=2)
+    request = TournamentRequest.of(
+        "lad", "ladder", checkpointed, default_url(checkpointed), games=2
+    )
     run_tournament(request, use_ray=False)  # played already if the ladder test ran first
     (html,) = make_report(default_url(checkpointed), "lad", tmp_path, ("html",))
     text = html.read_text()
@@ -115,7 +119,9 @@ def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path
                 tiny_runs(checkpoint_every=200), {})  # fmt: skip
     url = default_url(checkpointed)
     assert run_sweep(SweepRequest(grid, "lad2", checkpointed, url), use_ray=False).done == 1
-    run_tournament(TournamentRequest("lad2", "ladder", checkpointed, url, games=1), use_ray=False)
+    run_tournament(
+        TournamentRequest.of("lad2", "ladder", checkpointed, url, games=1), use_ray=False
+    )
     (both,) = make_report(url, ["lad", "lad2"], tmp_path / "both", ("html",))
     assert both.read_text().count("<figcaption>Ladder matrix") >= 2  # one per sweep at least
 
@@ -149,13 +155,17 @@ def test_a_best_response_beats_a_frozen_zero_action_player(tmp_path: Path) -> No
     url = default_url(tmp_path)
     assert run_sweep(SweepRequest(grid, "z", tmp_path, url), use_ray=False).done == 1
     _zero_the_actor(tmp_path, 0)
-    before = run_tournament(TournamentRequest("z", "self", tmp_path, url, games=10), use_ray=False)
+    before = run_tournament(
+        TournamentRequest.of("z", "self", tmp_path, url, games=10), use_ray=False
+    )
     assert before.played == 10
     with sqlite3.connect(tmp_path / "arena.db") as c:
         start = -c.execute("select avg(score) from games").fetchone()[0]  # player 1's view
     outcome = train_best_responses(url, tmp_path, "z", 0, 10_000, {}, use_ray=False)
     assert outcome.done == 1
-    run_tournament(TournamentRequest("z-exploit0", "self", tmp_path, url, games=10), use_ray=False)
+    run_tournament(
+        TournamentRequest.of("z-exploit0", "self", tmp_path, url, games=10), use_ray=False
+    )
     (row,) = exploitability_table(url, "z", 0)
     assert row["mean"] > 0 and row["mean"] > start + 10  # it learned to outlast the zero player
     again = train_best_responses(url, tmp_path, "z", 0, 10_000, {}, use_ray=False)

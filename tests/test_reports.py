@@ -29,7 +29,7 @@ PDFTOPPM = shutil.which("pdftoppm")
 def reported(trained: Path, tmp_path_factory) -> Path:
     root = Path(shutil.copytree(trained, tmp_path_factory.mktemp("rep") / "arena"))
     run_tournament(
-        TournamentRequest("tiny", "round-robin", root, default_url(root), games=5), use_ray=False
+        TournamentRequest.of("tiny", "round-robin", root, default_url(root), games=5), use_ray=False
     )
     return root
 
@@ -211,7 +211,7 @@ def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) 
         {"max_steps": 200},
     )
     assert run_sweep(SweepRequest(grid, "fence", root, default_url(root)), use_ray=False).done == 4
-    request = TournamentRequest(
+    request = TournamentRequest.of(
         "fence",
         "heuristic",
         root,

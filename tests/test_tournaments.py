@@ -9,14 +9,17 @@ import sqlite3
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import tiny_runs
 
+from stackarena.platform.errors import GridError
 from stackarena.platform.store import default_url
 from stackarena.tournaments import schedule as sched
+from stackarena.tournaments.kinds import KINDS, Kind, Params, option
 from stackarena.tournaments.play import checkpoint_loader, play_chunk
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
@@ -45,7 +48,7 @@ def test_schedule_counts_seeds_and_order() -> None:
 
 def test_round_robin_stores_settings_x_seeds_x_seeds_x_games(copy_trained) -> None:
     root = copy_trained("a")
-    request = TournamentRequest(
+    request = TournamentRequest.of(
         "tiny", "round-robin", root, default_url(root), games=3, trajectories="1"
     )
     first = run_tournament(request, use_ray=False)
@@ -197,7 +200,7 @@ def test_disturbance_evaluation_on_the_hopper(tmp_path: Path) -> None:
         {},
     )
     assert run_sweep(SweepRequest(grid, "hop", root, default_url(root)), use_ray=False).done == 2
-    request = TournamentRequest(
+    request = TournamentRequest.of(
         "hop",
         "disturbance",
         root,
@@ -227,3 +230,74 @@ def test_disturbance_evaluation_on_the_hopper(tmp_path: Path) -> None:
     caption, layout, _ = section.tables[0]
     assert "paper's layout" in caption and list(layout.columns) == ["setting", "0 N", "10 N"]
     assert list(layout["setting"]) == ["maddpg"]
+
+
+# A kind added the way the README says: one class and its KINDS entry, nothing else.
+@dataclass(frozen=True, kw_only=True)
+class GauntletParams(Params):
+    against: str = option(help="The setting whose player-1 agents every player 0 meets.")
+    games: int = option(2, "Games per pairing.")
+
+
+class Gauntlet(Kind):
+    name = "gauntlet"
+    help = "Every trained player 0 against each player-1 agent of one setting."
+    parameters = GauntletParams
+
+    def check(self, params, sweep):
+        if params.against not in {r.setting for r in sweep.runs}:
+            raise GridError(f"--against: no setting {params.against!r} in {sweep.name}")
+
+    def schedule(self, name, params, players):
+        panel = [b for b in players if b.setting == params.against]
+        return [
+            m
+            for a in players
+            for b in panel
+            for m in sched.pairing(name, a.ref(), b.ref(), params.games, a.setting)
+        ]
+
+    def report(self, view):
+        view.note(f"Every player 0 met the player-1 agents of {view.params.against}.")
+
+
+def test_a_new_kind_is_one_class_and_one_entry(copy_trained, monkeypatch, tmp_path) -> None:
+    import typer
+    from typer.testing import CliRunner
+
+    from stackarena.platform.cli_tournament import kind_command
+    from stackarena.platform.study import commands, load_study
+    from stackarena.reports.build import make_report
+
+    monkeypatch.setitem(KINDS, "gauntlet", Gauntlet())
+    root = copy_trained("gauntlet")
+    app = typer.Typer()
+    app.callback()(lambda: None)  # a group, so that the command goes by its name
+    app.command("gauntlet")(kind_command(KINDS["gauntlet"]))
+    run = CliRunner().invoke
+    assert "--against" in run(app, ["gauntlet", "--help"]).output
+    bad = run(app, ["gauntlet", "tiny", "--against", "nosuch", "--no-ray", "--root", str(root)])
+    assert str(bad.exception) == "--against: no setting 'nosuch' in tiny"  # main() prints it
+    good = run(app, ["gauntlet", "tiny", "--against", "maddpg", "--no-ray", "--root", str(root)])
+    assert good.exit_code == 0, good.output
+    assert "16 games played" in good.output  # 4 players 0 × 2 players 1 of maddpg × 2 games
+    again = run(app, ["gauntlet", "tiny", "--against", "maddpg", "--no-ray", "--root", str(root)])
+    assert "0 games played, 16 already stored" in again.output
+    with sqlite3.connect(root / "arena.db") as c:
+        kind, config = c.execute("select kind, config from tournaments").fetchone()
+        panel = c.execute(
+            "select distinct r.setting from games g join checkpoints k on k.id = "
+            "g.p1_checkpoint_id join runs r on r.id = k.run_id"
+        ).fetchall()
+    assert kind == "gauntlet" and json.loads(config)["against"] == "maddpg"
+    assert panel == [("maddpg",)]
+    (html,) = make_report(default_url(root), "tiny", tmp_path / "report", ("html",))
+    text = html.read_text()
+    assert "Tournament 1: gauntlet" in text
+    assert "Every player 0 met the player-1 agents of maddpg." in text
+    study = tmp_path / "s.toml"
+    study.write_text(
+        '[study]\nname = "s"\n\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n\n'
+        '[[tournament]]\nkind = "gauntlet"\nsweep = "a"\nagainst = "maddpg"\n'
+    )
+    assert ["tournament", "gauntlet", "a", "--against=maddpg"] in commands(load_study(study))

@@ -52,7 +52,7 @@ def played(trained: Path, tmp_path_factory) -> Path:
 
     root = Path(shutil.copytree(trained, tmp_path_factory.mktemp("views") / "arena"))
     run_tournament(
-        TournamentRequest("tiny", "round-robin", root, default_url(root), games=2), use_ray=False
+        TournamentRequest.of("tiny", "round-robin", root, default_url(root), games=2), use_ray=False
     )
     return root
 
@@ -171,7 +171,7 @@ def test_a_tournament_that_stores_nothing_leaves_no_row(copy_trained, monkeypatc
         raise RuntimeError("the chunk could not be played")
 
     monkeypatch.setattr(run, "play_job", broken)
-    request = TournamentRequest("tiny", "round-robin", root, default_url(root), games=2)
+    request = TournamentRequest.of("tiny", "round-robin", root, default_url(root), games=2)
     outcome = run_tournament(request, use_ray=False)
     assert outcome.played == 0 and len(outcome.problems) == 2  # one per setting's chunk
     assert all("could not be played" in p for p in outcome.problems)

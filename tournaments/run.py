@@ -8,6 +8,7 @@ uninterrupted one.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -26,43 +27,44 @@ from stackarena.platform.lease import lease
 from stackarena.platform.ray_session import Placement, ray_session
 from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
 from stackarena.tournaments import schedule as sched
-from stackarena.tournaments.kinds import kind
+from stackarena.tournaments.kinds import Params, kind
 from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
 
 
 @dataclass(frozen=True)
 class TournamentRequest:
+    """A tournament to play: the sweep, the kind and its parameters (`Kind.parameters`:
+    games, settings and the kind's own), and how to play it (storage, workers, device)."""
+
     sweep: str
     kind: str
     root: Path
     db_url: str
-    games: int = 20
-    settings: tuple[str, ...] = ()
-    opponent: str | None = None
-    role: int = 0
+    params: Params | None = None  # None: the kind's defaults
     trajectories: str = "1"  # "all", "none" or N: the first N games of each pairing
-    forces: tuple[float, ...] = ()  # disturbance strengths (N)
-    max_steps: int = 3000  # episode length of a disturbance trial
-    every: int = 0  # ladder: checkpoints whose step is a multiple of this (0: all), and the last
     workers: int = 2
     address: str | None = None
     device: str = "cpu"
     command: str = ""
     placement: Placement = field(default_factory=Placement)  # what each chunk asks Ray for
 
+    @classmethod
+    def of(cls, sweep: str, kind_name: str, root: Path, db_url: str, **options: Any):
+        """A request from the kind's parameters and the playing options, by keyword
+        (`games=2, opponent="balancer", workers=1`); unknown names are refused."""
+        own = {f.name for f in dataclasses.fields(cls)}
+        playing = {k: v for k, v in options.items() if k in own}
+        params = kind(kind_name).make_params(**{k: v for k, v in options.items() if k not in own})
+        return cls(sweep, kind_name, root, db_url, params, **playing)
+
+    @property
+    def chosen(self) -> Params:
+        """The parameters, the kind's defaults where none were given."""
+        return self.params if self.params is not None else kind(self.kind).make_params()
+
     def identity(self) -> dict[str, Any]:
         """What makes two requests the same tournament (storage choices excluded)."""
-        return {
-            "sweep": self.sweep,
-            "kind": self.kind,
-            "games": self.games,
-            "settings": sorted(self.settings),
-            "opponent": self.opponent,
-            "role": self.role,
-            "forces": list(self.forces),
-            "max_steps": self.max_steps,
-            **({"every": self.every} if self.kind == "ladder" else {}),
-        }
+        return {"sweep": self.sweep, "kind": self.kind, **kind(self.kind).record(self.chosen)}
 
 
 @dataclass
@@ -141,8 +143,9 @@ def plan(
     """Check the request against the store; return the sweep, the tournament's name (its
     parameters and the agents it covers), its matches and the agents' files."""
     tournament_kind = kind(request.kind)
-    if request.games < 1:
-        raise GridError(f"--games must be ≥ 1, got {request.games}")
+    params = request.chosen
+    if params.games < 1:
+        raise GridError(f"--games must be ≥ 1, got {params.games}")
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.sweep))
     if sweep is None:
         known = ", ".join(session.scalars(select(Sweep.name))) or "none"
@@ -151,16 +154,16 @@ def plan(
     if not agents:
         raise GridError(f"sweep {request.sweep!r} has no finished runs yet")
     known_settings = sorted({a.setting for a in agents})
-    for s in request.settings:
+    for s in params.settings:
         if s not in known_settings:
             raise GridError(
                 f"--setting: {s!r} is not a finished setting of the sweep; "
                 f"known: {', '.join(known_settings)}"
             )
-    tournament_kind.check(request, sweep)
-    players, files, covered = tournament_kind.players(request, session, sweep, agents, files)
+    tournament_kind.check(params, sweep)
+    players, files, covered = tournament_kind.players(params, session, sweep, agents, files)
     name = tournament_name(request, covered)
-    matches = tournament_kind.schedule(name, request, players)
+    matches = tournament_kind.schedule(name, params, players)
     return sweep, name, matches, files
 
 

@@ -73,7 +73,8 @@ def match_seed(tournament: str, p0: AgentRef, p1: AgentRef, game_index: int) -> 
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little") & 0x7FFFFFFF
 
 
-def _games(tournament: str, p0: AgentRef, p1: AgentRef, games: int, setting: str) -> list[Match]:
+def pairing(tournament: str, p0: AgentRef, p1: AgentRef, games: int, setting: str) -> list[Match]:
+    """The games of one pairing, each with its own seed (what a kind's schedule is made of)."""
     return [Match(p0, p1, g, match_seed(tournament, p0, p1, g), setting) for g in range(games)]
 
 
@@ -89,7 +90,7 @@ def cross_seed_round_robin(
     for setting, members in by_setting.items():
         for a in members:
             for b in members:
-                out += _games(tournament, a.ref(), b.ref(), games, setting)
+                out += pairing(tournament, a.ref(), b.ref(), games, setting)
     return out
 
 
@@ -102,7 +103,7 @@ def heuristic_opponent(
     for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
         ref = agent.ref()
         p0, p1 = (ref, scripted) if role == 0 else (scripted, ref)
-        out += _games(tournament, p0, p1, games, agent.setting)
+        out += pairing(tournament, p0, p1, games, agent.setting)
     return out
 
 
@@ -135,7 +136,7 @@ def cross_setting_matrix(
     for a in ordered:
         for b in ordered:
             if a.setting != b.setting and a.seed_index == b.seed_index:
-                out += _games(tournament, a.ref(), b.ref(), games, f"{a.setting} vs {b.setting}")
+                out += pairing(tournament, a.ref(), b.ref(), games, f"{a.setting} vs {b.setting}")
     return out
 
 
@@ -147,7 +148,7 @@ def all_pairs(tournament: str, agents: Sequence[TrainedAgent], games: int) -> li
     for a in ordered:
         for b in ordered:
             setting = a.setting if a.setting == b.setting else f"{a.setting} vs {b.setting}"
-            out += _games(tournament, a.ref(), b.ref(), games, setting)
+            out += pairing(tournament, a.ref(), b.ref(), games, setting)
     return out
 
 
@@ -158,7 +159,7 @@ def ladder(tournament: str, runs: Sequence[Sequence[TrainedAgent]], games: int) 
     for checkpoints in runs:
         for a in checkpoints:
             for b in checkpoints:
-                out += _games(tournament, a.ref(), b.ref(), games, a.setting)
+                out += pairing(tournament, a.ref(), b.ref(), games, a.setting)
     return out
 
 
@@ -167,5 +168,5 @@ def self_play(tournament: str, agents: Sequence[TrainedAgent], games: int) -> li
     the best response against the frozen agent it was trained to exploit)."""
     out: list[Match] = []
     for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
-        out += _games(tournament, agent.ref(), agent.ref(), games, agent.setting)
+        out += pairing(tournament, agent.ref(), agent.ref(), games, agent.setting)
     return out

@@ -114,7 +114,7 @@ CASES: list[list[str]] = [
 @pytest.fixture(scope="module")
 def store(trained: Path, tmp_path_factory) -> Path:
     root = Path(shutil.copytree(trained, tmp_path_factory.mktemp("bad") / "arena"))
-    request = TournamentRequest("tiny", "round-robin", root, default_url(root), games=2)
+    request = TournamentRequest.of("tiny", "round-robin", root, default_url(root), games=2)
     run_tournament(request, use_ray=False)
     return root
 
