@@ -161,5 +161,4 @@ def test_readers_never_create_a_store(tmp_path: Path, capsys) -> None:
         assert exit_info.value.code == 2
         err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
         assert len(err) == 1 and "no StackArena store" in err[0], err
-    with sqlite3.connect(fresh) as c:  # SQLite made an empty file at most: no tables
-        assert c.execute("select count(*) from sqlite_master").fetchone()[0] == 0
+    assert not fresh.exists()  # not even the empty file a SQLite connection leaves
