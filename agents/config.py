@@ -188,26 +188,28 @@ class AlgorithmSpec:
     config: type[MADDPGConfig] | type[PPOConfig]  # its typed config
     stackelberg: bool  # a leader and a follower (the grid's `leader` axis applies)
     axes: tuple[str, ...]  # the grid axes its settings span: "leader", "lam"
-    on_policy: bool  # collector: rollouts (True) or a replay buffer
     baseline: str  # the plain algorithm its settings are compared with first
     starts_from_pair: bool  # whether a pre-trained pair (`--init`) can start it
     deterministic_actor: bool  # act(obs) is a deterministic actor (else a sampled policy)
-    learner: str = "stackarena.agents.maddpg:MADDPG"  # "module:Class", built as (config, spec)
+    # "module:Class"es, imported when first used: the learner, built by `for_game(configs,
+    # spec)`, and the collector that feeds it, built as (configs, envs, learner, spec,
+    # episodes, rngs); the training loop (`agents/train.py`) is the same for every algorithm
+    learner: str = "stackarena.agents.maddpg:MADDPG"
+    collector: str = "stackarena.agents.train:ReplayCollector"  # a replay buffer
 
 
-PPO_LEARNER = "stackarena.agents.ppo:PPO"
+PPO_PARTS = {
+    "learner": "stackarena.agents.ppo:PPO",
+    "collector": "stackarena.agents.train:RolloutCollector",
+}
 ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
     spec.name: spec
     for spec in [
-        AlgorithmSpec("maddpg", MADDPGConfig, False, (), False, "maddpg", True, True),
-        AlgorithmSpec(
-            "st-maddpg", MADDPGConfig, True, ("leader", "lam"), False, "maddpg", True, True
-        ),
-        AlgorithmSpec("ppo", PPOConfig, False, (), True, "ppo", False, False, PPO_LEARNER),
+        AlgorithmSpec("maddpg", MADDPGConfig, False, (), "maddpg", True, True),
+        AlgorithmSpec("st-maddpg", MADDPGConfig, True, ("leader", "lam"), "maddpg", True, True),
+        AlgorithmSpec("ppo", PPOConfig, False, (), "ppo", False, False, **PPO_PARTS),
         # no λ: the follower's k× policy steps approximate the leader's best response
-        AlgorithmSpec(
-            "st-ppo", PPOConfig, True, ("leader",), True, "ppo", False, False, PPO_LEARNER
-        ),
+        AlgorithmSpec("st-ppo", PPOConfig, True, ("leader",), "ppo", False, False, **PPO_PARTS),
     ]
 }
 ALGORITHMS = tuple(ALGORITHM_SPECS)
@@ -222,12 +224,21 @@ def algorithm(name: str) -> AlgorithmSpec:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}") from None
 
 
-def learner_class(algo: str) -> Any:
-    """The learner class of `algo` (imported when first asked for: it imports torch)."""
+def _imported(path: str) -> Any:
     import importlib
 
-    module, name = algorithm(algo).learner.split(":")
+    module, name = path.split(":")
     return getattr(importlib.import_module(module), name)
+
+
+def learner_class(algo: str) -> Any:
+    """The learner class of `algo` (imported when first asked for: it imports torch)."""
+    return _imported(algorithm(algo).learner)
+
+
+def collector_class(algo: str) -> Any:
+    """The class that collects `algo`'s training batches (a replay buffer, rollouts)."""
+    return _imported(algorithm(algo).collector)
 
 
 def config_class(algo: str) -> type[MADDPGConfig] | type[PPOConfig]:

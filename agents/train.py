@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from stackarena.agents.checkpoint import load_checkpoint, save_checkpoint
-from stackarena.agents.config import MADDPGConfig, algorithm, learner_class
+from stackarena.agents.config import MADDPGConfig, algorithm, collector_class, learner_class
 from stackarena.agents.failpoints import fires
 from stackarena.agents.maddpg import MADDPG, GameSpec
 from stackarena.agents.ppo import PPO, PPOConfig, gae
@@ -190,14 +190,16 @@ class ReplayCollector:
 
     def __init__(
         self,
-        c: MADDPGConfig,
+        configs: Sequence[MADDPGConfig],
         envs: Sequence[Any],
         learner: MADDPG,
         spec: GameSpec,
         episodes: Sequence[Episodes],
         rngs: Sequence[tuple[np.random.Generator, np.random.Generator, int]],
     ) -> None:
+        c = configs[0]
         self.c, self.envs, self.learner, self.spec = c, list(envs), learner, spec
+        self.log_every: int | None = c.log_every  # metrics averaged over this many steps
         self.episodes = list(episodes)
         self.explore = [r[0] for r in rngs]
         self.replay = [r[1] for r in rngs]
@@ -208,6 +210,11 @@ class ReplayCollector:
         self.spaces = [self.envs[0].action_space(a) for a in spec.agents]
         self.alive = [True] * len(self.envs)  # a failed member's game goes on, at rest
         self.step = 0
+
+    def drop(self, k: int) -> None:
+        """Member k failed: its players stand still from now on (the others' games and
+        draws are unchanged)."""
+        self.alive[k] = False
 
     def start(self, saved: Sequence[dict[str, Any]] | None) -> None:
         if saved is not None:
@@ -298,18 +305,23 @@ class RolloutCollector:
 
     def __init__(
         self,
-        c: PPOConfig,
+        configs: Sequence[PPOConfig],
         envs: Sequence[Any],
         learner: PPO,
         spec: GameSpec,
         episodes: Sequence[Episodes],
-        env_seeds: Sequence[int],
-        samplers: Sequence[torch.Generator],
+        rngs: Sequence[tuple[np.random.Generator, np.random.Generator, int]],
     ) -> None:
+        c = configs[0]
         self.c, self.envs, self.learner, self.spec = c, list(envs), learner, spec
-        self.episodes, self.env_seeds, self.samplers = list(episodes), env_seeds, samplers
+        self.log_every: int | None = None  # metrics of every update
+        self.episodes, self.env_seeds = list(episodes), [r[2] for r in rngs]
+        self.samplers = [torch.Generator().manual_seed(m.seed) for m in configs]
         self.spaces = [self.envs[0].action_space(a) for a in spec.agents]
         self.step = 0
+
+    def drop(self, k: int) -> None:
+        """Member k failed: nothing to stop (its rollouts no longer reach the store)."""
 
     def start(self, saved: Sequence[dict[str, Any]] | None) -> None:
         if saved is not None:
@@ -551,22 +563,15 @@ def train_population(
     rngs = [seed_everything(m.seed) for m in configs]
     entry = algorithm(c.algo)  # the registry says which learner and which collector
     learner: Any = learner_class(c.algo).for_game(configs, spec)  # seeds torch per member
-    collector: ReplayCollector | RolloutCollector
-    if entry.on_policy:
-        assert isinstance(c, PPOConfig)
-        samplers = [torch.Generator().manual_seed(m.seed) for m in configs]
-        envs, env_seeds = [m.env for m in members], [r[2] for r in rngs]
-        collector = RolloutCollector(c, envs, learner, spec, episodes, env_seeds, samplers)
-        logs = [MetricLog(None, emitter(k)) for k in range(len(members))]
-    else:
-        assert isinstance(c, MADDPGConfig)
+    if entry.starts_from_pair and init_root is not None:  # a pre-trained pair (`--init`)
         for k, member in enumerate(configs):
-            assert isinstance(member, MADDPGConfig)
-            if member.init and init_root is not None:
-                saved_init = load_checkpoint(init_root / member.init, member.init_sha256)
+            init, sha = getattr(member, "init", ""), getattr(member, "init_sha256", "")
+            if init:
+                saved_init = load_checkpoint(init_root / init, sha)
                 learner.load_actors(k, saved_init["learner"]["actors"])
-        collector = ReplayCollector(c, [m.env for m in members], learner, spec, episodes, rngs)
-        logs = [MetricLog(c.log_every, emitter(k)) for k in range(len(members))]
+    envs = [m.env for m in members]
+    collector: Any = collector_class(c.algo)(configs, envs, learner, spec, episodes, rngs)
+    logs = [MetricLog(collector.log_every, emitter(k)) for k in range(len(members))]
     checkpointer = Checkpointer(c.checkpoint_every, checkpoint_seconds)
     last_checkpoint: list[Path | None] = [None] * len(members)
     step_from = _common_resume(members, resume)
@@ -600,8 +605,7 @@ def train_population(
                         failed[k] = (
                             f"diverged at env step {collector.step}: non-finite {', '.join(bad)}"
                         )
-                        if isinstance(collector, ReplayCollector):
-                            collector.alive[k] = False
+                        collector.drop(k)
         step = collector.step
         rate = (step - start_step) / max(time.perf_counter() - start, 1e-9)
         for k, log in enumerate(logs):

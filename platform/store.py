@@ -244,11 +244,11 @@ def open_store(url: str, create: bool = True) -> Engine:
     parsed = make_url(url)
     backend = parsed.get_backend_name()
     database = parsed.database or ""
-    if not create and backend == "sqlite" and database not in ("", ":memory:"):
-        if not Path(database).is_file():  # connecting would leave an empty file behind
-            raise StoreError(
-                f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
-            )
+    in_file = backend == "sqlite" and database not in ("", ":memory:")
+    if not create and in_file and not Path(database).is_file():  # (a connection would
+        raise StoreError(  # leave an empty file behind)
+            f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
+        )
     engine = create_engine(url, connect_args=_connect_timeout(backend))
     if backend == "sqlite":
         event.listen(engine, "connect", _sqlite_pragmas)
