@@ -215,6 +215,7 @@ class ParameterHessian:
         if self.curvature[-1] is not None:
             k = k + torch.diag_embed(self.curvature[-1])
         self.k = k
+        self._k1 = k.squeeze(-1) if k.shape[-1] == 1 else None  # 1-D output: a product is a mul
         n = len(point.layers)
         rank_one = (
             n > 1
@@ -256,7 +257,11 @@ class ParameterHessian:
             rh.append(z if d1 is None else torch.mul(z, d1, out=self._buffer(f"rh{i}", z)))
         jv = rh[-1]
         assert jv is not None
-        r_g = (self.k @ rz[-1].unsqueeze(-1)).squeeze(-1)  # R{gz} of the output layer
+        # R{gz} of the output layer
+        if self._k1 is not None:
+            r_g = torch.mul(self._k1, rz[-1], out=self._buffer("rg", rz[-1]))
+        else:
+            r_g = (self.k @ rz[-1].unsqueeze(-1)).squeeze(-1)
         tail = self.tail
         for i in reversed(range(n)):
             if tail is not None and i == n - 2:  # r_g is still R{gz} of the output layer
@@ -331,9 +336,8 @@ class _RankOneTail:
         if r_h is not None:
             y.addcmul_(self.s, r_h)
         torch.baddbmm(dw, self.m_w_t, y, beta=lam, out=out[2 * a]).addcmul_(u_t, self.g)
-        torch.add((self.m_w_t @ r).squeeze(-1), db, alpha=lam, out=out[2 * a + 1]).addcmul_(
-            u_t.squeeze(-1), self.m_bar
-        )
+        torch.baddbmm(db.unsqueeze(-1), self.m_w_t, r, beta=lam, out=out[2 * a + 1].unsqueeze(-1))
+        out[2 * a + 1].addcmul_(u_t.squeeze(-1), self.m_bar)
         if self.f is None:
             return r
         t = torch.mul(self.w_a, u_t, out=buffer("tail t", self.w_a)).addcmul_(dw, self.w_t)

@@ -80,6 +80,8 @@ def conjugate_gradient(
     pp = rs
     b_norm = rs.sqrt()
     active = (b_norm > 0) & (b_norm > tol * b_norm)
+    stop = (tol * b_norm).square_()  # ‖r‖² ≤ (tol‖b‖)²: done
+    zero = torch.zeros_like(rs)  # (a tensor: a Python 0 in `where` is converted each time)
     min_curvature = torch.full_like(rs, torch.inf)
     done = torch.zeros_like(rs)
     for _ in range(iters):
@@ -89,7 +91,7 @@ def conjugate_gradient(
         p_ap = _dots(p, ap)
         min_curvature = torch.where(active, torch.minimum(min_curvature, p_ap / pp), min_curvature)
         active = active & (p_ap > 0)
-        alpha = torch.where(active, rs / torch.where(active, p_ap, 1.0), 0.0)
+        alpha = torch.where(active, rs / p_ap, zero)  # p_ap ≤ 0 only where inactive
         step = alpha.unsqueeze(1)  # 0 for a stopped member: its x and r stay as they were
         if solution:
             x.addcmul_(step, p)
@@ -97,13 +99,13 @@ def conjugate_gradient(
             on_step(alpha)
         r.addcmul_(step, ap, value=-1.0)
         rs_new = torch.where(active, _dots(r, r), rs)
-        done = done + active
+        done += active
         # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
-        beta = torch.where(active, rs_new / rs, 0.0)
+        beta = torch.where(active, rs_new / rs, zero)
         p.mul_(beta.unsqueeze(1)).add_(r)
-        pp = torch.where(active, rs_new + beta * beta * pp, pp)
+        pp = torch.where(active, torch.addcmul(rs_new, beta.square(), pp), pp)
         rs = rs_new
-        active = active & (rs.sqrt() > tol * b_norm)
+        active = active & (rs > stop)
     residual = torch.where(b_norm > 0, rs.sqrt() / torch.where(b_norm > 0, b_norm, 1.0), 0.0)
     return CGResult(x, done, residual, min_curvature)
 
