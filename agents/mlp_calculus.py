@@ -107,12 +107,35 @@ class MLPPoint:
             self.h.append(h)
             self.d1.append(d1)
             self.d2.append(d2)
-        self._gz: list[Tensor] = []
+        self._gz: list[Tensor | None] = []
         self._gh: list[Tensor | None] = []
+        n = len(self.layers)
+        # One output unit over a piecewise-linear last hidden layer a (a ReLU actor with a
+        # 1-D action): layer a's adjoint is (s w) ⊙ M for the output's adjoint s, the output
+        # row w and M = σ'(z_a), and its products factor (see `backward`).
+        self.rank_one = (
+            n > 1
+            and self.layers[-1][0].shape[1] == 1
+            and self.d1[-2] is not None
+            and self.d2[-2] is None
+        )
+        self._tail_fixed: tuple[Tensor, Tensor | None] | None = None
+        self.tail_adjoint: tuple[Tensor, Tensor, Tensor] | None = None
 
     @property
     def output(self) -> Tensor:
         return self.h[-1]
+
+    def tail_fixed(self) -> tuple[Tensor, Tensor | None]:
+        """M ⊙ w, (K, B, H), and F = (M ⊙ w) W_a, (K, B, H_in) (None where a is the first
+        layer) of a rank-one tail: they do not depend on the cotangent."""
+        if self._tail_fixed is None:
+            a = len(self.layers) - 2
+            mask = self.d1[a]
+            assert mask is not None
+            m_w = mask * self.layers[a + 1][0]
+            self._tail_fixed = (m_w, m_w @ self.layers[a][0] if a > 0 else None)
+        return self._tail_fixed
 
     def parameters_like(self) -> list[Tensor]:
         """The parameters in gradient order (W_1, b_1, W_2, ...): shapes to flatten by."""
@@ -124,20 +147,45 @@ class MLPPoint:
         With one cotangent ((K, B, out)) the adjoints are kept for `ParameterHessian`:
         that `g_out` is its base point."""
         n = len(self.layers)
-        gz: list[Tensor] = [g_out] * n
-        gh: list[Tensor | None] = [None] * n + [g_out]
+        gz: list[Tensor | None] = [None] * n  # a rank-one tail's layer a keeps None: its
+        gh: list[Tensor | None] = [None] * n + [g_out]  # factors are in `tail_adjoint`
         grads: list[Tensor] = [g_out] * (2 * n)
         g = g_out
         for i in reversed(range(n)):
-            gz[i] = _times(g, self.d1[i])
-            grads[2 * i] = _t(gz[i]) @ self.h[i]
-            grads[2 * i + 1] = gz[i].sum(-2)
-            if i > 0:
-                g = gz[i] @ self.layers[i][0]
+            if self.rank_one and i == n - 2:  # with s = gz_{a+1}: gz_a = (s w) ⊙ M
+                s = gz[i + 1]
+                w = self.layers[i + 1][0]  # (K, 1, H)
+                mask = self.d1[i]
+                assert s is not None and mask is not None
+                sm = s * mask
+                g_fixed = _t(sm) @ self.h[i]  # G = (s M)ᵀ h_a: ∂W_a = wᵀ ⊙ G
+                m_bar = sm.sum(-2)
+                grads[2 * i] = g_fixed * _t(w)
+                grads[2 * i + 1] = m_bar * w[..., 0, :]
+                if g_out.dim() == 3:
+                    self.tail_adjoint = (sm, g_fixed, m_bar)
+                if i > 0:
+                    f = self.tail_fixed()[1]
+                    assert f is not None
+                    g = s * f  # gh_a = gz_a W_a = s F
+                    gh[i] = g
+                continue
+            gz[i] = z = _times(g, self.d1[i])
+            grads[2 * i] = _t(z) @ self.h[i]
+            grads[2 * i + 1] = z.sum(-2)
+            if i > 0 and not (self.rank_one and i == n - 1):  # (the tail needs no s w)
+                g = z @ self.layers[i][0]
                 gh[i] = g
         if g_out.dim() == 3:
             self._gz, self._gh = gz, gh
         return grads
+
+    def adjoint(self, i: int) -> Tensor:
+        """∂/∂z_i of the last single-cotangent `backward` (not kept for a rank-one
+        tail's layer a, whose factors are `tail_adjoint`)."""
+        gz = self._gz[i]
+        assert gz is not None, "call backward() with one cotangent first"
+        return gz
 
     def curvature(self) -> list[Tensor | None]:
         """σ''(z_i) ⊙ ∂/∂h_i of the last single-cotangent `backward` (None where σ'' = 0)."""
@@ -216,14 +264,7 @@ class ParameterHessian:
             k = k + torch.diag_embed(self.curvature[-1])
         self.k = k
         self._k1 = k.squeeze(-1) if k.shape[-1] == 1 else None  # 1-D output: a product is a mul
-        n = len(point.layers)
-        rank_one = (
-            n > 1
-            and point.layers[-1][0].shape[1] == 1
-            and point.d1[-2] is not None
-            and point.d2[-2] is None
-        )
-        self.tail = _RankOneTail(point) if rank_one else None
+        self.tail = _RankOneTail(point) if point.rank_one else None
         self._kept: dict[str, Tensor] = {}
 
     def _buffer(self, name: str, like: Tensor) -> Tensor:
@@ -282,10 +323,10 @@ class ParameterHessian:
             o_w = torch.baddbmm(v[2 * i], _t(r_g), p.h[i], beta=lam, out=slots[2 * i])
             r_h = rh[i]
             if r_h is not None:
-                o_w.baddbmm_(_t(p._gz[i]), r_h)
+                o_w.baddbmm_(_t(p.adjoint(i)), r_h)
             torch.add(r_g.sum(-2), v[2 * i + 1], alpha=lam, out=slots[2 * i + 1])
             if i > 0 and not (tail is not None and i == n - 1):
-                r_gh = torch.bmm(p._gz[i], v[2 * i], out=self._buffer(f"rgh{i}", p.h[i]))
+                r_gh = torch.bmm(p.adjoint(i), v[2 * i], out=self._buffer(f"rgh{i}", p.h[i]))
                 r_g = r_gh.baddbmm_(r_g, p.layers[i][0])  # R{gh_i}
         return slots, jv
 
@@ -304,20 +345,16 @@ class _RankOneTail:
     """
 
     def __init__(self, point: MLPPoint) -> None:
+        assert point.tail_adjoint is not None, "the base point's backward() takes one cotangent"
         self.a = a = len(point.layers) - 2
         self.h = point.h[a]
         self.w_a = point.layers[a][0]  # (K, H, H_in)
-        w = point.layers[a + 1][0]  # (K, 1, H)
-        self.w_t = _t(w)  # (K, H, 1)
-        self.s = point._gz[a + 1]  # (K, B, 1)
-        mask = point.d1[a]
-        assert mask is not None
-        self.ms = self.s * mask  # (K, B, H)
-        self.g = _t(self.ms) @ self.h  # (K, H, H_in)
-        self.m_bar = self.ms.sum(-2)  # (K, H)
-        m_w = mask * w
+        self.w_t = _t(point.layers[a + 1][0])  # (K, H, 1)
+        self.s = point.adjoint(a + 1)  # (K, B, 1)
+        # s M (K, B, H), G (K, H, H_in), Σ_b s M (K, H): from the base point's backward
+        self.ms, self.g, self.m_bar = point.tail_adjoint
+        m_w, self.f = point.tail_fixed()  # F: (K, B, H_in)
         self.m_w_t = _t(m_w)  # (K, H, B)
-        self.f = m_w @ self.w_a if a > 0 else None  # (K, B, H_in)
 
     def apply(
         self,
