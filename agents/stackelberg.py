@@ -31,6 +31,7 @@ stopped — and so do the diagnostics. K = 1 is a single run.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -74,6 +75,76 @@ def conjugate_gradient(
     image of x (e.g. J x from the J p of each product) and skip x itself
     (`solution=False`: `x` is then empty).
     """
+    # On a CPU with few members, CG's scalars are cheaper as Python floats than as (K,)
+    # tensors (each tensor operation costs microseconds); the two give the same numbers.
+    solve = _cg_on_host if b.device.type == "cpu" and b.shape[0] <= HOST_MEMBERS else _cg_on_device
+    return solve(matvec, b, iters, tol, on_step, solution)
+
+
+HOST_MEMBERS = 2  # up to this many members, CG keeps its scalars on the host (CPU only)
+
+
+def _cg_on_host(
+    matvec: Callable[[Tensor], Tensor],
+    b: Tensor,
+    iters: int,
+    tol: float = 1e-10,
+    on_step: Callable[[Tensor], object] | None = None,
+    solution: bool = True,
+) -> CGResult:
+    """CG with its per-member scalars as Python floats: the same steps as `_cg_on_device`."""
+    members = range(b.shape[0])
+    x = torch.zeros_like(b) if solution else b.new_empty(0)
+    r, p = b.clone(), b.clone()
+    rs = _dots(b, b).tolist()
+    pp = list(rs)
+    b_norm = [math.sqrt(v) for v in rs]
+    stop = [(tol * n) ** 2 for n in b_norm]
+    active = [n > 0 and n > tol * n for n in b_norm]
+    min_curvature = [math.inf for _ in members]
+    done = [0 for _ in members]
+    for _ in range(iters):
+        if not any(active):
+            break
+        ap = matvec(p)
+        p_ap = _dots(p, ap).tolist()
+        alpha = [0.0 for _ in members]
+        for k in members:
+            if active[k]:
+                min_curvature[k] = min(min_curvature[k], p_ap[k] / pp[k])
+                active[k] = p_ap[k] > 0
+                alpha[k] = rs[k] / p_ap[k] if active[k] else 0.0
+        step = torch.tensor(alpha, dtype=b.dtype)
+        if solution:
+            x.addcmul_(step.unsqueeze(1), p)
+        if on_step is not None:
+            on_step(step)
+        r.addcmul_(step.unsqueeze(1), ap, value=-1.0)
+        rs_new = _dots(r, r).tolist()
+        beta = [0.0 for _ in members]
+        for k in members:
+            if active[k]:
+                done[k] += 1
+                beta[k] = rs_new[k] / rs[k]
+                pp[k] = rs_new[k] + beta[k] * beta[k] * pp[k]
+                rs[k] = rs_new[k]
+                active[k] = rs[k] > stop[k]
+        p.mul_(torch.tensor(beta, dtype=b.dtype).unsqueeze(1)).add_(r)
+    residual = [math.sqrt(rs[k]) / b_norm[k] if b_norm[k] > 0 else 0.0 for k in members]
+    as_tensor = lambda v: torch.tensor(v, dtype=b.dtype)  # noqa: E731
+    return CGResult(x, as_tensor(done), as_tensor(residual), as_tensor(min_curvature))
+
+
+def _cg_on_device(
+    matvec: Callable[[Tensor], Tensor],
+    b: Tensor,
+    iters: int,
+    tol: float = 1e-10,
+    on_step: Callable[[Tensor], object] | None = None,
+    solution: bool = True,
+) -> CGResult:
+    """CG with its per-member scalars as (K,) tensors where its vectors are: no
+    transfer per step (a GPU, or many members)."""
     x = torch.zeros_like(b) if solution else b.new_empty(0)
     r, p = b.clone(), b.clone()  # updated in place: a small working set, no temporaries
     rs = _dots(b, b)
@@ -358,8 +429,12 @@ def critic_game_gradients(
     product = torch.empty_like(grad_f)  # the products go straight into its rows
     product_parts = unflat(product, like_f)
 
+    directions: list[Any] = [None, None]  # CG's direction buffer and its per-parameter views
+
     def matvec(p: Tensor) -> Tensor:
-        _, output = hessian.apply(unflat(p, like_f), out=product_parts)
+        if directions[0] is not p:  # CG updates one direction in place: its views stay
+            directions[:] = [p, unflat(p, like_f)]
+        _, output = hessian.apply(directions[1], out=product_parts)
         jv[:] = [output]
         return product
 

@@ -11,6 +11,8 @@ from torch.func import functional_call, grad, hessian, jacrev
 from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
 from stackarena.agents.stackelberg import (
+    _cg_on_device,
+    _cg_on_host,
     conjugate_gradient,
     plain_game_gradients,
     total_derivative,
@@ -146,6 +148,12 @@ def test_conjugate_gradient_runs_each_member_as_alone() -> None:
                 float(getattr(alone, field)[0]), rel=1e-10, abs=1e-14
             )
     assert together.residual[3] == 0 and together.iterations[3] == 0
+    # the scalars as Python floats (a CPU with few members) or as tensors: the same solve
+    on_host = _cg_on_host(lambda v: (a @ v.unsqueeze(-1)).squeeze(-1), b, 4, 1e-8)
+    on_device = _cg_on_device(lambda v: (a @ v.unsqueeze(-1)).squeeze(-1), b, 4, 1e-8)
+    torch.testing.assert_close(on_host.x, on_device.x, rtol=0, atol=1e-6)
+    for field in ("iterations", "residual", "min_curvature"):
+        torch.testing.assert_close(getattr(on_host, field), getattr(on_device, field))
 
 
 # Tiny networks: the fast path against materialized Hessians and an explicit solve -----
