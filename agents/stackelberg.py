@@ -96,7 +96,7 @@ def _cg_on_host(
     members = range(b.shape[0])
     x = torch.zeros_like(b) if solution else b.new_empty(0)
     r, p = b.clone(), b.clone()
-    rs = _dots(b, b).tolist()
+    rs = _host_dots(b, b)
     pp = list(rs)
     b_norm = [math.sqrt(v) for v in rs]
     stop = [(tol * n) ** 2 for n in b_norm]
@@ -107,7 +107,7 @@ def _cg_on_host(
         if not any(active):
             break
         ap = matvec(p)
-        p_ap = _dots(p, ap).tolist()
+        p_ap = _host_dots(p, ap)
         alpha = [0.0 for _ in members]
         for k in members:
             if active[k]:
@@ -120,7 +120,7 @@ def _cg_on_host(
         if on_step is not None:
             on_step(step)
         r.addcmul_(step.unsqueeze(1), ap, value=-1.0)
-        rs_new = _dots(r, r).tolist()
+        rs_new = _host_dots(r, r)
         beta = [0.0 for _ in members]
         for k in members:
             if active[k]:
@@ -179,6 +179,11 @@ def _cg_on_device(
         active = active & (rs > stop)
     residual = torch.where(b_norm > 0, rs.sqrt() / torch.where(b_norm > 0, b_norm, 1.0), 0.0)
     return CGResult(x, done, residual, min_curvature)
+
+
+def _host_dots(a: Tensor, b: Tensor) -> list[float]:
+    """Each member's dot product of two (K, N) matrices' rows, as Python floats."""
+    return [float(torch.dot(x, y)) for x, y in zip(a, b, strict=True)]
 
 
 def _dots(a: Tensor, b: Tensor) -> Tensor:
