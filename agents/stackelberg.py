@@ -131,8 +131,8 @@ def _cg_on_host(
                 active[k] = rs[k] > stop[k]
         p.mul_(torch.tensor(beta, dtype=b.dtype).unsqueeze(1)).add_(r)
     residual = [math.sqrt(rs[k]) / b_norm[k] if b_norm[k] > 0 else 0.0 for k in members]
-    as_tensor = lambda v: torch.tensor(v, dtype=b.dtype)  # noqa: E731
-    return CGResult(x, as_tensor(done), as_tensor(residual), as_tensor(min_curvature))
+    done_t, residual_t, curvature_t = torch.tensor([done, residual, min_curvature], dtype=b.dtype)
+    return CGResult(x, done_t, residual_t, curvature_t)
 
 
 def _cg_on_device(
