@@ -44,6 +44,8 @@ from stackarena.agents.networks import ACTIVATIONS, StackedActor, StackedCritic
 
 Tensor = torch.Tensor
 Params = Sequence[Tensor]
+Matvec = Callable[[Tensor], Tensor]  # (K, N) → (K, N): A_k applied to each member's row
+OnStep = Callable[[Tensor], object]  # called with each step's (K,) step sizes
 
 
 @dataclass(frozen=True)
@@ -56,12 +58,15 @@ class CGResult:
     min_curvature: Tensor  # smallest pᵀAp / pᵀp seen (inf: none); ≤ 0: A is not PD
 
 
+HOST_MEMBERS = 2  # up to this many members, CG keeps its scalars on the host (CPU only)
+
+
 def conjugate_gradient(
-    matvec: Callable[[Tensor], Tensor],
+    matvec: Matvec,
     b: Tensor,
     iters: int,
     tol: float = 1e-10,
-    on_step: Callable[[Tensor], object] | None = None,
+    on_step: OnStep | None = None,
     solution: bool = True,
 ) -> CGResult:
     """Solve A_k x_k = b_k for each member k, A = blockdiag(A_k) symmetric, from x = 0;
@@ -81,17 +86,10 @@ def conjugate_gradient(
     return solve(matvec, b, iters, tol, on_step, solution)
 
 
-HOST_MEMBERS = 2  # up to this many members, CG keeps its scalars on the host (CPU only)
-
-
 def _cg_on_host(
-    matvec: Callable[[Tensor], Tensor],
-    b: Tensor,
-    iters: int,
-    tol: float = 1e-10,
-    on_step: Callable[[Tensor], object] | None = None,
-    solution: bool = True,
-) -> CGResult:
+    matvec: Matvec, b: Tensor, iters: int, tol: float = 1e-10,
+    on_step: OnStep | None = None, solution: bool = True,
+) -> CGResult:  # fmt: skip
     """CG with its per-member scalars as Python floats: the same steps as `_cg_on_device`."""
     members = range(b.shape[0])
     x = torch.zeros_like(b) if solution else b.new_empty(0)
@@ -136,13 +134,9 @@ def _cg_on_host(
 
 
 def _cg_on_device(
-    matvec: Callable[[Tensor], Tensor],
-    b: Tensor,
-    iters: int,
-    tol: float = 1e-10,
-    on_step: Callable[[Tensor], object] | None = None,
-    solution: bool = True,
-) -> CGResult:
+    matvec: Matvec, b: Tensor, iters: int, tol: float = 1e-10,
+    on_step: OnStep | None = None, solution: bool = True,
+) -> CGResult:  # fmt: skip
     """CG with its per-member scalars as (K,) tensors where its vectors are: no
     transfer per step (a GPU, or many members)."""
     x = torch.zeros_like(b) if solution else b.new_empty(0)

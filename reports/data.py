@@ -26,10 +26,6 @@ METRICS_SQL = (
     "('episode/score', 'update/critic_loss', 'update/cg_residual', "
     "'update/implicit_ratio', 'update/cg_nonpositive')"
 )
-AGENTS_SQL = (
-    "SELECT c.id, r.setting, r.seed_index FROM checkpoints c JOIN runs r ON r.id = c.run_id "
-    "WHERE r.sweep_id = :sweep_id"
-)
 TOURNAMENTS_SQL = (
     "SELECT id, name, kind, config, env_id, games_expected, command FROM tournaments "
     "WHERE sweep_id = :sweep_id ORDER BY id"
@@ -63,7 +59,6 @@ class ReportData:
     metrics: pd.DataFrame
     tournaments: list[TournamentData] = field(default_factory=list)
     queries: dict[str, str] = field(default_factory=dict)
-    agents: dict[str, int] = field(default_factory=dict)  # checkpoint label → seed index
     baseline: str = "maddpg"  # the setting every other is compared with first
     extra_provenance: list[str] = field(default_factory=list)
     rated: pd.DataFrame | None = None  # games that rate agents: first, second, score
@@ -94,7 +89,6 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         params = {"sweep_id": sweep_row["id"]}
         runs = pd.read_sql(text(RUNS_SQL), c, params=params)
         metrics = pd.read_sql(text(METRICS_SQL), c, params=params)
-        agents = {f"checkpoint:{cid}": seed for cid, _, seed in c.execute(text(AGENTS_SQL), params)}
         tournaments = []
         for t in c.execute(text(TOURNAMENTS_SQL), params).mappings():
             if tournament_ids and t["id"] not in tournament_ids:
@@ -121,9 +115,8 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         "metrics": METRICS_SQL,
         "tournaments": TOURNAMENTS_SQL,
         "games": GAMES_SQL,
-        "agents": AGENTS_SQL,
     }
-    data = ReportData(sweep_row, runs, metrics, tournaments, queries, agents)
+    data = ReportData(sweep_row, runs, metrics, tournaments, queries)
     data.rated, data.pools, data.rated_agents = rated_games(engine, sweep)
     for role in (0, 1):
         frame = exploitability(engine, sweep, role)
@@ -190,7 +183,6 @@ def load_many(
         metrics=pd.concat([p.metrics for p in parts], ignore_index=True),
         tournaments=tournaments,
         queries=first.queries,
-        agents={k: v for p in parts for k, v in p.agents.items()},
         baseline=baseline_of(settings, first.sweep["name"] + ":"),
         extra_provenance=[
             f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]

@@ -249,6 +249,11 @@ class Heuristic(Kind):
         )
 
 
+def _strength(games: pd.DataFrame) -> pd.Series:
+    """Each disturbance trial's strength F, from the game arguments stored with it."""
+    return games["stats"].map(lambda s: float(s.get("max_force", 0.0)))
+
+
 @dataclass(frozen=True, kw_only=True)
 class DisturbanceParams(Params):
     forces: tuple[float, ...] = option(
@@ -293,7 +298,7 @@ class Disturbance(Kind):
     def groups(self, games, params):
         """One group per setting and strength, compared at the same strength only."""
         setting, _ = super().groups(games, params)
-        force = games["stats"].map(lambda s: float(s.get("max_force", 0.0)))
+        force = _strength(games)
         group = setting + force.map(lambda f: f" @ {f:g} N")
         return group, dict(zip(group, force, strict=True))
 
@@ -306,7 +311,7 @@ class Disturbance(Kind):
         frame = pd.DataFrame(
             {
                 "setting": games["p0_setting"].fillna(""),
-                "force": games["stats"].map(lambda s: float(s.get("max_force", 0.0))),
+                "force": _strength(games),
                 "score": games["score"],
             }
         )
