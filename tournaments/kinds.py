@@ -336,6 +336,13 @@ class CrossSetting(Kind):
     help = "Every setting's player 0 against every other setting's player 1, seed by seed."
     per_seed = False  # each agent meets one opponent per setting: its mean is one game's
 
+    def check(self, params, sweep):
+        if len(params.settings) == 1:
+            raise GridError(
+                f"--setting: cross-setting plays settings against each other; give two or "
+                f"more, or none for all (got only {params.settings[0]!r})"
+            )
+
     def schedule(self, name, params, players):
         return sched.cross_setting_matrix(name, players, params.games)
 

@@ -86,6 +86,7 @@ CASES: list[list[str]] = [
     ["tournament", "round-robin", "tiny", "--workers", "0"],
     ["tournament", "round-robin", "tiny", "--address", "127.0.0.1:1"],
     ["tournament", "heuristic", "tiny", "--opponent", "nosuch"],
+    ["tournament", "cross-setting", "tiny", "--setting", "maddpg"],
     ["tournament", "heuristic", "tiny", "--opponent", "balancer", "--role", "2"],
     ["tournament", "heuristic", "tiny"],
     ["tournament", "disturbance", "tiny", "--forces", "1"],
