@@ -8,10 +8,13 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from stackarena.agents.solvers import SOLVERS
+
 PPO_ALGORITHMS = ("ppo", "st-ppo")
 # The activations `agents.networks` builds (kept here so that checking a config imports
 # no torch; a test holds the two lists equal).
 ACTIVATION_NAMES = ("silu", "tanh", "elu", "softplus", "relu")
+CRITIC_LOSSES = ("mse", "huber")  # the critic's TD losses
 
 
 def _check_activation(name: str, value: object) -> None:
@@ -93,8 +96,12 @@ class MADDPGConfig:
     algo: str = "maddpg"  # "maddpg" (plain gradients) or "st-maddpg" (leader's total derivative)
     leader: int | None = None  # ST-MADDPG's leader: 0 (player_0) or 1 (player_1)
     lam: float = 1.0  # λ, regularization of the follower's Hessian in the implicit map
-    cg_iters: int = 5  # conjugate-gradient iterations for the inverse-Hessian-vector product
-    cg_tol: float = 1e-10  # CG stops early when ‖r‖ ≤ cg_tol·‖b‖
+    solver: str = (
+        "cg"  # solver of the leader's system (agents.solvers: cg, minres, damped, gauss-newton)
+    )
+    cg_iters: int = 5  # the solver's budget of Hessian-vector products per leader update
+    cg_tol: float = 1e-10  # the solver stops early when its residual is ≤ cg_tol·‖b‖
+    residual_every: int = 10  # measure the solve's residuals every N leader updates (0: never)
     # how the leader's total derivative is computed: "fast" (the hand-written MLP passes)
     # or "reference" (autograd's double backward, for any differentiable networks)
     stackelberg_backend: str = "fast"
@@ -105,6 +112,9 @@ class MADDPGConfig:
     buffer_size: int = 1_000_000  # replay capacity (transitions)
     lr: float = 1e-3  # Adam step size of the actors
     critic_lr: float | None = None  # Adam step size of the critic (None: lr)
+    target_clip: bool = False  # clip TD targets to ±r_max/(1−γ), the game's return bound
+    critic_loss: str = "mse"  # TD loss: "mse" or "huber" (Huber, δ = 1)
+    critic_grad_clip: float = 0.0  # max norm of each member's critic gradient (0: none)
     gamma: float = 0.99  # discount
     tau: float = 0.005  # Polyak rate of the target networks (0.995 averaging)
     hidden: tuple[int, ...] = (256, 256)  # hidden units of actors and critic
@@ -152,13 +162,15 @@ def check_config(c: MADDPGConfig) -> None:
     if not c.stackelberg and c.leader is not None:
         raise ValueError("maddpg has no leader; use algo st-maddpg")
     positive_ints = ["steps", "batch_size", "buffer_size", "log_every"]
-    non_negative_ints = ["cg_iters", "warmup_steps", "update_after", "checkpoint_every"]
+    non_negative_ints = [
+        "cg_iters", "warmup_steps", "update_after", "checkpoint_every", "residual_every",
+    ]  # fmt: skip
     for name in positive_ints + non_negative_ints:
         value = getattr(c, name)
         low = 1 if name in positive_ints else 0
         if not isinstance(value, int) or isinstance(value, bool) or value < low:
             raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
-    for name in ["lam", "cg_tol", "lr", "gamma", "tau", "noise"]:
+    for name in ["lam", "cg_tol", "lr", "gamma", "tau", "noise", "critic_grad_clip"]:
         value = getattr(c, name)
         if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
@@ -176,6 +188,14 @@ def check_config(c: MADDPGConfig) -> None:
         raise ValueError(
             f"stackelberg_backend must be fast or reference, got {c.stackelberg_backend!r}"
         )
+    if c.solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {c.solver!r}")
+    if c.critic_loss not in CRITIC_LOSSES:
+        raise ValueError(
+            f"critic_loss must be one of {', '.join(CRITIC_LOSSES)}, got {c.critic_loss!r}"
+        )
+    if not isinstance(c.target_clip, bool):
+        raise ValueError(f"target_clip must be true or false, got {c.target_clip!r}")
     if c.init and (Path(c.init).is_absolute() or ".." in Path(c.init).parts):
         raise ValueError(f"init must be a file under the run root, got {c.init!r}")
 
@@ -259,7 +279,14 @@ def population_key(config: dict[str, Any]) -> dict[str, Any]:
 CONFIG_FIELDS = {f.name for s in ALGORITHM_SPECS.values() for f in fields(s.config)}
 # Fields added after runs were first keyed by their config: at these values they are left
 # out of a run's key, so that the runs of earlier releases keep theirs.
-KEY_NEUTRAL = {"stackelberg_backend": "fast"}
+KEY_NEUTRAL = {
+    "stackelberg_backend": "fast",
+    "solver": "cg",
+    "residual_every": 10,
+    "target_clip": False,
+    "critic_loss": "mse",
+    "critic_grad_clip": 0.0,
+}
 
 
 def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:

@@ -13,15 +13,19 @@ run, by the same code.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from stackarena.agents.config import MADDPGConfig, population_key
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic, per_member
+from stackarena.agents.solvers import solver
 from stackarena.agents.stackelberg import (
+    LeaderSolve,
     check_fast_path,
     critic_game_gradients,
     plain_game_gradients,
@@ -38,6 +42,7 @@ class GameSpec:
     act_dims: tuple[int, int]
     act_limits: tuple[float, float]
     state_dim: int
+    reward_bound: float | None = None  # |per-step reward| ≤ this (the game's EnvSpec)
 
     @classmethod
     def from_env(cls, env) -> GameSpec:
@@ -55,7 +60,18 @@ class GameSpec:
             act_dims=(act[0].shape[0], act[1].shape[0]),
             act_limits=(float(act[0].high.max()), float(act[1].high.max())),
             state_dim=env.state_space.shape[0],
+            reward_bound=_reward_bound(env),
         )
+
+
+def _reward_bound(env) -> float | None:
+    """The game's declared per-step reward bound (its EnvSpec's), None where unknown."""
+    from stackarena.envs import UnknownEnvError, spec
+
+    try:
+        return spec(str(getattr(env, "metadata", {}).get("name", ""))).reward_bound
+    except UnknownEnvError:
+        return None
 
 
 class MADDPG:
@@ -107,6 +123,7 @@ class MADDPG:
         critic_lr = c.lr if c.critic_lr is None else c.critic_lr
         self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=critic_lr, fused=True)
         self._actor_params = [list(a.parameters()) for a in self.actors]
+        self._critic_params = list(self.critic.parameters())
         self._online: list[torch.Tensor] = [
             p for net in [*self.actors, self.critic] for p in net.parameters()
         ]
@@ -114,6 +131,10 @@ class MADDPG:
             p for net in [*self.target_actors, self.target_critic] for p in net.parameters()
         ]
         self.updates = 0
+        # the bound of every return, r_max/(1−γ) (inf: the game declares no r_max)
+        bound = spec.reward_bound
+        self.return_bound = math.inf if bound is None or c.gamma >= 1 else bound / (1.0 - c.gamma)
+        self.solver_state = solver(c.solver).initial_state(self.members, c.lam)
 
     @classmethod
     def for_game(cls, configs: Sequence[MADDPGConfig], spec: GameSpec) -> MADDPG:
@@ -144,9 +165,10 @@ class MADDPG:
                 if c.stackelberg_backend == "reference"
                 else critic_game_gradients
             )
-            (g0, g1), diag = total(
-                self.critic, actors, state, obs, c.leader, c.lam, c.cg_iters, c.cg_tol
-            )
+            check = c.residual_every > 0 and self.updates % c.residual_every == 0
+            request = LeaderSolve(c.lam, c.cg_iters, c.cg_tol, c.solver, self.solver_state, check)
+            (g0, g1), diag = total(self.critic, actors, state, obs, c.leader, request)
+            self.solver_state = request.state
             metrics.update(diag)
         else:
             g0, g1 = plain_game_gradients(self.critic, actors, state, obs)
@@ -163,20 +185,45 @@ class MADDPG:
         self.updates += 1
         return per_member(metrics, self.members)
 
+    @torch.no_grad()
+    def td_target(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each sample's TD target from the target networks ((K, B)), clipped to the
+        return bound under `target_clip`, and each member's share of targets that were
+        outside the bound before the clip ((K,))."""
+        c = self.config
+        next_a0 = self.target_actors[0](batch["next_obs0"])
+        next_a1 = self.target_actors[1](batch["next_obs1"])
+        q_next = self.target_critic(batch["next_state"], next_a0, next_a1)
+        target = batch["reward"] + c.gamma * (1.0 - batch["done"]) * q_next
+        bound = self.return_bound
+        outside = (target.abs() > bound).to(target.dtype).mean(-1)
+        if c.target_clip and math.isfinite(bound):
+            target = target.clamp(-bound, bound)
+        return target, outside
+
     def _update_critic(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         c = self.config
-        with torch.no_grad():
-            next_a0 = self.target_actors[0](batch["next_obs0"])
-            next_a1 = self.target_actors[1](batch["next_obs1"])
-            q_next = self.target_critic(batch["next_state"], next_a0, next_a1)
-            target = batch["reward"] + c.gamma * (1.0 - batch["done"]) * q_next
+        target, target_out = self.td_target(batch)
         q = self.critic(batch["state"], batch["act0"], batch["act1"])
-        losses = (q - target).square().mean(-1)  # each member's own mean squared error
+        if c.critic_loss == "huber":  # each member's own mean loss
+            losses = F.huber_loss(q, target, reduction="none", delta=1.0).mean(-1)
+        else:
+            losses = (q - target).square().mean(-1)
         self.critic_optim.zero_grad(set_to_none=True)
         losses.sum().backward()  # the members share no parameter: each gets its own
+        if c.critic_grad_clip > 0:
+            clip_member_grads(self._critic_params, c.critic_grad_clip)
         self.critic_optim.step()
         q = q.detach()
-        return {"critic_loss": losses.detach(), "q_mean": q.mean(-1)}
+        return {
+            "critic_loss": losses.detach(),
+            "q_mean": q.mean(-1),
+            # per sample, not a mean (MetricLog keeps the interval's extremes of these)
+            "q_min": q.amin(-1),
+            "q_max": q.amax(-1),
+            "q_out_of_bound": (q.abs() > self.return_bound).to(q.dtype).mean(-1),
+            "target_out_of_bound": target_out,
+        }
 
     @torch.no_grad()
     def corrupt_member(self, k: int) -> None:
@@ -199,6 +246,7 @@ class MADDPG:
             "actor_optims": [member_optim(o, k) for o in self.actor_optims],
             "critic_optim": member_optim(self.critic_optim, k),
             "updates": self.updates,
+            "solver": {name: value[k].clone() for name, value in self.solver_state.items()},
         }
 
     def load_actors(self, k: int, actors: list[dict]) -> None:
@@ -222,6 +270,23 @@ class MADDPG:
             load_optim(self.actor_optims[i], [s["actor_optims"][i] for s in states])
         load_optim(self.critic_optim, [s["critic_optim"] for s in states])
         self.updates = updates.pop()
+        for name in self.solver_state:  # (a state saved before the solver kept one: as new)
+            if all(name in s.get("solver", {}) for s in states):
+                self.solver_state[name] = torch.stack([s["solver"][name] for s in states])
+
+
+def clip_member_grads(params: Sequence[torch.Tensor], max_norm: float) -> None:
+    """Scale each member's gradient (the leading axis of every parameter) to norm ≤
+    `max_norm`, as `clip_grad_norm_` would for that member alone."""
+    members = params[0].shape[0]
+    squares = torch.stack(
+        [p.grad.reshape(members, -1).square().sum(1) for p in params if p.grad is not None]
+    )
+    norms = squares.sum(0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for p in params:
+        if p.grad is not None:
+            p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
 
 
 def member_optim(optim: torch.optim.Optimizer, k: int) -> dict:

@@ -5,7 +5,9 @@ gradient is
 
     g_L = ∇θL f_L − ∇θL(∇θF f_F · x),   where (∇²θF f_F + λI) x = ∇θF f_L,
 
-x solved by matrix-free conjugate gradient on Hessian-vector products. λI regularizes
+x solved matrix-free from Hessian-vector products by a registered solver
+(`agents.solvers`: the paper's conjugate gradient, MINRES, an adaptively damped CG, or
+CG on the Gauss–Newton part of the curvature). λI regularizes
 the Hessian of the follower's own loss, whichever player leads. λ → 0 gives the exact
 total derivative, λ → ∞ the plain gradient ∇θL f_L.
 
@@ -24,16 +26,15 @@ Two implementations:
 
 Both work on populations: K independent members, each parameter with a leading member
 axis, the losses summed over the members (so that the Hessian is block-diagonal, one
-block per member). The conjugate gradient runs per member — its dot products, step
-sizes, early stop and curvature guard are per member, masked where a member has
-stopped — and so do the diagnostics. K = 1 is a single run.
+block per member). The solvers run per member — their dot products, step sizes, early
+stops and curvature guards are per member, masked where a member has stopped — and so
+do the diagnostics. K = 1 is a single run.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -41,152 +42,28 @@ from torch import nn
 
 from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian, input_derivatives
 from stackarena.agents.networks import ACTIVATIONS, StackedActor, StackedCritic
+from stackarena.agents.solvers.base import Operator, System
+from stackarena.agents.solvers.gauss_newton import psd_part
+from stackarena.agents.solvers.solve import solve
 
 Tensor = torch.Tensor
 Params = Sequence[Tensor]
 Matvec = Callable[[Tensor], Tensor]  # (K, N) → (K, N): A_k applied to each member's row
-OnStep = Callable[[Tensor], object]  # called with each step's (K,) step sizes
 
 
-@dataclass(frozen=True)
-class CGResult:
-    """Solution of A x = b per member, and how each member's solve went ((K,) each)."""
+@dataclass
+class LeaderSolve:
+    """How the leader's system is solved in one update, for every member: the registered
+    solver (`agents.solvers`), λ, the budget of products, the tolerance, the solver's
+    per-member state (replaced by the state after the solve) and whether this update
+    measures the residuals (`check`: a few products more)."""
 
-    x: Tensor  # (K, N); empty where the caller did not ask for it
-    iterations: Tensor  # steps taken
-    residual: Tensor  # ‖b − A x‖ / ‖b‖ (recursive residual; 0 when b = 0)
-    min_curvature: Tensor  # smallest pᵀAp / pᵀp seen (inf: none); ≤ 0: A is not PD
-
-
-HOST_MEMBERS = 2  # up to this many members, CG keeps its scalars on the host (CPU only)
-
-
-def conjugate_gradient(
-    matvec: Matvec,
-    b: Tensor,
-    iters: int,
-    tol: float = 1e-10,
-    on_step: OnStep | None = None,
-    solution: bool = True,
-) -> CGResult:
-    """Solve A_k x_k = b_k for each member k, A = blockdiag(A_k) symmetric, from x = 0;
-    `b` is (K, N) and `matvec` maps (K, N) to (K, N).
-
-    A member stops after `iters` steps, when ‖r‖ ≤ tol·‖b‖, or when pᵀAp ≤ 0 (A_k is not
-    positive definite along p: the step would not be a descent step); a stopped member's
-    step size is 0 from then on, so its x and r stay as they were (its p only feeds
-    steps of size 0). x = Σ αₖ pₖ: `on_step(α)` ((K,) step sizes) follows each step
-    along the last `matvec`'s direction, so that callers can accumulate any linear
-    image of x (e.g. J x from the J p of each product) and skip x itself
-    (`solution=False`: `x` is then empty).
-    """
-    # On a CPU with few members, CG's scalars are cheaper as Python floats than as (K,)
-    # tensors (each tensor operation costs microseconds); the two give the same numbers.
-    solve = _cg_on_host if b.device.type == "cpu" and b.shape[0] <= HOST_MEMBERS else _cg_on_device
-    return solve(matvec, b, iters, tol, on_step, solution)
-
-
-def _cg_on_host(
-    matvec: Matvec, b: Tensor, iters: int, tol: float = 1e-10,
-    on_step: OnStep | None = None, solution: bool = True,
-) -> CGResult:  # fmt: skip
-    """CG with its per-member scalars as Python floats: the same steps as `_cg_on_device`."""
-    members = range(b.shape[0])
-    x = torch.zeros_like(b) if solution else b.new_empty(0)
-    r, p = b.clone(), b.clone()
-    rs = _host_dots(b, b)
-    pp = list(rs)
-    b_norm = [math.sqrt(v) for v in rs]
-    stop = [(tol * n) ** 2 for n in b_norm]
-    active = [n > 0 and n > tol * n for n in b_norm]
-    min_curvature = [math.inf for _ in members]
-    done = [0 for _ in members]
-    for _ in range(iters):
-        if not any(active):
-            break
-        ap = matvec(p)
-        p_ap = _host_dots(p, ap)
-        alpha = [0.0 for _ in members]
-        for k in members:
-            if active[k]:
-                min_curvature[k] = min(min_curvature[k], p_ap[k] / pp[k])
-                active[k] = p_ap[k] > 0
-                alpha[k] = rs[k] / p_ap[k] if active[k] else 0.0
-        step = torch.tensor(alpha, dtype=b.dtype)
-        if solution:
-            x.addcmul_(step.unsqueeze(1), p)
-        if on_step is not None:
-            on_step(step)
-        r.addcmul_(step.unsqueeze(1), ap, value=-1.0)
-        rs_new = _host_dots(r, r)
-        beta = [0.0 for _ in members]
-        for k in members:
-            if active[k]:
-                done[k] += 1
-                beta[k] = rs_new[k] / rs[k]
-                pp[k] = rs_new[k] + beta[k] * beta[k] * pp[k]
-                rs[k] = rs_new[k]
-                active[k] = rs[k] > stop[k]
-        p.mul_(torch.tensor(beta, dtype=b.dtype).unsqueeze(1)).add_(r)
-    residual = [math.sqrt(rs[k]) / b_norm[k] if b_norm[k] > 0 else 0.0 for k in members]
-    done_t, residual_t, curvature_t = torch.tensor([done, residual, min_curvature], dtype=b.dtype)
-    return CGResult(x, done_t, residual_t, curvature_t)
-
-
-def _cg_on_device(
-    matvec: Matvec, b: Tensor, iters: int, tol: float = 1e-10,
-    on_step: OnStep | None = None, solution: bool = True,
-) -> CGResult:  # fmt: skip
-    """CG with its per-member scalars as (K,) tensors where its vectors are: no
-    transfer per step (a GPU, or many members)."""
-    x = torch.zeros_like(b) if solution else b.new_empty(0)
-    r, p = b.clone(), b.clone()  # updated in place: a small working set, no temporaries
-    rs = _dots(b, b)
-    pp = rs
-    b_norm = rs.sqrt()
-    active = (b_norm > 0) & (b_norm > tol * b_norm)
-    stop = (tol * b_norm).square_()  # ‖r‖² ≤ (tol‖b‖)²: done
-    zero = torch.zeros_like(rs)  # (a tensor: a Python 0 in `where` is converted each time)
-    min_curvature = torch.full_like(rs, torch.inf)
-    done = torch.zeros_like(rs)
-    for _ in range(iters):
-        if not bool(active.any()):
-            break
-        ap = matvec(p)
-        p_ap = _dots(p, ap)
-        min_curvature = torch.where(active, torch.minimum(min_curvature, p_ap / pp), min_curvature)
-        active = active & (p_ap > 0)
-        alpha = torch.where(active, rs / p_ap, zero)  # p_ap ≤ 0 only where inactive
-        step = alpha.unsqueeze(1)  # 0 for a stopped member: its x and r stay as they were
-        if solution:
-            x.addcmul_(step, p)
-        if on_step is not None:
-            on_step(alpha)
-        r.addcmul_(step, ap, value=-1.0)
-        rs_new = torch.where(active, _dots(r, r), rs)
-        done += active
-        # the next direction; rₖ₊₁ ⊥ pₖ gives its norm without a product
-        beta = torch.where(active, rs_new / rs, zero)
-        p.mul_(beta.unsqueeze(1)).add_(r)
-        pp = torch.where(active, torch.addcmul(rs_new, beta.square(), pp), pp)
-        rs = rs_new
-        active = active & (rs > stop)
-    residual = torch.where(b_norm > 0, rs.sqrt() / torch.where(b_norm > 0, b_norm, 1.0), 0.0)
-    return CGResult(x, done, residual, min_curvature)
-
-
-def _host_dots(a: Tensor, b: Tensor) -> list[float]:
-    """Each member's dot product of two (K, N) matrices' rows, as Python floats."""
-    return [float(torch.dot(x, y)) for x, y in zip(a, b, strict=True)]
-
-
-def _dots(a: Tensor, b: Tensor) -> Tensor:
-    """Each member's dot product of two (K, N) matrices' rows, (K,). On a CPU, one BLAS
-    dot per row: no temporary, and 1.5× faster than a reduction at K = 8 (a batched
-    product of vectors, bmm, is 6× slower there); on a GPU, one reduction."""
-    if a.is_cuda:
-        return torch.linalg.vecdot(a, b, dim=1)
-    return torch.stack([torch.dot(x, y) for x, y in zip(a, b, strict=True)])
+    lam: float
+    iters: int
+    tol: float = 1e-10
+    solver: str = "cg"
+    state: dict[str, Tensor] = field(default_factory=dict)
+    check: bool = False
 
 
 def flat(tensors: Sequence[Tensor], members: int = 1) -> Tensor:
@@ -204,14 +81,15 @@ def unflat(rows: Tensor, like: Params) -> list[Tensor]:
     return out
 
 
-def diagnostics(cg: CGResult, direct_norm: Tensor, implicit_norm: Tensor) -> dict[str, Tensor]:
-    """Per-member diagnostics of the leader's update, (K,) each."""
+def diagnostics(
+    found: dict[str, Tensor], direct_norm: Tensor, implicit_norm: Tensor
+) -> dict[str, Tensor]:
+    """Per-member diagnostics of the leader's update, (K,) each: the solver's stats and
+    the norms of the direct and implicit parts."""
     positive = direct_norm > 0
+    dtype = direct_norm.dtype
     return {
-        "cg_iterations": cg.iterations,
-        "cg_residual": cg.residual,
-        "cg_min_curvature": torch.where(torch.isfinite(cg.min_curvature), cg.min_curvature, 0.0),
-        "cg_nonpositive": (cg.min_curvature <= 0.0).to(direct_norm.dtype),
+        **{name: value.to(dtype) for name, value in found.items()},
         "direct_grad_norm": direct_norm,
         "implicit_norm": implicit_norm,
         "implicit_ratio": torch.where(
@@ -225,29 +103,40 @@ def total_derivative(
     follower_loss: Tensor,
     leader_params: Params,
     follower_params: Params,
-    lam: float,
-    cg_iters: int,
-    cg_tol: float = 1e-10,
+    request: LeaderSolve,
     members: int | None = None,
+    gauss_newton: Matvec | None = None,
 ) -> tuple[list[Tensor], dict[str, Any]]:
-    """g_L for two arbitrary losses (graphs built from both parameter sets).
+    """g_L for two arbitrary losses (graphs built from both parameter sets), the system
+    solved as `request` says (its `state` is replaced by the solver's new state).
 
     `members=K`: every parameter has a leading member axis and each loss is the sum of
     the members' (who share no parameters); the diagnostics are then (K,) tensors.
-    None: one problem, with float diagnostics."""
+    None: one problem, with float diagnostics. `gauss_newton`, where given, applies the
+    follower's Gauss–Newton curvature G (without λ), for the `gauss-newton` solver."""
     k = members or 1
     grad_ff = torch.autograd.grad(follower_loss, follower_params, create_graph=True)
     grad_ff_flat = flat(grad_ff, k)
     b = flat(torch.autograd.grad(leader_loss, follower_params, retain_graph=True), k).detach()
+    lam = request.lam
 
-    def matvec(v: Tensor) -> Tensor:
-        hv = torch.autograd.grad(grad_ff_flat, follower_params, v, retain_graph=True)
-        return flat(hv, k).detach() + lam * v
+    def hessian() -> Operator:
+        def op(v: Tensor) -> tuple[Tensor, Tensor]:
+            hv = torch.autograd.grad(grad_ff_flat, follower_params, v, retain_graph=True)
+            return flat(hv, k).detach() + lam * v, v.clone()
 
-    cg = conjugate_gradient(matvec, b, cg_iters, cg_tol)
+        return op
+
+    curvatures: dict[str, Callable[[], Operator]] = {"hessian": hessian}
+    if gauss_newton is not None:
+        gn = gauss_newton
+        curvatures["gauss-newton"] = lambda: lambda v: (gn(v) + lam * v, v.clone())
+    system = System(b, lam, request.iters, request.tol, curvatures)
+    x, found, request.state = solve(request.solver, system, request.state, request.check)
+    x = torch.zeros_like(b) if x is None else x
     direct = flat(torch.autograd.grad(leader_loss, leader_params, retain_graph=True), k)
     mixed = torch.autograd.grad(
-        grad_ff_flat, leader_params, cg.x, retain_graph=True, allow_unused=True
+        grad_ff_flat, leader_params, x, retain_graph=True, allow_unused=True
     )
     implicit = flat(
         [
@@ -258,7 +147,7 @@ def total_derivative(
     )
     grads = (direct - implicit).detach()
     diag = diagnostics(
-        cg, torch.linalg.vector_norm(direct, dim=1), torch.linalg.vector_norm(implicit, dim=1)
+        found, torch.linalg.vector_norm(direct, dim=1), torch.linalg.vector_norm(implicit, dim=1)
     )
     if members is None:
         like = [p.unsqueeze(0) for p in leader_params]
@@ -359,32 +248,70 @@ def reference_game_gradients(
     state: Tensor,
     obs: tuple[Tensor, Tensor],
     leader: int,
-    lam: float,
-    cg_iters: int,
-    cg_tol: float = 1e-10,
+    request: LeaderSolve,
 ) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, Tensor]]:
     """`critic_game_gradients` by autograd's double backward (`total_derivative`), for
     any differentiable population of actors and critic (inputs (K, B, ·), parameters
     with a leading member axis): the readable reference of the fast path."""
     follower, members = 1 - leader, state.shape[0]
     with torch.enable_grad():
-        j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean(-1).sum()
+        acts = [actors[0](obs[0]), actors[1](obs[1])]
+        j = critic(state, acts[0], acts[1]).mean(-1).sum()
         sign_l = -1.0 if leader == 0 else 1.0  # f_L = sign_l · J, f_F = −sign_l · J
         params = [list(a.parameters()) for a in actors]
+        gauss_newton = None
+        if request.solver == "gauss-newton":
+            gauss_newton = _reference_gauss_newton(
+                critic, state, acts, follower, params[follower], -sign_l, members
+            )
         g_leader, diag = total_derivative(
             sign_l * j,
             -sign_l * j,
             params[leader],
             params[follower],
-            lam,
-            cg_iters,
-            cg_tol,
+            request,
             members=members,
+            gauss_newton=gauss_newton,
         )
         g_follower = list(torch.autograd.grad(-sign_l * j, params[follower]))
     grads: list[list[Tensor]] = [[], []]
     grads[leader], grads[follower] = [g.detach() for g in g_leader], g_follower
     return (grads[0], grads[1]), diag
+
+
+def _reference_gauss_newton(
+    critic: nn.Module,
+    state: Tensor,
+    acts: list[Tensor],
+    follower: int,
+    params: Params,
+    sign: float,
+    members: int,
+) -> Matvec:
+    """v ↦ J_Fᵀ C₊ J_F v by autograd, C₊ each sample's PSD part of the action Hessian of
+    the follower's loss sign·mean_b Q (J_F v by the double-vjp trick)."""
+    a_f = acts[follower]
+    action = a_f.detach().requires_grad_(True)
+    inputs = [acts[0].detach(), acts[1].detach()]
+    inputs[follower] = action
+    q = critic(state, inputs[0], inputs[1])
+    (g,) = torch.autograd.grad(q.sum(), action, create_graph=True)
+    rows = [
+        torch.autograd.grad(g[..., i].sum(), action, retain_graph=True)[0]
+        for i in range(g.shape[-1])
+    ]
+    q_aa = torch.stack(rows, dim=-2)  # [k, b, i, j]
+    c_plus = psd_part(q_aa.detach() * (sign / state.shape[1]))
+    dummy = torch.zeros_like(a_f, requires_grad=True)
+    vjp = torch.autograd.grad(a_f, params, dummy, create_graph=True)
+    vjp_flat = flat(vjp, members)
+
+    def matvec(v: Tensor) -> Tensor:
+        (jv,) = torch.autograd.grad(vjp_flat, dummy, v, retain_graph=True)
+        cjv = (c_plus @ jv.unsqueeze(-1)).squeeze(-1)
+        return flat(torch.autograd.grad(a_f, params, cjv, retain_graph=True), members).detach()
+
+    return matvec
 
 
 @torch.no_grad()
@@ -394,16 +321,15 @@ def critic_game_gradients(
     state: Tensor,
     obs: tuple[Tensor, Tensor],
     leader: int,
-    lam: float,
-    cg_iters: int,
-    cg_tol: float = 1e-10,
+    request: LeaderSolve,
 ) -> tuple[tuple[list[Tensor], list[Tensor]], dict[str, Tensor]]:
     """Both players' descent gradients in the MADDPG game with `leader` leading, per
     member of a population (inputs (K, B, ·)).
 
     J = mean_b Q(s, μ1(o1), μ2(o2)); player 0 (the paper's player 1) maximizes J. The
     leader's gradient is the regularized total derivative, the follower's the plain
-    gradient of its own loss. Returns ((grads of actor 0, grads of actor 1), metrics),
+    gradient of its own loss; the system is solved as `request` says (its `state` is
+    replaced by the solver's new state). Returns ((grads of actor 0, grads of actor 1), metrics),
     each list in parameter order with the member axis first, each metric (K,).
     """
     follower = 1 - leader
@@ -421,26 +347,40 @@ def critic_game_gradients(
 
     # (∇²θF f_F + λI) p by an R-pass through the follower's actor: the objective's
     # curvature in a_F is −sign_l Q_FF / B, its slope the cotangent above (module doc).
-    # CG solves for y = −x (b = ∇θF f_F, no negated copy) and tracks u = J_F x only.
-    hessian = ParameterHessian(point_f, deriv.q_ff * (-sign_l / batch), lam)
-    jv: list[Tensor] = []
+    # The solver solves for y = −x (b = ∇θF f_F, no negated copy) and builds J_F y only
+    # (with y itself where this update checks the residuals).
+    curvature = deriv.q_ff * (-sign_l / batch)
+    width = grad_f.shape[1]
+
+    def operator(hessian: ParameterHessian) -> Operator:
+        product = torch.empty_like(grad_f)  # the products go straight into its rows
+        parts = unflat(product, like_f)
+        directions: list[Any] = [None, None]  # the last direction and its views
+
+        def op(p: Tensor) -> tuple[Tensor, Tensor]:
+            if directions[0] is not p:  # CG updates one direction in place: its views stay
+                directions[:] = [p, unflat(p, like_f)]
+            _, jv = hessian.apply(directions[1], out=parts)
+            image = jv.reshape(members, -1)
+            return product, torch.cat((p, image), dim=1) if request.check else image
+
+        return op
+
+    def gauss_newton() -> Operator:
+        point = _actor_point(actors[follower], obs[follower])  # its own adjoints: zero,
+        point.backward(torch.zeros_like(point.output))  # so only J_Fᵀ C₊ J_F is left
+        return operator(ParameterHessian(point, psd_part(curvature), request.lam))
+
+    curvatures = {
+        "hessian": lambda: operator(ParameterHessian(point_f, curvature, request.lam)),
+        "gauss-newton": gauss_newton,
+    }
+    system = System(grad_f, request.lam, request.iters, request.tol, curvatures)
+    split = width if request.check else None
+    out, found, request.state = solve(request.solver, system, request.state, request.check, split)
     u = torch.zeros_like(point_f.output)
-    product = torch.empty_like(grad_f)  # the products go straight into its rows
-    product_parts = unflat(product, like_f)
-
-    directions: list[Any] = [None, None]  # CG's direction buffer and its per-parameter views
-
-    def matvec(p: Tensor) -> Tensor:
-        if directions[0] is not p:  # CG updates one direction in place: its views stay
-            directions[:] = [p, unflat(p, like_f)]
-        _, output = hessian.apply(directions[1], out=product_parts)
-        jv[:] = [output]
-        return product
-
-    def on_step(alpha: Tensor) -> None:
-        u.addcmul_(alpha.view(-1, 1, 1), jv[0], value=-1.0)
-
-    cg = conjugate_gradient(matvec, grad_f, cg_iters, cg_tol, on_step, solution=False)
+    if out is not None:
+        u = out[:, split or 0 :].view_as(u).neg()  # J_F x = −J_F y
     # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so both parts
     # are backward passes through the leader's actor, taken together along a leading axis,
     # with cotangents q_L and Q_LF u.
@@ -450,6 +390,6 @@ def critic_game_gradients(
         torch.cat([t.reshape(2, members, -1) for t in parts], dim=2), dim=2
     )
     grads_l = [t[0] + t[1] for t in parts]
-    metrics = diagnostics(cg, norms[0], norms[1])
+    metrics = diagnostics(found, norms[0], norms[1])
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics

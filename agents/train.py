@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -413,36 +412,56 @@ class RolloutCollector:
 
 class MetricLog:
     """Update metrics: averaged over `every` env steps (MADDPG's log_every), or each
-    update's as it is (every=None: PPO, one update per rollout). The running sums are
-    part of the saved state, so a resumed run logs the numbers of an uninterrupted one."""
+    update's as it is (every=None: PPO, one update per rollout). A metric named `*_min`
+    keeps the smallest value of the interval and `*_max` the largest (a batch's extreme
+    Q values stay extremes); a metric some updates leave out (a residual measured every
+    N updates) is averaged over the updates that report it. The running values are part
+    of the saved state, so a resumed run logs the numbers of an uninterrupted one."""
 
     def __init__(self, every: int | None, emit: MetricsCallback) -> None:
         self.every, self.emit = every, emit
-        self.sums: dict[str, float] = defaultdict(float)
-        self.count = 0
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
         self.final: dict[str, float] = {}
 
     def add(self, metrics: dict[str, float]) -> None:
         for key, value in metrics.items():
-            self.sums[key] += value
-        self.count += 1
+            seen = self.sums.get(key)
+            if seen is None:
+                self.sums[key] = value
+            elif key.endswith("_min"):
+                self.sums[key] = min(seen, value)
+            elif key.endswith("_max"):
+                self.sums[key] = max(seen, value)
+            else:
+                self.sums[key] = seen + value
+            self.counts[key] = self.counts.get(key, 0) + 1
 
     def flush(self, step: int, last: bool, rate: float) -> None:
         if self.every is not None and not (step % self.every == 0 or last):
             return
-        logged = {f"update/{k}": v / self.count for k, v in self.sums.items()} if self.count else {}
+        logged = {f"update/{k}": self._value(k) for k in self.sums}
         logged["perf/steps_per_s"] = rate
         self.emit(step, logged)
         self.final.update(logged)
         self.sums.clear()
-        self.count = 0
+        self.counts.clear()
+
+    def _value(self, key: str) -> float:
+        if key.endswith(("_min", "_max")):
+            return self.sums[key]
+        return self.sums[key] / self.counts[key]
 
     def state(self) -> dict[str, Any]:
-        return {"metric_sums": dict(self.sums), "metric_count": self.count}
+        return {"metric_sums": dict(self.sums), "metric_counts": dict(self.counts)}
 
     def load(self, saved: dict[str, Any]) -> None:
         self.sums.update(saved.get("metric_sums", {}))
-        self.count = int(saved.get("metric_count", 0))
+        if "metric_counts" in saved:
+            self.counts.update(saved["metric_counts"])
+        else:  # a state saved when every metric was reported by every update
+            count = int(saved.get("metric_count", 0))
+            self.counts.update({key: count for key in self.sums})
 
 
 class Checkpointer:

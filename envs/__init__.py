@@ -40,6 +40,9 @@ class EnvSpec:
     lambdas: tuple[float, ...] = (1.0,)  # the paper's λ grid: `platform sweep`'s default
     opponents: tuple[str, ...] = ()  # scripted players of this game (beside random, zero)
     episode_stats: tuple[str, ...] = ()  # per-game numbers its last infos report
+    # |r| ≤ reward_bound for every per-step reward of either player (None: unbounded), so
+    # that every discounted return lies in ±reward_bound/(1−γ): a critic's sanity bound
+    reward_bound: float | None = None
 
 
 REGISTRY: dict[str, EnvSpec] = {
@@ -55,6 +58,7 @@ REGISTRY: dict[str, EnvSpec] = {
             defaults={"maddpg": {"lr": 1e-3, "lam": 1.0}},
             lambdas=(1.0,),
             opponents=("balancer",),
+            reward_bound=1.0,  # ±1 a step while exactly one cartpole is down
         ),
         EnvSpec(
             "HopperAdversary-v0",
@@ -77,6 +81,8 @@ REGISTRY: dict[str, EnvSpec] = {
             lambdas=(50.0, 500.0, 1000.0),
             opponents=("heuristic-protector", "straight-in-attacker"),
             episode_stats=("attacks",),
+            # a hit (+1) or a parry (−10), plus 10 while the protector camps: |r| ≤ 11
+            reward_bound=11.0,
         ),
     ]
 }

@@ -7,6 +7,7 @@ import torch
 
 from stackarena.agents.config import default_config
 from stackarena.agents.maddpg import MADDPG, GameSpec
+from stackarena.agents.solvers import STAT_NAMES
 from stackarena.agents.train import Member, train, train_population
 from stackarena.envs import make
 
@@ -156,8 +157,8 @@ def test_a_population_trains_every_member_as_it_trains_alone(tmp_path) -> None:
 
 
 def tolerance(name: str) -> dict[str, float]:
-    """float32 rounding; CG's averaged diagnostics may differ by an iteration's share."""
-    return {"rel": 2e-3, "abs": 0.05 if name.startswith("update/cg_") else 1e-4}
+    """float32 rounding; a solver's averaged stats may differ by an iteration's share."""
+    return {"rel": 2e-3, "abs": 0.05 if name.removeprefix("update/") in STAT_NAMES else 1e-4}
 
 
 def test_a_diverged_member_fails_alone(tmp_path, monkeypatch) -> None:

@@ -11,13 +11,11 @@ from torch.func import functional_call, grad, hessian, jacrev
 from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
 from stackarena.agents.stackelberg import (
-    _cg_on_device,
-    _cg_on_host,
-    conjugate_gradient,
+    LeaderSolve,
     plain_game_gradients,
-    total_derivative,
 )
 from stackarena.agents.stackelberg import critic_game_gradients as population_gradients
+from stackarena.agents.stackelberg import total_derivative as generic_total_derivative
 
 
 def vector(tensors) -> torch.Tensor:
@@ -35,12 +33,24 @@ def one(critic, actors, state, obs):
     )
 
 
-def critic_game_gradients(critic, actors, state, obs, *args, **kwargs):
+def critic_game_gradients(
+    critic, actors, state, obs, leader, lam, cg_iters, cg_tol=1e-10, solver="cg"
+):
     """The fast path on one game: member 0's gradients and float diagnostics."""
-    grads, diag = population_gradients(*one(critic, actors, state, obs), *args, **kwargs)
+    request = LeaderSolve(lam, cg_iters, cg_tol, solver)
+    grads, diag = population_gradients(*one(critic, actors, state, obs), leader, request)
     return (
         tuple([g[0] for g in player] for player in grads),
         {name: float(value[0]) for name, value in diag.items()},
+    )
+
+
+def total_derivative(leader_loss, follower_loss, leader_params, follower_params, lam,
+                     cg_iters, cg_tol=1e-10):  # fmt: skip
+    """The generic total derivative with the paper's CG."""
+    request = LeaderSolve(lam, cg_iters, cg_tol)
+    return generic_total_derivative(
+        leader_loss, follower_loss, leader_params, follower_params, request
     )
 
 
@@ -83,7 +93,7 @@ def test_quadratic_game_player_1_leading_matches_closed_form(lam: float) -> None
         grad_x, grad_y = a @ x + b @ y, b.T @ x + c @ y
         expected = grad_x - b @ torch.linalg.solve(c + lam * torch.eye(3), grad_y)
     torch.testing.assert_close(g_leader, -expected, rtol=1e-6, atol=1e-6)
-    assert diag["cg_residual"] < 1e-8
+    assert diag["residual_estimate"] < 1e-8
 
 
 @pytest.mark.parametrize("lam", [0.0, 0.5, 10.0])
@@ -108,52 +118,6 @@ def test_small_lambda_approaches_the_exact_total_derivative(leader: int) -> None
         (g,), _ = total_derivative(*losses, *params, lam=lam, cg_iters=50)
         errors.append(float((g - exact[0]).norm()))
     assert errors == sorted(errors, reverse=True) and errors[-1] < 1e-5 * errors[0]
-
-
-def test_conjugate_gradient_solves_and_stops_on_negative_curvature() -> None:
-    g = torch.Generator().manual_seed(0)
-    m = torch.randn(6, 6, generator=g)
-    spd = m @ m.T + torch.eye(6)
-    b = torch.randn(6, generator=g)
-    result = conjugate_gradient(lambda v: v @ spd, b.unsqueeze(0), iters=20)
-    torch.testing.assert_close(result.x[0], torch.linalg.solve(spd, b))
-    assert result.min_curvature[0] > 0
-    indefinite = conjugate_gradient(lambda v: -v, b.unsqueeze(0), iters=5)
-    assert indefinite.iterations[0] == 0 and indefinite.min_curvature[0] < 0
-
-
-def test_conjugate_gradient_runs_each_member_as_alone() -> None:
-    """Members that converge, stop on negative curvature, run out of iterations or have
-    b = 0, solved together: each member's x and diagnostics are those of its own solve."""
-    g = torch.Generator().manual_seed(1)
-    n = 6
-    blocks = []
-    for kind in ["spd", "indefinite", "ill", "spd"]:
-        m = torch.randn(n, n, generator=g)
-        if kind == "spd":
-            blocks.append(m @ m.T + torch.eye(n))
-        elif kind == "ill":
-            blocks.append(m @ m.T + 1e-3 * torch.eye(n))
-        else:
-            blocks.append(m + m.T)
-    a = torch.stack(blocks)
-    b = torch.randn(4, n, generator=g)
-    b[3] = 0.0
-    together = conjugate_gradient(lambda v: (a @ v.unsqueeze(-1)).squeeze(-1), b, 4, 1e-8)
-    for k in range(4):
-        alone = conjugate_gradient(lambda v: v @ a[k], b[k : k + 1], 4, 1e-8)  # noqa: B023
-        torch.testing.assert_close(together.x[k], alone.x[0], rtol=0, atol=1e-12)
-        for field in ("iterations", "residual", "min_curvature"):
-            assert float(getattr(together, field)[k]) == pytest.approx(
-                float(getattr(alone, field)[0]), rel=1e-10, abs=1e-14
-            )
-    assert together.residual[3] == 0 and together.iterations[3] == 0
-    # the scalars as Python floats (a CPU with few members) or as tensors: the same solve
-    on_host = _cg_on_host(lambda v: (a @ v.unsqueeze(-1)).squeeze(-1), b, 4, 1e-8)
-    on_device = _cg_on_device(lambda v: (a @ v.unsqueeze(-1)).squeeze(-1), b, 4, 1e-8)
-    torch.testing.assert_close(on_host.x, on_device.x, rtol=0, atol=1e-6)
-    for field in ("iterations", "residual", "min_curvature"):
-        torch.testing.assert_close(getattr(on_host, field), getattr(on_device, field))
 
 
 # Tiny networks: the fast path against materialized Hessians and an explicit solve -----
@@ -216,7 +180,7 @@ def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float) -> No
     )
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, lam)
     got_l, got_f = vector(grads[leader]), vector(grads[1 - leader])
-    assert diag["cg_nonpositive"] == 0.0
+    assert diag["nonpositive"] == 0.0
     torch.testing.assert_close(got_l, expected_l, rtol=1e-4, atol=1e-10)
     torch.testing.assert_close(got_f, expected_f, rtol=1e-8, atol=1e-12)
     assert diag["implicit_norm"] > 0.0
@@ -338,12 +302,12 @@ def test_the_reference_backend_equals_explicit_solve(leader: int) -> None:
 
     critic, actors, state, obs = tiny_game(seed=9)
     grads, diag = reference_game_gradients(
-        *one(critic, actors, state, obs), leader, 0.5, 200, 1e-14
+        *one(critic, actors, state, obs), leader, LeaderSolve(0.5, 200, 1e-14)
     )
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
     torch.testing.assert_close(vector(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
     torch.testing.assert_close(vector(grads[1 - leader]), expected_f, rtol=1e-8, atol=1e-12)
-    assert set(diag) >= {"cg_iterations", "cg_residual", "implicit_ratio"}
+    assert set(diag) >= {"solver_iterations", "residual_estimate", "implicit_ratio"}
 
 
 def test_the_fast_path_refuses_networks_it_does_not_model() -> None:

@@ -18,6 +18,7 @@ import pytest
 from conftest import end_processes_of, tiny_runs
 from typer.testing import CliRunner
 
+from stackarena.agents.solvers import STAT_NAMES
 from stackarena.platform.cli import app, main
 from stackarena.platform.grid import Grid, runs
 from stackarena.platform.store import default_url
@@ -403,7 +404,7 @@ def test_a_packed_sweep_stores_what_an_unpacked_one_does(tmp_path: Path) -> None
         assert row_a == row_b and files_a == files_b
         assert [(s, n) for s, n, _ in metrics_a] == [(s, n) for s, n, _ in metrics_b]
         for (_, name, x), (_, _, y) in zip(metrics_a, metrics_b, strict=True):
-            cg = name.startswith("update/cg_")  # its early stop may fall an iteration apart
+            cg = name.removeprefix("update/") in STAT_NAMES  # an early stop may fall apart
             assert x == pytest.approx(y, rel=2e-3, abs=0.05 if cg else 1e-4), (key[:8], name)
         for _, path in files_a:
             assert (tmp_path / "packed" / path).is_file() and (tmp_path / "alone" / path).is_file()

@@ -44,19 +44,30 @@ def test_a_few_thousand_steps_train_with_finite_losses(algo: str, tmp_path: Path
     for m in updates:
         assert all(math.isfinite(v) for v in m.values())
     if algo == "st-maddpg":
-        assert all(m["update/cg_iterations"] > 0 for m in updates)
+        assert all(m["update/solver_iterations"] > 0 for m in updates)
         assert any(m["update/implicit_norm"] > 0 for m in updates)
     else:
-        assert "update/cg_iterations" not in updates[-1]
+        assert "update/solver_iterations" not in updates[-1]
     assert sorted(p.name for p in tmp_path.glob("actors-*.pt")) == [
         "actors-000001000.pt",
         "actors-000002000.pt",
     ]
 
 
-@pytest.mark.parametrize("algo", ["maddpg", "st-maddpg"])
-def test_interrupted_run_resumes_with_the_same_numbers(algo: str, tmp_path: Path) -> None:
-    cfg = config(algo, steps=900, checkpoint_every=300)
+RESUMED = [
+    ("maddpg", {}),
+    ("st-maddpg", {}),
+    # the damped solver's shifts are part of the state (λ = 0: it raises them throughout)
+    ("st-maddpg", {"solver": "damped", "lam": 0.0, "target_clip": True,
+                   "critic_loss": "huber", "critic_grad_clip": 1.0, "residual_every": 3}),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("algo", "extra"), RESUMED)
+def test_interrupted_run_resumes_with_the_same_numbers(
+    algo: str, extra: dict, tmp_path: Path
+) -> None:
+    cfg = config(algo, steps=900, checkpoint_every=300, **extra)
     straight = train(cfg, make("cartpoles"), run_dir=tmp_path / "straight")
 
     class Interrupt(Exception):
@@ -79,9 +90,20 @@ def test_interrupted_run_resumes_with_the_same_numbers(algo: str, tmp_path: Path
     for sa, sb in zip(a, b, strict=True):
         for key in sa:
             assert torch.equal(sa[key], sb[key]), key
-    assert (
-        resumed.final_metrics["update/critic_loss"] == straight.final_metrics["update/critic_loss"]
-    )
+    final = [
+        {k: v for k, v in r.final_metrics.items() if not k.startswith("perf/")}
+        for r in (straight, resumed)
+    ]
+    assert final[0] == final[1]
+    shifts = [
+        load_checkpoint(d / "state-000000900.pt")["learner"]["solver"]
+        for d in (tmp_path / "straight", tmp_path / "resumed")
+    ]
+    assert shifts[0].keys() == shifts[1].keys()
+    for name in shifts[0]:
+        assert torch.equal(shifts[0][name], shifts[1][name])
+    if extra.get("solver") == "damped":
+        assert float(shifts[0]["shift"].max()) > 0  # it did raise a shift
 
 
 def test_checkpoint_round_trip_and_corruption(tmp_path: Path) -> None:

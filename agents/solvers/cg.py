@@ -1,0 +1,118 @@
+"""`cg`: the paper's conjugate gradient on (H + λI) x = b, stopping where it meets
+non-positive curvature (pᵀ(H + λI)p ≤ 0: no descent step exists along p).
+
+`conjugate_gradient` is the one CG of StackArena: `damped` runs it with a shift that it
+raises and restarts on, `gauss-newton` on a PSD curvature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+
+from stackarena.agents.solvers.base import (
+    Operator,
+    Scalars,
+    Solution,
+    Solver,
+    System,
+    Tensor,
+    Vector,
+    stats,
+)
+
+
+@dataclass(frozen=True)
+class Restart:
+    """On non-positive curvature, raise the member's shift by |pᵀAp/pᵀp| + `margin` and
+    restart its solve from x = 0 with the budget left (instead of stopping)."""
+
+    margin: float
+
+
+def conjugate_gradient(
+    op: Operator,
+    b: Tensor,
+    iters: int,
+    tol: float,
+    shift: Vector | None = None,
+    restart: Restart | None = None,
+) -> tuple[Solution, Vector]:
+    """Solve (A_k + shift_k I) x_k = b_k per member from x = 0, A the operator's; returns
+    out(x) with the stats, and the final shifts.
+
+    A member stops after `iters` products, when ‖r‖ ≤ tol·‖b‖, or at pᵀAp ≤ 0 (unless
+    `restart`); a stopped member's step size is 0 from then on, so its x and r stay as
+    they were. x = Σ αₖ pₖ, each pₖ a vector the operator was applied to, so out(x) =
+    Σ αₖ out(pₖ) whatever linear map out is."""
+    s = Scalars(b)
+    shift = s.full(0.0) if shift is None else shift
+    x: Tensor | None = None
+    r, p = b.clone(), b.clone()
+    rs0 = s.dots(b, b)
+    rs, pp = rs0, rs0
+    b_norm = s.sqrt(rs0)
+    stop = (tol * b_norm) ** 2
+    active = b_norm > 0
+    min_curvature, products, first_bad = s.full(float("inf")), s.full(0.0), s.full(0.0)
+    truncated, restarts, since = s.full(0.0) > 0, s.full(0.0), s.full(0.0)
+    for step in range(1, iters + 1):
+        if not s.any(active):
+            break
+        ap, out_p = op(p)
+        if s.any(shift != 0):
+            ap = ap.addcmul(s.column(shift), p)  # (not in place: the operator's buffer)
+        products = products + active
+        p_ap = s.dots(p, ap)
+        curvature = p_ap / s.safe(pp)
+        min_curvature = s.where(active, s.minimum(min_curvature, curvature), min_curvature)
+        bad = active & (p_ap <= 0)
+        first_bad = s.where(bad & (first_bad == 0), float(step), first_bad)
+        going = active & ~bad
+        since = s.where(bad, 0.0, since + going)  # steps since the last restart
+        if s.any(bad):
+            if restart is None:
+                truncated = truncated | bad
+                active = going
+            else:  # raise the shift and start again from x = 0: r = b (and p = b below)
+                shift = s.where(bad, shift + s.abs(curvature) + restart.margin, shift)
+                restarts = restarts + bad
+                rows = s.rows(bad)
+                r = torch.where(rows, b, r)
+                if x is not None:
+                    x = torch.where(rows, 0.0, x)
+                rs = s.where(bad, rs0, rs)
+        alpha = s.where(going, rs / s.safe(p_ap), 0.0)
+        column = s.column(alpha)
+        x = out_p * column if x is None else x.addcmul_(column, out_p)
+        r.addcmul_(column, ap, value=-1.0)
+        rs_new = s.where(going, s.dots(r, r), rs)
+        beta = s.where(going, rs_new / s.safe(rs), 0.0)  # 0 where restarted: p = r = b
+        p.mul_(s.column(beta)).add_(r)
+        pp = s.where(going, rs_new + beta * beta * pp, s.where(bad, rs0, pp))
+        rs = rs_new
+        active = active & (rs > stop)
+    if restart is not None:  # restarted with no step left: x = 0, the plain gradient
+        truncated = (restarts > 0) & (since == 0)
+    residual = s.where(b_norm > 0, s.sqrt(rs) / s.safe(b_norm), 0.0)
+    found = stats(
+        s, products, first_bad, truncated, residual, min_curvature, shift, restarts=restarts
+    )
+    return Solution(x, found), shift
+
+
+class ConjugateGradient(Solver):
+    name: ClassVar[str] = "cg"
+    curvature: ClassVar[str] = "hessian"
+    summary: ClassVar[str] = (
+        "conjugate gradient on H + λI (the paper's); stops at non-positive curvature"
+    )
+
+    def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
+        solution, _ = conjugate_gradient(
+            system.operator(self.curvature), system.b, system.iters, system.tol
+        )
+        solution.stats["lam_eff"] += system.lam
+        return solution
