@@ -200,6 +200,15 @@ def sweep(
     ] = 5.0,
     gpus_per_task: GpusOption = None,
     task_resource: TaskResourceOption = None,
+    paired_seeds: Annotated[
+        bool,
+        typer.Option(
+            "--paired-seeds",
+            help="Give seed index i the same seed in every setting, so that settings start "
+            "from identical networks and warm-up data (an ablation; the report adds the "
+            "paired Wilcoxon test).",
+        ),
+    ] = False,
     pack: Annotated[
         int | None,
         typer.Option(
@@ -266,7 +275,10 @@ def sweep(
             url = _existing_store(root, db)
             path, sha = pretrained_pair(url, init, env_spec.id)
             overrides = {"warmup_steps": 0, **overrides, "init": path, "init_sha256": sha}
-        grid = Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options, axes)
+        scheme = "paired" if paired_seeds else "setting"
+        grid = Grid(
+            env_spec.id, algos, leaders, lams, seeds, steps, overrides, options, axes, scheme
+        )
         sweep_name = check_name(name if name is not None else env_spec.short_name)
         specs = runs(grid, sweep_name, device)
         if dry_run:

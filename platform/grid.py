@@ -228,7 +228,10 @@ class Setting:
 
 
 ENV_AXIS = "env."  # an axis over a game option: "env.force_ratio"
-SEED_SCHEMES = ("setting", "sweep")  # a run's seed from its setting (or, before, its sweep)
+# a run's seed from its setting and seed index (or, before, its sweep's name too), or, for
+# paired seeds, from its seed index alone: seed index i has one seed in every setting, so
+# the settings of an ablation start from the same networks and warm-up data
+SEED_SCHEMES = ("setting", "sweep", "paired")
 
 
 def _axis_label(axis: str) -> str:
@@ -335,7 +338,10 @@ def merge_grids(stored: dict[str, Any], grid: Grid) -> Grid:
     share is refused with the difference: GridError."""
     old = Grid.from_json(stored)
     new = dataclasses.replace(grid, seed_scheme=old.seed_scheme)
-    differences = [
+    differences = []
+    if grid.seed_scheme == "paired" != old.seed_scheme:
+        differences.append("--paired-seeds: the stored sweep's seeds are not paired")
+    differences += [
         f"{label}: {before!r} → {after!r}"
         for label, before, after in [
             ("game", old.env_id, new.env_id),
@@ -406,6 +412,8 @@ def runs(grid: Grid, sweep_name: str, device: str = "cpu") -> list[RunSpec]:
             seed_of: tuple[object, ...] = (setting.name, index)
             if grid.seed_scheme == "sweep":
                 seed_of = (sweep_name, *seed_of)
+            elif grid.seed_scheme == "paired":
+                seed_of = ("paired", index)
             values: dict[str, Any] = {
                 **grid.overrides,
                 **config_axes,

@@ -71,6 +71,7 @@ class SweepStep:
     env: dict[str, Any]  # game options (--env-option)
     init: str | None  # a pre-training of the study that every run starts from
     pack: int | None
+    paired_seeds: bool = False  # seed index i has one seed in every setting (--paired-seeds)
 
 
 @dataclass(frozen=True)
@@ -227,7 +228,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
             "algos": (list, ["maddpg", "st-maddpg"]), "leaders": (list, [0, 1]),
             "lambdas": (list, None), "seeds": (int, 3),
             "steps": (int, 100_000), "set": (dict, {}), "env": (dict, {}), "init": (str, None),
-            "pack": (int, None),
+            "pack": (int, None), "paired_seeds": (bool, False),
         })  # fmt: skip
         game = _game(where, s["game"], "sweep", i)
         values, axes = _split_axes({**s["set"], **shrink["set"]})
@@ -244,6 +245,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
             _name(where, s["name"], "sweep", i) + suffix, game, tuple(map(str, s["algos"])),
             tuple(s["leaders"]), tuple(s["lambdas"]) if s["lambdas"] is not None else None,
             seeds, steps, values, axes, env, s["init"] + suffix if s["init"] else None, s["pack"],
+            s["paired_seeds"],
         )  # fmt: skip
         _check_sweep(where, i, step)
         study.sweeps.append(step)
@@ -409,6 +411,7 @@ def commands(study: Study, workers: int | None = None, no_ray: bool = False) -> 
         line += [f"--env-option={k}={v}" for k, v in s.env.items()]
         line += ["--init", s.init] if s.init else []
         line += ["--pack", str(s.pack)] if s.pack else []
+        line += ["--paired-seeds"] if s.paired_seeds else []
         out.append(line + run)
         for t in study.tournaments:
             if t.sweep != s.name:
@@ -496,7 +499,8 @@ def _sweep_runs(step: SweepStep) -> list[Any]:
                                 step.algos)  # fmt: skip
     axes = parse_axes([f"{k}={_cli_axis(v)}" for k, v in step.axes.items()], step.algos)
     grid = Grid(step.game, step.algos, step.leaders, tuple(float(x) for x in lambdas),
-                step.seeds, step.steps, overrides, dict(step.env), axes)  # fmt: skip
+                step.seeds, step.steps, overrides, dict(step.env), axes,
+                "paired" if step.paired_seeds else "setting")  # fmt: skip
     return runs(grid, step.name)
 
 
