@@ -216,8 +216,13 @@ class AlgorithmSpec:
     # episodes, rngs); the training loop (`agents/train.py`) is the same for every algorithm
     learner: str = "stackarena.agents.maddpg:MADDPG"
     collector: str = "stackarena.agents.train:ReplayCollector"  # a replay buffer
+    # config fields its learner never reads: a grid axis over one does not multiply its
+    # settings (MADDPG has no Stackelberg solve)
+    ignores: tuple[str, ...] = ()
 
 
+# the fields of the leader's Stackelberg solve (`lam` is a grid axis of its own)
+STACKELBERG_SOLVE = ("solver", "cg_iters", "cg_tol", "residual_every", "stackelberg_backend")
 PPO_PARTS = {
     "learner": "stackarena.agents.ppo:PPO",
     "collector": "stackarena.agents.train:RolloutCollector",
@@ -225,7 +230,9 @@ PPO_PARTS = {
 ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
     spec.name: spec
     for spec in [
-        AlgorithmSpec("maddpg", MADDPGConfig, False, (), "maddpg", True, True),
+        AlgorithmSpec(
+            "maddpg", MADDPGConfig, False, (), "maddpg", True, True, ignores=STACKELBERG_SOLVE
+        ),
         AlgorithmSpec("st-maddpg", MADDPGConfig, True, ("leader", "lam"), "maddpg", True, True),
         AlgorithmSpec("ppo", PPOConfig, False, (), "ppo", False, False, **PPO_PARTS),
         # no λ: the follower's k× policy steps approximate the leader's best response

@@ -161,6 +161,11 @@ def _coerce(key: str, raw: str, kind: Any) -> Any:
             return None if raw.lower() == "none" else float(raw)
         if kind is str:
             return raw
+        if kind is bool:
+            truth = {"true": True, "1": True, "false": False, "0": False}
+            if raw.lower() not in truth:
+                raise ValueError
+            return truth[raw.lower()]
     except ValueError:
         raise GridError(
             f"--set {key}: {raw!r} is not a valid {getattr(kind, '__name__', kind)}"
@@ -281,12 +286,15 @@ class Grid:
 
     def settings(self) -> list[Setting]:
         """Each algorithm once per point of the axes it spans (its registry entry) and of
-        the grid's own axes."""
+        the grid's own axes that it reads."""
         out = []
-        points: list[tuple[tuple[str, Any], ...]] = [()]
-        for axis, values in self.axes.items():
-            points = [(*p, (axis, v)) for p in points for v in values]
         for algo in self.algos:
+            # the grid's own axes, but those over a key the algorithm never reads (the
+            # Stackelberg solve's, for MADDPG): it trains once, at that key's default
+            points: list[tuple[tuple[str, Any], ...]] = [()]
+            for axis, values in self.axes.items():
+                if axis not in algorithm(algo).ignores:
+                    points = [(*p, (axis, v)) for p in points for v in values]
             axes = algorithm(algo).axes
             leaders: tuple[int | None, ...] = self.leaders if "leader" in axes else (None,)
             lambdas: tuple[float | None, ...] = self.lambdas if "lam" in axes else (None,)
