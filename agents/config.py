@@ -223,7 +223,7 @@ class AlgorithmSpec:
 
 # the fields of the leader's Stackelberg solve (`lam` is a grid axis of its own)
 STACKELBERG_SOLVE = ("solver", "cg_iters", "cg_tol", "residual_every", "stackelberg_backend")
-PPO_PARTS = {
+PPO_PARTS: dict[str, Any] = {
     "learner": "stackarena.agents.ppo:PPO",
     "collector": "stackarena.agents.train:RolloutCollector",
 }

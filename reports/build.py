@@ -18,15 +18,23 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import matplotlib.pyplot as plt
-import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from stackarena.agents.solvers import DIAGNOSTICS
 from stackarena.platform.store import open_store
 from stackarena.reports import figures
 from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, load_many, with_agents
+from stackarena.reports.health import OUTSIDE, critic_health, solve_health, with_current_names
 from stackarena.reports.parts import Section, TournamentView, fmt, num
-from stackarena.reports.stats import UTest, comparisons, per_seed, summarize, u_table
+from stackarena.reports.stats import (
+    UTest,
+    comparisons,
+    per_seed,
+    summarize,
+    u_table,
+    wilcoxon_table,
+)
 from stackarena.tournaments.kinds import KINDS, kind
 
 PACKAGES = [
@@ -151,7 +159,9 @@ def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def tournament_section(t: TournamentData, baseline: str) -> tuple[Section, list[Finding]]:
+def tournament_section(
+    t: TournamentData, baseline: str, paired: bool = False
+) -> tuple[Section, list[Finding]]:
     """A tournament's section: its scores by group and its U tests at both units, with
     what its kind adds (`Kind.layout` before them, `Kind.report` after)."""
     k = kind(t.kind)
@@ -195,6 +205,8 @@ def tournament_section(t: TournamentData, baseline: str) -> tuple[Section, list[
         pairs = comparisons(sorted(by_game), baseline=baseline)
     game_tests = u_table(by_game, pairs)
     seed_tests = u_table(by_seed, pairs) if k.per_seed else []
+    if paired and k.per_seed and f"{agent}_seed" in games:
+        paired_section(section, games, agent, pairs, t.query)
     findings = []
     if game_tests:
         section.tables.append(
@@ -237,6 +249,36 @@ def tournament_section(t: TournamentData, baseline: str) -> tuple[Section, list[
         )
     )
     return section, findings
+
+
+def paired_section(
+    section: Section, games: pd.DataFrame, agent: str, pairs: list[tuple[str, str]], query: str
+) -> None:
+    """The paired test beside the unpaired ones, where the seeds are paired (seed index i
+    started every setting from the same networks and warm-up data)."""
+    means = games.groupby(["setting", f"{agent}_seed"])["score"].mean()
+    groups: dict[str, dict[int, float]] = {}
+    for (setting, seed), value in means.items():
+        groups.setdefault(str(setting), {})[int(seed)] = float(value)
+    tests = wilcoxon_table(groups, pairs)
+    if not tests:
+        return
+    rows = [
+        {
+            "a": x.a, "b": x.b, "seed pairs": x.pairs, "mean of a − b": x.mean_difference,
+            "W": x.statistic, "p": x.p, "p (Holm)": x.p_holm, "method": x.method,
+        }
+        for x in tests
+    ]  # fmt: skip
+    section.tables.append(
+        (
+            "Paired seeds: Wilcoxon signed-rank tests, two-sided, of each seed's mean score "
+            "in a against the same seed's in b (the settings started from identical "
+            "networks and warm-up data); Holm over the table",
+            pd.DataFrame(rows),
+            query,
+        )
+    )
 
 
 def ratings_section(data: ReportData) -> Section | None:
@@ -326,65 +368,6 @@ def exploit_section(data: ReportData, baseline: str) -> Section | None:
     return section
 
 
-# Thresholds above which the report says in words that the Stackelberg term was truncated.
-RESIDUAL_WARNING = 0.1  # the median final relative CG residual of a setting's runs
-NONPOSITIVE_WARNING = 0.05  # the share of leader updates whose CG met pᵀAp ≤ 0
-
-
-def stackelberg_diagnostics(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
-    """Per ST-MADDPG setting: the share of leader updates whose CG met non-positive
-    curvature, the median over runs of the final relative residual and of the mean
-    implicit/direct norm ratio; and a sentence for each setting past a threshold."""
-    rows, warnings = [], []
-    part = metrics[
-        metrics["name"].str.startswith("update/cg_") | (metrics["name"] == "update/implicit_ratio")
-    ]
-    for setting, frame in part.groupby("setting"):
-        by = {n: f for n, f in frame.groupby("name")}
-        if "update/cg_residual" not in by:
-            continue
-        residual = by["update/cg_residual"].sort_values("step").groupby("run_id")["value"].last()
-        last_step = int(by["update/cg_residual"]["step"].max())
-        share = (
-            float(by["update/cg_nonpositive"]["value"].mean())
-            if "update/cg_nonpositive" in by
-            else np.nan
-        )
-        ratio = (
-            by["update/implicit_ratio"].groupby("run_id")["value"].mean().median()
-            if "update/implicit_ratio" in by
-            else np.nan
-        )
-        rows.append(
-            {
-                "setting": setting,
-                "runs": int(residual.size),
-                "non-positive curvature (share of updates)": share,
-                "final CG residual (median over runs)": float(residual.median()),
-                "implicit/direct ratio (median over runs)": float(ratio),
-                "last step": last_step,
-            }
-        )
-        problems = []
-        if share > NONPOSITIVE_WARNING:
-            problems.append(
-                f"CG met non-positive curvature in {share:.1%} of leader updates (the solve "
-                "stops there and keeps the partial solution)"
-            )
-        if residual.median() > RESIDUAL_WARNING:
-            problems.append(
-                f"CG ended with relative residual {residual.median():.2g} at step {last_step} "
-                "(median over runs)"
-            )
-        if problems:
-            warnings.append(
-                f"Warning, {setting}: {'; '.join(problems)}. The implicit term was mostly "
-                "truncated: the leader's update is closer to the plain gradient than to the "
-                "total derivative (more cg_iters or a larger λ helps)."
-            )
-    return pd.DataFrame(rows), warnings
-
-
 def build(data: ReportData, unit: str = "seed") -> list[Section]:
     """The report's sections: headline, runs and diagnostics, tournaments, provenance.
 
@@ -401,17 +384,42 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
             "Training curves (mean over a setting's runs; band: min–max)",
         ),
         (
-            ["update/cg_residual", "update/implicit_ratio"],
-            "Stackelberg diagnostics: CG residual and implicit/direct norm ratio",
-            "Stackelberg diagnostics of the ST-MADDPG runs",
+            ["update/q_min", "update/q_max", "update/target_out_of_bound"],
+            "Critic health: each log interval's extreme Q values and TD targets outside the "
+            "return bound",
+            "Critic health (mean over a setting's runs; band: min–max)",
         ),
-    ):
-        curves = figures.training_curves(data.metrics, names, title)
+        (
+            ["update/truncated", "update/residual_own", "update/residual_true",
+             "update/implicit_ratio"],
+            "The Stackelberg solve: truncation, residuals (own system, H + λI), implicit/direct",
+            "Stackelberg diagnostics of the Stackelberg runs",
+        ),
+    ):  # fmt: skip
+        curves = figures.training_curves(with_current_names(data.metrics), names, title)
         if curves is not None:
             runs.figures.append((caption, curves))
     if data.metrics.empty:
         runs.notes.append("No metrics stored yet.")
-    diagnostics, warnings = stackelberg_diagnostics(data.metrics)
+    failed = data.runs[data.runs["status"] == "failed"]
+    for r in failed.itertuples():
+        runs.notes.append(
+            f"Run {r.id} ({r.setting}, seed {r.seed_index}) failed: {r.error or 'no reason kept'}."
+            " It has no final agents, so its games are not in any comparison."
+        )
+    health, critic_warnings = critic_health(data.metrics, data.runs, data.sweep["env_id"])
+    if not health.empty:
+        runs.tables.append(
+            (
+                "Critic health: how far each setting's critics went past the return bound "
+                f"±r_max/(1−γ) (a run is flagged past {OUTSIDE:.0%} outside; batch extremes, "
+                "not means)",
+                health,
+                data.queries["metrics"],
+            )
+        )
+    diagnostics, warnings = solve_health(data.metrics)
+    warnings = critic_warnings + warnings
     if not diagnostics.empty:
         runs.tables.append(
             (
@@ -423,7 +431,7 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
     tournaments: list[Section] = []
     findings: list[Finding] = []
     for t in data.tournaments:
-        section, found = tournament_section(t, data.baseline)
+        section, found = tournament_section(t, data.baseline, data.paired_seeds)
         tournaments.append(section)
         if kind(t.kind).headline:  # it compares the settings' final agents
             findings += found
@@ -460,10 +468,12 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
         headline.notes.append("No comparison yet: play a tournament with two or more settings.")
     headline.notes += warnings
     if not warnings and not diagnostics.empty:
+        limits = ", ".join(
+            f"{d.label} {d.flag_above:g}" for d in DIAGNOSTICS if d.flag_above is not None
+        )
         headline.notes.append(
-            "Stackelberg diagnostics: no setting's CG was truncated past the thresholds "
-            f"(final residual {RESIDUAL_WARNING}, non-positive curvature in "
-            f"{NONPOSITIVE_WARNING:.0%} of updates)."
+            f"Learner health: every critic stayed within its return bound and no setting's "
+            f"Stackelberg solve passed a threshold ({limits})."
         )
 
     sweep = data.sweep

@@ -10,6 +10,7 @@ from sqlalchemy import text
 from sqlalchemy.engine import Engine
 
 from stackarena.platform.errors import GridError
+from stackarena.reports.health import metric_names
 from stackarena.reports.parts import json_dict
 from stackarena.tournaments.kinds import KINDS, SelfPlay
 
@@ -17,14 +18,13 @@ SWEEP_SQL = (
     "SELECT id, name, env_id, grid, command, code_version, created FROM sweeps WHERE name = :sweep"
 )
 RUNS_SQL = (
-    "SELECT id, setting, algo, leader, lam, seed_index, seed, status, steps_done "
-    "FROM runs WHERE sweep_id = :sweep_id ORDER BY id"
+    "SELECT id, setting, algo, leader, lam, seed_index, seed, status, steps_done, error, "
+    "config FROM runs WHERE sweep_id = :sweep_id ORDER BY id"
 )
 METRICS_SQL = (
     "SELECT m.run_id, r.setting, r.seed_index, m.step, m.name, m.value FROM metrics m "
     "JOIN runs r ON r.id = m.run_id WHERE r.sweep_id = :sweep_id AND m.name IN "
-    "('episode/score', 'update/critic_loss', 'update/cg_residual', "
-    "'update/implicit_ratio', 'update/cg_nonpositive')"
+    "(" + ", ".join(f"'{name}'" for name in metric_names()) + ")"
 )
 TOURNAMENTS_SQL = (
     "SELECT id, name, kind, config, env_id, games_expected, command FROM tournaments "
@@ -65,6 +65,7 @@ class ReportData:
     pools: dict[str, str] = field(default_factory=dict)  # agent → rating pool
     rated_agents: pd.DataFrame | None = None  # agent → setting, seed_index, role, step
     exploit: dict[int, pd.DataFrame] = field(default_factory=dict)  # role → exploitability
+    paired_seeds: bool = False  # every sweep's seed index i has one seed in all settings
 
 
 def baseline_of(settings: set[str], prefix: str = "") -> str:
@@ -88,6 +89,7 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         sweep_row = {**row, "grid": _json(row["grid"])}
         params = {"sweep_id": sweep_row["id"]}
         runs = pd.read_sql(text(RUNS_SQL), c, params=params)
+        runs["config"] = runs["config"].map(_json)
         metrics = pd.read_sql(text(METRICS_SQL), c, params=params)
         tournaments = []
         for t in c.execute(text(TOURNAMENTS_SQL), params).mappings():
@@ -117,6 +119,7 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
         "games": GAMES_SQL,
     }
     data = ReportData(sweep_row, runs, metrics, tournaments, queries)
+    data.paired_seeds = sweep_row["grid"].get("seed_scheme") == "paired"
     data.rated, data.pools, data.rated_agents = rated_games(engine, sweep)
     for role in (0, 1):
         frame = exploitability(engine, sweep, role)
@@ -187,6 +190,7 @@ def load_many(
         extra_provenance=[
             f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
         ],
+        paired_seeds=all(p.paired_seeds for p in parts),
     )
 
 

@@ -10,6 +10,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from stackarena.agents.solvers import DIAGNOSTICS
+
 
 def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> Figure:
     """Player scores per setting, as the paper's cartpoles figure: every game as a dot,
@@ -79,10 +81,15 @@ def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
 QUANTITIES = {
     "episode/score": ("player 0's episode return", "return per episode"),
     "update/critic_loss": ("critic TD loss", "mean squared TD error"),
-    "update/cg_residual": ("CG relative residual", "‖r‖ / ‖b‖"),
     "update/implicit_ratio": ("implicit / direct part", "norm ratio"),
-    "update/cg_nonpositive": ("non-positive curvature", "share of updates"),
-}
+    "update/q_min": ("smallest Q of a batch", "Q (the interval's minimum)"),
+    "update/q_max": ("largest Q of a batch", "Q (the interval's maximum)"),
+    "update/target_out_of_bound": ("TD targets outside the bound", "share of targets"),
+    **{f"update/{d.name}": (d.label, "share of updates" if d.share else d.label)
+       for d in DIAGNOSTICS},
+}  # fmt: skip
+LOG_SCALE = ("update/residual_estimate", "update/residual_own", "update/residual_true",
+             "update/critic_loss")  # fmt: skip
 
 
 def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figure | None:
@@ -106,7 +113,7 @@ def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figu
         ax.set_title(quantity, fontsize=9)
         ax.set_xlabel("env steps")
         ax.set_ylabel(unit or quantity, fontsize=8)
-        if name in ("update/cg_residual", "update/critic_loss") and (part["value"] > 0).all():
+        if name in LOG_SCALE and (part["value"] > 0).all():
             ax.set_yscale("log")
     axes[0][-1].legend(fontsize=7)
     fig.suptitle(title, fontsize=10)

@@ -191,3 +191,42 @@ def comparisons(settings: list[str], baseline: str = "maddpg") -> list[tuple[str
 def per_seed(games: pd.DataFrame, agent_column: str = "p0") -> pd.DataFrame:
     """Each agent's mean score over its games: the per-seed unit of analysis."""
     return games.groupby(["setting", agent_column], as_index=False)["score"].mean()
+
+
+@dataclass(frozen=True)
+class PairedTest:
+    """Two-sided Wilcoxon signed-rank test of a − b over seed pairs (seed index i of `a`
+    against seed index i of `b`: runs that started from the same networks and data)."""
+
+    a: str
+    b: str
+    pairs: int
+    mean_difference: float  # mean over the pairs of a − b
+    statistic: float  # scipy's W (the smaller signed-rank sum)
+    p: float
+    method: str  # exact or asymptotic (scipy's choice), or none
+    p_holm: float = NAN
+
+
+def wilcoxon_table(
+    groups: dict[str, dict[int, float]], pairs: list[tuple[str, str]]
+) -> list[PairedTest]:
+    """One paired test per (a, b) over the seed indices both have, Holm over the table."""
+    tests = []
+    for a, b in pairs:
+        common = sorted(set(groups.get(a, {})) & set(groups.get(b, {})))
+        if not common:
+            continue
+        d = np.array([groups[a][i] - groups[b][i] for i in common], float)
+        if len(d) < 2 or not np.any(d != 0):
+            tests.append(PairedTest(a, b, len(d), float(d.mean()), NAN, NAN, "none"))
+            continue
+        result = stats.wilcoxon(d, alternative="two-sided")
+        method = "exact" if len(d) <= 50 and np.all(d != 0) else "asymptotic"
+        w, p = float(result.statistic), float(result.pvalue)
+        tests.append(PairedTest(a, b, len(d), float(d.mean()), w, p, method))
+    adjusted = holm([t.p for t in tests if not math.isnan(t.p)])
+    it = iter(adjusted)
+    return [
+        PairedTest(**{**t.__dict__, "p_holm": NAN if math.isnan(t.p) else next(it)}) for t in tests
+    ]

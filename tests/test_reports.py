@@ -93,25 +93,55 @@ def test_per_seed_unit_has_one_value_per_agent_and_warns(reported: Path) -> None
 def test_diagnostics_are_flagged_in_words_past_a_threshold(reported: Path) -> None:
     import pandas as pd
 
-    from stackarena.reports.build import stackelberg_diagnostics
+    from stackarena.reports.health import solve_health
 
-    rows = [
+    rows = [  # st-a as an earlier release stored cg's stats; st-b as today
         (1, "st-a", 0, 1000, "update/cg_residual", 0.01),
         (1, "st-a", 0, 2000, "update/cg_residual", 0.49),
         (1, "st-a", 0, 1000, "update/cg_nonpositive", 0.2),
         (1, "st-a", 0, 2000, "update/cg_nonpositive", 0.1),
-        (2, "st-b", 0, 2000, "update/cg_residual", 1e-6),
-        (2, "st-b", 0, 2000, "update/cg_nonpositive", 0.0),
+        (2, "st-b", 0, 2000, "update/solver_iterations", 5.0),
+        (2, "st-b", 0, 2000, "update/truncated", 0.0),
+        (2, "st-b", 0, 2000, "update/residual_own", 0.3),
+        (3, "st-b", 1, 2000, "update/residual_own", 0.01),
+        (3, "st-b", 1, 2000, "update/truncated", 0.02),
     ]
     metrics = pd.DataFrame(
         rows, columns=["run_id", "setting", "seed_index", "step", "name", "value"]
     )
-    table, warnings = stackelberg_diagnostics(metrics)
+    table, warnings = solve_health(metrics)
     assert list(table["setting"]) == ["st-a", "st-b"]
-    assert table["non-positive curvature (share of updates)"].tolist() == pytest.approx([0.15, 0])
+    truncated = "updates truncated at non-positive curvature"
+    assert table[truncated].tolist() == pytest.approx([0.15, 0.01])
+    assert table["residual, own system"].tolist()[1] == pytest.approx(0.155)  # median of runs
+    first, second = warnings
+    assert first.startswith("Warning, st-a:") and f"{truncated} 0.15 (above 0.05)" in first
+    assert second.startswith("Warning, st-b:") and "residual, own system 0.155" in second
+
+
+def test_a_critic_past_its_return_bound_is_flagged_with_its_step() -> None:
+    import pandas as pd
+
+    from stackarena.reports.health import critic_health
+
+    runs = pd.DataFrame(
+        {"id": [1, 2], "seed_index": [0, 1], "config": [{"gamma": 0.99}, {"gamma": 0.99}]}
+    )
+    rows = [
+        (1, "a", 0, 1000, "update/q_min", -50.0), (1, "a", 0, 1000, "update/q_max", 90.0),
+        (1, "a", 0, 2000, "update/q_min", -80.0), (1, "a", 0, 2000, "update/q_max", 109.0),
+        (2, "a", 1, 1000, "update/q_min", -30.0), (2, "a", 1, 1000, "update/q_max", 20.0),
+        (2, "a", 1, 2000, "update/q_min", -250.0), (2, "a", 1, 2000, "update/q_max", 20.0),
+        (2, "a", 1, 3000, "update/q_min", -300.0), (2, "a", 1, 3000, "update/q_max", 20.0),
+    ]  # fmt: skip
+    metrics = pd.DataFrame(
+        rows, columns=["run_id", "setting", "seed_index", "step", "name", "value"]
+    )
+    table, warnings = critic_health(metrics, runs, "CompetitiveCartpoles-v0")
+    assert table["critic left the bound (runs)"].tolist() == [1]  # 109 is within 10%
+    assert table["largest |Q| / bound (median over runs)"].tolist() == pytest.approx([2.045])
     (warning,) = warnings
-    assert warning.startswith("Warning, st-a:") and "15.0% of leader updates" in warning
-    assert "relative residual 0.49 at step 2000" in warning and "truncated" in warning
+    assert warning.startswith("Warning, a seed 1:") and "from step 2000" in warning
 
 
 def test_empty_and_half_finished_tournaments_say_so(reported: Path, tmp_path: Path) -> None:

@@ -101,3 +101,21 @@ def test_edge_cases_give_nan_and_a_note_not_false_certainty() -> None:
     assert np.isnan(adjusted[1]) and adjusted[0] == pytest.approx(0.02)
     assert adjusted[2] == pytest.approx(0.03)  # two tests, not three
     assert np.isnan(summarize(np.array([4.0]))["std"])
+
+
+def test_the_paired_test_is_scipys_wilcoxon_over_the_common_seeds() -> None:
+    from stackarena.reports.stats import wilcoxon_table
+
+    rng = np.random.default_rng(5)
+    a = {i: float(v) for i, v in enumerate(rng.normal(1.0, 1.0, 8))}
+    b = {i: float(v) for i, v in enumerate(rng.normal(0.0, 1.0, 9))}  # seed 8 has no pair
+    c = {i: a[i] for i in range(8)}
+    tests = wilcoxon_table({"a": a, "b": b, "c": c}, [("a", "b"), ("a", "c")])
+    d = np.array([a[i] - b[i] for i in range(8)])
+    expected = stats.wilcoxon(d, alternative="two-sided")
+    first, same = tests
+    assert first.pairs == 8 and first.method == "exact"
+    assert first.p == pytest.approx(expected.pvalue) and first.statistic == expected.statistic
+    assert first.mean_difference == pytest.approx(d.mean())
+    assert first.p_holm == pytest.approx(expected.pvalue)  # the only testable row
+    assert same.method == "none" and np.isnan(same.p)  # identical seeds: nothing to test

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import create_engine
 
-from stackarena.reports.build import stackelberg_diagnostics
 from stackarena.reports.data import load_many
+from stackarena.reports.health import solve_health
 from stackarena.reports.stats import per_seed, summarize, u_table
 
 
@@ -54,7 +54,7 @@ def main() -> None:
             p_seed = f"{s.p:.3g} ({s.p_holm:.3g})" if s else "—"
             print(f"| {sweep} | {setting} | {x['n']} | {x['mean']:.1f} | {x['median']:.1f} | "
                   f"{x['min']:.0f} … {x['max']:.0f} | {wdl} | {p_game} | {p_seed} |")  # fmt: skip
-        table, _ = stackelberg_diagnostics(data.metrics)
+        table, _ = solve_health(data.metrics)
         if not table.empty:
             diagnostics.append((sweep, table))
     for sweep, table in diagnostics:

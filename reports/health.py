@@ -1,0 +1,142 @@
+"""What a report says about the learners' health, before any score: the critics that left
+the return bound (and from which step), and whether each setting's Stackelberg solve was
+a solve — read through the solver registry's `DIAGNOSTICS`, never by a solver's name."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from stackarena.agents.solvers import DIAGNOSTICS, LEGACY_NAMES
+from stackarena.envs import spec
+
+# The critic's per-update numbers (agents.maddpg): each batch's extreme Q values and the
+# shares of Q values and of TD targets outside ±r_max/(1−γ).
+CRITIC_METRICS = (
+    "update/q_min",
+    "update/q_max",
+    "update/q_out_of_bound",
+    "update/target_out_of_bound",
+)
+OUTSIDE = 0.10  # a critic whose Q leaves the bound by more than 10% is flagged
+
+
+def metric_names() -> list[str]:
+    """Every metric a report reads: training curves, critic health, the solves'."""
+    return [
+        "episode/score",
+        "update/critic_loss",
+        *CRITIC_METRICS,
+        *(f"update/{d.name}" for d in DIAGNOSTICS),
+        *(f"update/{name}" for name in LEGACY_NAMES),
+    ]
+
+
+def with_current_names(metrics: pd.DataFrame) -> pd.DataFrame:
+    """Metrics with the names earlier releases stored for cg's stats read as today's."""
+    renamed = {f"update/{old}": f"update/{new}" for old, new in LEGACY_NAMES.items()}
+    return metrics.assign(name=metrics["name"].replace(renamed))
+
+
+def return_bound(env_id: str, config: dict) -> float:
+    """r_max/(1−γ) of a run (inf where its game declares no per-step bound)."""
+    r_max = spec(env_id).reward_bound
+    gamma = float(config.get("gamma", 0.99))
+    return math.inf if r_max is None or gamma >= 1 else r_max / (1 - gamma)
+
+
+def critic_health(
+    metrics: pd.DataFrame, runs: pd.DataFrame, env_id: str
+) -> tuple[pd.DataFrame, list[str]]:
+    """Per setting, how far its critics went past the return bound; and a sentence for
+    every run whose batch Q left it by more than `OUTSIDE`, with the step it first did."""
+    part = metrics[metrics["name"].isin(CRITIC_METRICS)]
+    if part.empty or "config" not in runs:
+        return pd.DataFrame(), []
+    bounds = {int(r.id): return_bound(env_id, r.config) for r in runs.itertuples()}
+    rows, warnings = [], []
+    for setting, frame in part.groupby("setting"):
+        per_run = []
+        for run_id, run in frame.groupby("run_id"):
+            bound = bounds.get(int(run_id), math.inf)
+            by = {n: f.sort_values("step") for n, f in run.groupby("name")}
+            low, high = by.get("update/q_min"), by.get("update/q_max")
+            if low is None or high is None:
+                continue
+            worst = max(-float(low["value"].min()), float(high["value"].max()))
+            out = pd.concat(
+                [
+                    low[low["value"] < -(1 + OUTSIDE) * bound]["step"],
+                    high[high["value"] > (1 + OUTSIDE) * bound]["step"],
+                ]
+            )
+            first = int(out.min()) if not out.empty else None
+            shares = {
+                n: float(by[n]["value"].mean()) if n in by else np.nan
+                for n in ("update/q_out_of_bound", "update/target_out_of_bound")
+            }
+            per_run.append((run_id, bound, worst, first, shares))
+            if first is not None:
+                seed = runs.loc[runs["id"] == run_id, "seed_index"]
+                which = f"seed {int(seed.iloc[0])}" if not seed.empty else f"run {run_id}"
+                warnings.append(
+                    f"Warning, {setting} {which}: its critic left the return bound ±{bound:g} "
+                    f"by more than {OUTSIDE:.0%} from step {first} (|Q| up to {worst:.4g}); "
+                    "its Q values, and every gradient taken through them, are not returns."
+                )
+        if not per_run:
+            continue
+        bound = per_run[0][1]
+        rows.append(
+            {
+                "setting": setting,
+                "runs": len(per_run),
+                "critic left the bound (runs)": sum(r[3] is not None for r in per_run),
+                "return bound": bound,
+                "largest |Q| / bound (median over runs)": float(
+                    np.median([r[2] / bound for r in per_run]) if math.isfinite(bound) else np.nan
+                ),
+                "Q outside (share, mean)": float(
+                    np.nanmean([r[4]["update/q_out_of_bound"] for r in per_run])
+                ),
+                "TD targets outside (share, mean)": float(
+                    np.nanmean([r[4]["update/target_out_of_bound"] for r in per_run])
+                ),
+            }
+        )
+    return pd.DataFrame(rows), warnings
+
+
+def solve_health(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
+    """Per Stackelberg setting, each solver diagnostic (a share of updates for 0/1 ones,
+    else the median over runs of each run's mean), and a sentence for each setting past
+    a diagnostic's threshold."""
+    metrics = with_current_names(metrics)
+    names = {f"update/{d.name}": d for d in DIAGNOSTICS}
+    part = metrics[metrics["name"].isin(names)]
+    rows, warnings = [], []
+    for setting, frame in part.groupby("setting"):
+        if "update/solver_iterations" not in set(frame["name"]) and (
+            "update/residual_estimate" not in set(frame["name"])
+        ):
+            continue
+        row: dict[str, object] = {"setting": setting, "runs": int(frame["run_id"].nunique())}
+        problems = []
+        for name, d in names.items():
+            values = frame[frame["name"] == name]
+            if values.empty:
+                continue
+            per_run = values.groupby("run_id")["value"].mean()
+            value = float(values["value"].mean()) if d.share else float(per_run.median())
+            row[d.label] = value
+            if d.flag_above is not None and value > d.flag_above:
+                problems.append(f"{d.label} {value:.3g} (above {d.flag_above:g})")
+        rows.append(row)
+        if problems:
+            warnings.append(
+                f"Warning, {setting}: {'; '.join(problems)}. Where the solve is truncated or "
+                "inexact, the leader's update is not the total derivative it names."
+            )
+    return pd.DataFrame(rows), warnings
