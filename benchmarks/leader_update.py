@@ -1,12 +1,14 @@
 """Time of one ST-MADDPG leader update over one plain actor update, same run.
 
-    python benchmarks/leader_update.py [--device cpu] [--repeats 400]
+    python benchmarks/leader_update.py [--solver cg] [--device cpu] [--repeats 400]
 
-Leader update: the regularized total derivative with 5 CG iterations (the follower's
-plain gradient comes with it) + the optimizer step. Plain actor update: the gradient
-of J for one actor + the optimizer step. Batch 100, 2×256 networks, one thread,
-CompetitiveCartpoles-v0 dimensions, a learner of one member (`--members K`: K members,
-times per member). The ratio is printed last (goal ≤ 4).
+Leader update: the regularized total derivative with a budget of 5 Hessian-vector
+products (the follower's plain gradient comes with it) + the optimizer step, by the
+registered solver `--solver` and, as the reference, by `cg`. Plain actor update: the
+gradient of J for one actor + the optimizer step. Batch 100, 2×256 networks, one
+thread, CompetitiveCartpoles-v0 dimensions, a learner of one member (`--members K`: K
+members, times per member). The last line is `solver NAME: <r>x plain, <s>x cg` (goals:
+r ≤ 4 for cg; s ≤ 1.3 for the chosen solver).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import torch
 
 from stackarena.agents.config import default_config
 from stackarena.agents.maddpg import MADDPG, GameSpec
-from stackarena.agents.stackelberg import critic_game_gradients
+from stackarena.agents.solvers import SOLVERS, solver
+from stackarena.agents.stackelberg import LeaderSolve, critic_game_gradients
 from stackarena.envs import make
 
 
@@ -41,6 +44,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=400)
     parser.add_argument("--batch", type=int, default=100)
     parser.add_argument("--members", type=int, default=1)
+    parser.add_argument("--solver", default="cg", choices=sorted(SOLVERS))
     args = parser.parse_args()
     torch.set_num_threads(1)
     device = torch.device(args.device)
@@ -60,31 +64,39 @@ def main() -> None:
             p.grad = grad
         optim.step()
 
-    def leader() -> None:
-        grads, _ = critic_game_gradients(
-            learner.critic,
-            (learner.actors[0], learner.actors[1]),
-            state,
-            obs,  # type: ignore[arg-type]
-            leader=0,
-            lam=1.0,
-            cg_iters=5,
-            cg_tol=0.0,
-        )
-        for p, grad in zip(params, grads[0], strict=True):
-            p.grad = grad.contiguous()
-        optim.step()
+    def leader_update(name: str):
+        request = LeaderSolve(1.0, 5, 0.0, name, solver(name).initial_state(k, 1.0))
 
-    # Interleaved rounds, best of each: a shared machine's noise hits both alike.
+        def update() -> None:
+            grads, _ = critic_game_gradients(
+                learner.critic,
+                (learner.actors[0], learner.actors[1]),
+                state,
+                obs,  # type: ignore[arg-type]
+                0,
+                request,
+            )
+            for p, grad in zip(params, grads[0], strict=True):
+                p.grad = grad.contiguous()
+            optim.step()
+
+        return update
+
+    # Interleaved rounds, best of each: a shared machine's noise hits all alike.
     rounds = 20
-    plain_times, leader_times = [], []
+    fns = {"plain": plain, "cg": leader_update("cg"), args.solver: leader_update(args.solver)}
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(rounds):
-        plain_times.append(timed(plain, args.repeats // rounds, device))
-        leader_times.append(timed(leader, args.repeats // rounds, device))
-    t_plain, t_leader = min(plain_times) / k, min(leader_times) / k
-    print(f"plain actor update:   {t_plain * 1e3:8.3f} ms")
-    print(f"ST-MADDPG leader update (5 CG iterations): {t_leader * 1e3:8.3f} ms")
-    print(f"ratio leader/plain: {t_leader / t_plain:.2f}")
+        for name, fn in fns.items():
+            times[name].append(timed(fn, args.repeats // rounds, device))
+    best = {name: min(t) / k for name, t in times.items()}
+    print(f"plain actor update:   {best['plain'] * 1e3:8.3f} ms")
+    for name in dict.fromkeys(["cg", args.solver]):
+        print(f"ST-MADDPG leader update ({name}, 5 products): {best[name] * 1e3:8.3f} ms")
+    print(
+        f"solver {args.solver}: {best[args.solver] / best['plain']:.2f}x plain, "
+        f"{best[args.solver] / best['cg']:.2f}x cg"
+    )
 
 
 if __name__ == "__main__":
