@@ -53,6 +53,7 @@ def _register() -> None:
     from stackarena.platform import (
         cli_demo,
         cli_exploit,
+        cli_probe,
         cli_report,
         cli_study,
         cli_sweep,
@@ -63,6 +64,7 @@ def _register() -> None:
     cli_study.register(app)
     cli_exploit.register(app)
     cli_report.register(app)
+    cli_probe.register(app)
     cli_sweep.register(app)
     cli_tournament.register(app)
 

@@ -102,3 +102,37 @@ def flat_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         flat.update({f"last/{name}": value for name, value in sorted(row["last_metrics"].items())})
         out.append(flat)
     return out
+
+
+def probe_target(url: str, sweep_name: str, run_id: int, step: int | None) -> dict[str, Any]:
+    """What `platform probe` reads of a run: its config, game and the checkpoint at
+    `step` (None: its last) whose resumable state is kept (path relative to the root)."""
+    from stackarena.platform.store import Run
+
+    engine = open_store(url, create=False)
+    try:
+        with Session(engine) as session:
+            sweep = session.scalar(select(Sweep).where(Sweep.name == sweep_name))
+            if sweep is None:
+                raise GridError(f"no sweep named {sweep_name!r}")
+            run = session.get(Run, run_id)
+            if run is None or run.sweep_id != sweep.id:
+                raise GridError(f"sweep {sweep_name!r} has no run {run_id} (see platform runs)")
+            kept = [c for c in run.checkpoints if c.state_sha256]
+            if not kept:
+                raise GridError(f"run {run_id} has no checkpoint with a resumable state yet")
+            chosen = kept[-1] if step is None else next((c for c in kept if c.step == step), None)
+            if chosen is None:
+                steps = ", ".join(str(c.step) for c in kept)
+                raise GridError(f"run {run_id} has no checkpoint at step {step} (steps: {steps})")
+            return {
+                "env_id": sweep.env_id,
+                "config": dict(run.config),
+                "setting": run.setting,
+                "seed_index": run.seed_index,
+                "step": chosen.step,
+                "actors": chosen.path,
+                "state_sha256": chosen.state_sha256,
+            }
+    finally:
+        engine.dispose()

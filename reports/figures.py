@@ -178,3 +178,34 @@ def matrix(
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def probe_figure(spectra: list, rows: list, title: str) -> Figure:
+    """`platform probe`: the follower's Hessian spectrum per batch (against −λ), and each
+    solver's cosine with the exact solves of its own system and of H + λI."""
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for s in spectra:
+        left.plot(np.arange(len(s.eigenvalues)), np.sort(s.eigenvalues), lw=1,
+                  label=f"batch {s.batch}")  # fmt: skip
+    if spectra:
+        left.axhline(-spectra[0].lam, color="k", ls="--", lw=0.8, label="−λ")
+    left.set_yscale("symlog", linthresh=1e-3)
+    left.set_xlabel("eigenvalue index (sorted)")
+    left.set_ylabel("eigenvalue of H (symlog)")
+    left.set_title("Follower's Hessian of its loss", fontsize=9)
+    left.legend(fontsize=7)
+    names = list(dict.fromkeys(r.solver for r in rows))
+    x = np.arange(len(names))
+    for offset, field, label in ((-0.2, "cosine_own", "own system"),
+                                 (0.2, "cosine_true", "H + λI")):  # fmt: skip
+        values = [np.mean([getattr(r, field) for r in rows if r.solver == n]) for n in names]
+        right.bar(x + offset, values, width=0.4, label=label)
+    right.set_xticks(x, names, fontsize=8)
+    right.set_ylim(-1.05, 1.05)
+    right.axhline(0, color="k", lw=0.5)
+    right.set_ylabel("cosine with the exact solve (mean over batches)")
+    right.set_title("Each solver's x", fontsize=9)
+    right.legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig

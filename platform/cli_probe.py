@@ -1,0 +1,107 @@
+"""`platform probe`: the Stackelberg term of one run at one checkpoint, measured densely."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from stackarena.platform.cli_sweep import DbOption, RootOption
+from stackarena.platform.errors import GridError
+from stackarena.platform.store import StoreError
+
+
+def register(app: typer.Typer) -> None:
+    app.command("probe")(probe)
+
+
+def probe(
+    sweep: Annotated[str, typer.Argument(help="The sweep of the run.")],
+    run: Annotated[int, typer.Option(help="Run id (see `platform runs SWEEP`).")],
+    step: Annotated[
+        int | None,
+        typer.Option(help="Checkpoint step with a kept state (default: the run's last)."),
+    ] = None,
+    batches: Annotated[int, typer.Option(help="Replay batches to probe.")] = 3,
+    leader: Annotated[
+        int | None,
+        typer.Option(help="Who leads in the probed system (default: the run's leader, or 0)."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Folder for the figure (default: ROOT/reports).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """The follower's Hessian at a checkpoint, dense (small networks): its spectrum, the
+    Rayleigh quotient of b, and every registered solver's x against the exact solves of
+    its own system and of H + λI, on a few replay batches; a table and a figure.
+
+    Example: platform probe demo --run 4 --batches 2
+    """
+    from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
+    from stackarena.agents.config import config_from_dict
+    from stackarena.agents.maddpg import MADDPG, GameSpec
+    from stackarena.agents.probe import probe as dense_probe
+    from stackarena.agents.probe import sample_batches
+    from stackarena.envs import make
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.cli_sweep import _existing_store, check_name
+    from stackarena.platform.queries import probe_target
+    from stackarena.reports.figures import probe_figure
+
+    try:
+        check_name(sweep)
+        if batches < 1:
+            raise GridError(f"--batches must be ≥ 1, got {batches}")
+        if leader not in (None, 0, 1):
+            raise GridError(f"--leader: 0 or 1, got {leader}")
+        target = probe_target(_existing_store(root, db), sweep, run, step)
+        config = config_from_dict(target["config"])
+        if not hasattr(config, "cg_iters"):
+            raise GridError(f"run {run} is {config.algo}: the probe takes MADDPG-family runs")
+        actors = Path(target["actors"])
+        state_path = (root / actors).parent / f"state-{target['step']:09d}.pt"
+        if actors.is_absolute() or ".." in actors.parts:
+            raise GridError(f"run {run}'s stored path {actors} leaves the root")
+        if not state_path.is_file():
+            raise GridError(f"run {run}'s state at step {target['step']} is not kept on disk")
+        saved = load_checkpoint(state_path, target["state_sha256"])
+        env = make(target["env_id"], **config.env_options)
+        learner = MADDPG([config.replace(device="cpu")], GameSpec.from_env(env))
+        learner.load_member_states([saved["learner"]])
+        who = leader if leader is not None else (config.leader if config.leader is not None else 0)
+        spectra, rows = dense_probe(learner, sample_batches(saved, config.batch_size, batches), who)
+    except (GridError, StoreError, CorruptCheckpointError, ValueError) as error:
+        raise UsageError(str(error)) from None
+    label = f"{sweep} run {run} ({target['setting']}, seed {target['seed_index']})"
+    where = f"{label}, step {target['step']}, player {who} leading, λ = {config.lam:g}"
+    if as_json:
+        typer.echo(json.dumps({
+            "run": run, "step": target["step"], "leader": who, "lam": config.lam,
+            "spectra": [{k: v for k, v in s.__dict__.items() if k != "eigenvalues"}
+                        for s in spectra],
+            "solvers": [r.__dict__ for r in rows],
+        }, indent=2))  # fmt: skip
+    else:
+        typer.echo(f"probe of {where}")
+        typer.echo(f"{'batch':>5} {'params':>7} {'λ_min':>10} {'λ_max':>10} {'# < −λ':>7} "
+                   f"{'bᵀHb/‖b‖²':>10}")  # fmt: skip
+        for s in spectra:
+            typer.echo(f"{s.batch:5d} {s.parameters:7d} {s.lam_min:10.4g} {s.lam_max:10.4g} "
+                       f"{s.below_minus_lam:7d} {s.rayleigh:10.4g}")  # fmt: skip
+        typer.echo(f"{'batch':>5} {'solver':13s} {'λ_eff':>8} {'iters':>5} {'trunc':>5} "
+                   f"{'res own':>9} {'res true':>9} {'cos own':>8} {'cos true':>8}")  # fmt: skip
+        for r in rows:
+            truncated = "yes" if r.truncated else "no"
+            typer.echo(f"{r.batch:5d} {r.solver:13s} {r.lam_eff:8.4g} {r.iterations:5.0f} "
+                       f"{truncated:>5} {r.residual_own:9.3g} {r.residual_true:9.3g} "
+                       f"{r.cosine_own:8.3f} {r.cosine_true:8.3f}")  # fmt: skip
+    folder = out or root / "reports"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"probe-{sweep}-run{run}-step{target['step']}.png"
+    probe_figure(spectra, rows, f"Probe of {where}").savefig(path, dpi=110)
+    typer.echo(f"wrote {path}")
