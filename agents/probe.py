@@ -11,6 +11,7 @@ researcher sees what the Stackelberg term is doing.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,7 +62,7 @@ def _residual(a: Tensor, x: Tensor, b: Tensor) -> float:
     return float(torch.linalg.vector_norm(a @ x - b) / torch.linalg.vector_norm(b))
 
 
-def _rows_of(output: Tensor, params: list[Tensor], n_rows: int, chunk: int = 256) -> Tensor:
+def _rows_of(output: Tensor, params: Sequence[Tensor], n_rows: int, chunk: int = 256) -> Tensor:
     """d⟨e_i, output⟩/dθ for every i < n_rows (output flat, a graph to θ): (n_rows, N)."""
     rows = []
     eye = torch.eye(n_rows, dtype=output.dtype)
