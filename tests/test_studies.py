@@ -25,7 +25,7 @@ def cli(capsys, *args: str) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("name", ["cartpoles", "hopper", "fencing"])
+@pytest.mark.parametrize("name", ["cartpoles", "hopper", "fencing", "stackelberg-solvers"])
 @pytest.mark.parametrize("scale", ["paper", "quick"])
 def test_the_shipped_studies_validate_and_make_the_clis_commands(name, scale) -> None:
     study = load_study(STUDIES / f"{name}.toml", scale)
@@ -54,6 +54,20 @@ def test_the_paper_studies_hold_the_papers_settings() -> None:
     assert fencing.pretrains[0].rounds == 2 and fencing.sweeps[0].init == "fencing-pretrain"
     assert fencing.sweeps[0].lambdas == (50, 500, 1000) and fencing.sweeps[0].seeds == 10
     assert fencing.tournaments[0].options["games"] == 100
+
+
+def test_the_solver_ablation_pairs_its_seeds_and_spans_the_remedies() -> None:
+    ablation = load_study(STUDIES / "stackelberg-solvers.toml")
+    assert all(s.paired_seeds and s.seeds == 8 and s.steps >= 50_000 for s in ablation.sweeps)
+    remedies = [
+        (s.values.get("target_clip"), s.values.get("critic_loss")) for s in ablation.sweeps[:3]
+    ]
+    assert remedies == [(None, None), (True, None), (None, "huber")]
+    for s in ablation.sweeps:
+        line = next(
+            c for c in commands(ablation) if c[:4] == ["sweep", "cartpoles", "--name", s.name]
+        )
+        assert "--paired-seeds" in line
 
 
 GOOD = """[study]
