@@ -335,12 +335,12 @@ def check_grid(url: str, name: str, grid: Grid) -> Grid:
 
     from stackarena.platform.grid import merge_grids
     from stackarena.platform.lease import check_free
-    from stackarena.platform.store import Sweep, open_store
+    from stackarena.platform.store import NoStoreError, Sweep, open_store
     from stackarena.platform.sweep import grid_conflict
 
     try:
         engine = open_store(url, create=False)
-    except StoreError:
+    except NoStoreError:
         return grid  # a new store: no sweep yet
     try:
         with Session(engine) as session:

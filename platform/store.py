@@ -30,7 +30,7 @@ from sqlalchemy import (
     select,
 )
 from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import ArgumentError, OperationalError
+from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
 # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
@@ -173,6 +173,10 @@ class StoreError(Exception):
     """The store cannot be opened or used (one line for the user)."""
 
 
+class NoStoreError(StoreError):
+    """The database holds no StackArena store (yet): a reader's refusal, a writer's start."""
+
+
 def default_url(root: Path) -> str:
     return f"sqlite:///{(root / 'arena.db').resolve()}"
 
@@ -246,31 +250,37 @@ def open_store(url: str, create: bool = True) -> Engine:
     database = parsed.database or ""
     in_file = backend == "sqlite" and database not in ("", ":memory:")
     if not create and in_file and not Path(database).is_file():  # (a connection would
-        raise StoreError(  # leave an empty file behind)
+        raise NoStoreError(  # leave an empty file behind)
             f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
         )
-    engine = create_engine(url, connect_args=_connect_timeout(backend))
+    try:
+        engine = create_engine(url, connect_args=_connect_timeout(backend))
+    except (ArgumentError, NoSuchModuleError) as error:
+        raise StoreError(f"cannot open the store {parsed.render_as_string()}: {error}") from None
     if backend == "sqlite":
         event.listen(engine, "connect", _sqlite_pragmas)
+    lock = Path(database + ".lock") if in_file else None
     try:
         tables = set(inspect(engine).get_table_names())
         if not create:
             if "schema_info" not in tables:
                 engine.dispose()
-                raise StoreError(
+                raise NoStoreError(
                     f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
                 )
             _check_version(engine)
             with Session(engine) as session:
                 version = session.scalar(select(SchemaInfo.version))
             if version is not None and version < SCHEMA_VERSION:  # an earlier release's:
-                with _schema_lock(engine, backend) as bind:  # its migrations, nothing else
+                with _schema_lock(engine, backend, lock) as bind:  # its migrations only
                     _create_or_upgrade(bind)
             return engine
-        with _schema_lock(engine, backend) as bind:
+        with _schema_lock(engine, backend, lock) as bind:
             _create_or_upgrade(bind)
-    except OperationalError as error:
-        raise StoreError(f"cannot open the store {parsed.render_as_string()}: {error}") from None
+    except DatabaseError as error:  # not a database, locked, unreachable: one line
+        engine.dispose()
+        first = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
+        raise StoreError(f"cannot open the store {parsed.render_as_string()}: {first}") from None
     return engine
 
 
@@ -278,10 +288,16 @@ SCHEMA_LOCK = 0x57AC4A  # the PostgreSQL advisory lock that serializes schema ch
 
 
 @contextlib.contextmanager
-def _schema_lock(engine: Engine, backend: str) -> Iterator[Any]:
+def _schema_lock(engine: Engine, backend: str, lock: Path | None = None) -> Iterator[Any]:
     """One connection holding the right to create or upgrade the schema: drivers that
-    open a new store at the same moment take turns (PostgreSQL: an advisory lock;
-    SQLite: an immediate transaction, SQLite's write lock)."""
+    open a new store at the same moment take turns (PostgreSQL: an advisory lock; a
+    SQLite file: an exclusive lock on the file `lock` beside it, so that the second
+    finds the schema the first made)."""
+    if lock is not None:
+        with _file_lock(lock), engine.connect() as connection:
+            yield connection
+            connection.commit()
+        return
     with engine.connect() as connection:
         if backend == "postgresql":
             connection.exec_driver_sql(f"SELECT pg_advisory_lock({SCHEMA_LOCK})")
@@ -294,6 +310,19 @@ def _schema_lock(engine: Engine, backend: str) -> Iterator[Any]:
         else:
             yield connection
             connection.commit()
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path) -> Iterator[None]:
+    """An exclusive advisory lock on `path` (made if missing), held for the block."""
+    import fcntl
+
+    with open(path, "a+b") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 def _check_version(bind: Any) -> None:
