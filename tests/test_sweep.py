@@ -106,6 +106,18 @@ def test_tiny_sweep_through_the_cli_on_ray(tmp_path: Path) -> None:
     assert {r["key"] for r in listed_rows} <= {r["key"] for r in rows}  # the first four stay
 
 
+def stored_checkpoints(db: Path) -> int:
+    """The checkpoint rows the store holds: 0 until the store and its schema exist (the
+    driver makes them after it starts; polling must not race it)."""
+    if not db.exists():
+        return 0
+    try:
+        with sqlite3.connect(db, timeout=5) as c:
+            return c.execute("select count(*) from checkpoints").fetchone()[0]
+    except sqlite3.OperationalError:  # no such table yet (the schema is being made)
+        return 0
+
+
 def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_path: Path) -> None:
     root = tmp_path / "arena"
     args = [
@@ -131,13 +143,8 @@ def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_p
     )
     db = root / "arena.db"
     deadline = time.monotonic() + 240
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and stored_checkpoints(db) < 2:
         time.sleep(0.5)
-        if db.exists():
-            with sqlite3.connect(db) as c:
-                n = c.execute("select count(*) from checkpoints").fetchone()[0]
-            if n >= 2:
-                break
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     with sqlite3.connect(db) as c:
