@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import shlex
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -16,7 +16,11 @@ study_app = typer.Typer(
 )
 StudyFile = Annotated[Path, typer.Argument(help="Study file (TOML), e.g. studies/cartpoles.toml.")]
 Scale = Annotated[
-    str, typer.Option(help="paper (the study as written) or quick (minutes: a smoke test).")
+    str,
+    typer.Option(
+        help="paper (the study as written), machine (what one 2-core machine trains in about "
+        "2.5 hours; --dry-run estimates it) or quick (minutes: a smoke test)."
+    ),
 ]
 
 
@@ -46,7 +50,12 @@ def run(
         bool, typer.Option("--no-ray", help="Every step in this process, one after another.")
     ] = False,
     dry_run: Annotated[
-        bool, typer.Option("--dry-run", help="Print the steps' command lines; run nothing.")
+        bool,
+        typer.Option(
+            "--dry-run",
+            help="Print the steps' command lines and an estimate of the training time, "
+            "measured by a short probe of each sweep on this machine; train nothing.",
+        ),
     ] = False,
     root: RootOption = Path("arena"),
     db: DbOption = None,
@@ -79,8 +88,36 @@ def run(
                 err=True,
             )
             raise typer.Exit(code)
-    if not dry_run:
+    if dry_run:
+        _print_estimate(study, workers)
+    else:
         typer.echo(f"study {study.name}: all {len(lines)} steps done")
+
+
+def _print_estimate(study: Any, workers: int | None) -> None:
+    """The study's training time on this machine, sweep by sweep (a measured probe)."""
+    import os
+
+    from stackarena.platform.estimate import (
+        _duration,
+        describe,
+        estimate_pretrain,
+        estimate_sweep,
+    )
+
+    tasks = workers or os.cpu_count() or 1
+    typer.echo(f"study {study.name}: estimating the training time ({tasks} workers)…", err=True)
+    total = 0.0
+    for estimate in [
+        *(estimate_pretrain(p) for p in study.pretrains),
+        *(estimate_sweep(s, tasks) for s in study.sweeps),
+    ]:
+        total += estimate.seconds
+        typer.echo(f"  {describe(estimate)}")
+    typer.echo(
+        f"study {study.name}: training about {_duration(total)} on this machine "
+        "(without Ray's start-up and the tournaments)"
+    )
 
 
 @study_app.command("status")

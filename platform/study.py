@@ -31,6 +31,12 @@ A study file names its pre-trainings, sweeps, tournaments and report:
     games = 2
     set = { hidden = [16, 16], warmup_steps = 100 }
 
+    [scale.machine]                 # `--scale machine`: what one 2-core machine does in
+    algos = ["maddpg", "st-maddpg"] # about 2.5 hours (`--dry-run` estimates it); a
+    seeds = 8                       # scale's keys: steps, seeds (at most the study's),
+    steps = 200000                  # games, trials, max_steps, pretrain_steps, set,
+                                    # algos (those of each sweep it keeps)
+
 Each step is the command line of the CLI command it corresponds to, run in this process
 (`commands` lists them), so a study checks, stores and resumes exactly as those
 commands do: rerunning a study trains and plays only what is missing, and a grown study
@@ -50,7 +56,7 @@ import tomllib
 
 from stackarena.platform.errors import GridError
 
-SCALES = ("paper", "quick")
+SCALES = ("paper", "quick", "machine")
 
 
 class StudyError(GridError):
@@ -204,7 +210,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     shrink = _take(where, scales.get(scale, {}), f"scale.{scale}", None, {
         "steps": (int, None), "seeds": (int, None), "games": (int, None),
         "trials": (int, None), "max_steps": (int, None), "pretrain_steps": (int, None),
-        "set": (dict, {}),
+        "set": (dict, {}), "algos": (list, None),
     })  # fmt: skip
     suffix = "" if scale == "paper" else f"-{scale}"
     study = Study(path, _name(where, head["name"], "study", None), head["title"], scale)
@@ -231,6 +237,8 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
             "pack": (int, None), "paired_seeds": (bool, False),
         })  # fmt: skip
         game = _game(where, s["game"], "sweep", i)
+        if shrink["algos"] is not None:  # the scale's algorithms, where the sweep has them
+            s["algos"] = [a for a in s["algos"] if a in shrink["algos"]] or s["algos"]
         values, axes = _split_axes({**s["set"], **shrink["set"]})
         env, env_axes = _split_axes(s["env"])
         axes.update({f"env.{k}": v for k, v in env_axes.items()})

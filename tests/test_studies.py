@@ -208,3 +208,33 @@ def test_the_other_studies_run_at_their_quick_scale(name, tmp_path, capsys) -> N
     code, out, _ = cli(capsys, "study", "status", str(study), "--scale", "quick",
                        "--root", str(root))  # fmt: skip
     assert code == 0 and "to do" not in out and "partly" not in out
+
+
+@pytest.mark.parametrize("name", ["hopper", "fencing"])
+def test_the_machine_scale_is_the_issues_size(name) -> None:
+    study = load_study(STUDIES / f"{name}.toml", "machine")
+    assert all(s.name.endswith("-machine") for s in study.sweeps + study.pretrains)
+    (sweep,) = study.sweeps
+    if name == "hopper":
+        assert sweep.seeds == 8 and sweep.steps >= 200_000
+        assert sweep.algos == ("maddpg", "st-maddpg", "ppo", "st-ppo")
+        assert study.tournaments[0].options["trials"] >= 20
+    else:
+        assert sweep.seeds >= 4 and len(study.pretrains) == 1
+        assert sweep.lambdas == (50, 500, 1000) and sweep.leaders == (0, 1)
+        assert study.tournaments[0].options["games"] == 100
+
+
+def test_a_dry_run_estimates_the_training_time_from_a_measured_probe(capsys) -> None:
+    from stackarena.platform.estimate import _makespan, estimate_sweep
+
+    assert _makespan([5.0, 3.0, 3.0, 1.0], 2) == 6.0 and _makespan([4.0], 3) == 4.0
+    study = load_study(STUDIES / "cartpoles.toml", "quick")
+    estimate = estimate_sweep(study.sweeps[0], workers=2)
+    assert set(estimate.rates) == {"maddpg", "st-maddpg"} and min(estimate.rates.values()) > 0
+    # 2 settings × 2 seeds in packs of 2 on 2 workers: the slower setting's one task
+    slowest = study.sweeps[0].steps / min(estimate.rates.values())
+    assert estimate.packs == [2] and estimate.seconds == pytest.approx(slowest)
+    code, out, _ = cli(capsys, "study", "run", str(STUDIES / "cartpoles.toml"), "--scale",
+                         "quick", "--dry-run", "--workers", "2")  # fmt: skip
+    assert code == 0 and "training about" in out and "measured env steps/s" in out
