@@ -418,7 +418,8 @@ def _print_runs(rows: list[dict[str, Any]]) -> None:
 
     table = Table(show_edge=False)
     score = f"score_last{SCORE_EPISODES}"
-    for col in ["id", "sweep", "setting", "seed", "status", "steps", score, "critic_loss"]:
+    for col in ["id", "sweep", "setting", "seed", "status", "steps", "time", score,
+                "critic_loss", "|Q| max"]:  # fmt: skip
         table.add_column(col)
     table.add_column("actors (done) / reason (failed)", overflow="fold")
     for r in rows:
@@ -429,15 +430,31 @@ def _print_runs(rows: list[dict[str, Any]]) -> None:
             str(r["seed_index"]),
             r["status"],
             f"{r['steps_done']}/{r['steps']}",
+            _duration(r["seconds"]),
             _fmt(r[score]),
             _fmt(r["last_metrics"].get("update/critic_loss")),
+            _fmt(_q_extreme(r["last_metrics"])),
             r["actors"] or r["error"] or "",
         )
     Console(width=None if sys.stdout.isatty() else 200).print(table)
     typer.echo(
         f"{score}: mean score of each run's last {SCORE_EPISODES} training episodes "
-        "(player 0's return); steps: as last reported by the run"
+        "(player 0's return); steps: as last reported by the run; time: its training time "
+        "over every attempt; |Q| max: its critic's largest |Q| in the last log interval"
     )
+
+
+def _duration(seconds: float | None) -> str:
+    if not seconds:
+        return "-"
+    minutes, s = divmod(round(seconds), 60)
+    return f"{minutes // 60}h{minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m{s:02d}s"
+
+
+def _q_extreme(metrics: dict[str, float]) -> float | None:
+    """The largest |Q| of a run's last logged batch extremes (None before any)."""
+    values = [abs(metrics[k]) for k in ("update/q_min", "update/q_max") if k in metrics]
+    return max(values) if values else None
 
 
 def _fmt(value: float | None) -> str:

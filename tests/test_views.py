@@ -4,6 +4,7 @@ and the run and game listings of the CLI."""
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 import subprocess
 import sys
@@ -118,6 +119,8 @@ def test_runs_lists_ids_scores_actors_and_failure_reasons(played: Path, tmp_path
     assert rows[0]["error"] == "ValueError: boom" and rows[0]["actors"] is None
     table = cli("runs", "tiny", "--root", str(played)).stdout
     assert "ValueError: boom" in table and "score_last10" in table
+    assert "time" in table and "|Q| max" in table  # each run's training time, its critic's |Q|
+    assert re.search(r"\b\d+m\d\ds\b", table)
     csv = tmp_path / "runs.csv"
     assert cli("runs", "tiny", "--export", str(csv), "--root", str(played)).returncode == 0
     import pandas as pd
