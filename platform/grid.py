@@ -194,8 +194,9 @@ def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple
                 values = tuple(parse_overrides([f"{key}={v.strip()}"], algos)[key] for v in items)
             except GridError as error:  # said as the axis's, not as a --set's
                 raise GridError(f"--axis {key}: {str(error).split(': ', 1)[-1]}") from None
-        if len(values) < 2 or len(set(values)) != len(values):
-            raise GridError(f"--axis {key}: give two or more different values, got {raw!r}")
+        # one value is an axis too: a sweep grows along it later (more values add runs)
+        if len(set(values)) != len(values):
+            raise GridError(f"--axis {key}: give each value once, got {raw!r}")
         out[key] = values
     return out
 

@@ -178,9 +178,13 @@ def test_an_axis_spans_config_keys_and_game_options(tmp_path, capsys) -> None:
         "st-maddpg-leader0-lam1-cg_iters20-force_ratio1",
         "st-maddpg-leader0-lam1-cg_iters20-force_ratio0.3",
     ]
-    code, _, err = cli(capsys, "sweep", "cartpoles", "--axis", "cg_iters=5", "--dry-run",
+    code, _, err = cli(capsys, "sweep", "cartpoles", "--axis", "cg_iters=5,5", "--dry-run",
                        "--root", str(tmp_path))  # fmt: skip
-    assert code == 2 and "two or more different values" in err
+    assert code == 2 and "give each value once" in err
+    # one value is an axis a sweep can grow along later
+    code, out, _ = cli(capsys, "sweep", "cartpoles", "--algo", "st-maddpg", "--leader", "0",
+                       "--axis", "cg_iters=5", "--dry-run", "--root", str(tmp_path))  # fmt: skip
+    assert code == 0 and "st-maddpg-leader0-lam1-cg_iters5 " in out
 
 
 def test_an_earlier_releases_sweep_keeps_its_seeds(tmp_path) -> None:
