@@ -51,7 +51,8 @@ def min_two_sided_p(n: int, m: int) -> float:
     """The smallest two-sided p the exact U test can give for group sizes n and m."""
     if n == 0 or m == 0:
         return 1.0
-    return min(1.0, 2.0 / math.comb(n + m, n))
+    splits = math.comb(n + m, n)
+    return min(1.0, 2.0 / splits) if splits < 10**300 else 0.0  # (past a float: 0)
 
 
 @dataclass(frozen=True)

@@ -119,3 +119,13 @@ def test_the_paired_test_is_scipys_wilcoxon_over_the_common_seeds() -> None:
     assert first.mean_difference == pytest.approx(d.mean())
     assert first.p_holm == pytest.approx(expected.pvalue)  # the only testable row
     assert same.method == "none" and np.isnan(same.p)  # identical seeds: nothing to test
+
+
+def test_the_smallest_p_of_large_groups_is_zero_not_an_overflow() -> None:
+    from stackarena.reports.stats import min_two_sided_p, u_test
+
+    assert min_two_sided_p(4, 4) == pytest.approx(2 / 70)
+    assert min_two_sided_p(1280, 1280) == 0.0  # C(2560, 1280) is past any float
+    rng = np.random.default_rng(0)
+    t = u_test("a", rng.normal(0, 1, 1280), "b", rng.normal(0, 1, 1280))
+    assert t.can_reach and 0 <= t.p <= 1
