@@ -134,13 +134,18 @@ def status(
     from rich.console import Console
     from rich.table import Table
 
-    from stackarena.platform.store import default_url
+    from stackarena.platform.cli import UsageError
+    from stackarena.platform.store import StoreError, default_url
     from stackarena.platform.study import study_status
 
     study = _load(file, scale)
     url = db if db is not None else (default_url(root) if (root / "arena.db").exists() else None)
     table = Table("step", "what", "progress", "state", title=f"study {study.name} ({scale})")
-    for row in study_status(study, url, root):
+    try:
+        rows = study_status(study, url, root)
+    except StoreError as error:  # an unreachable or broken store is not "to do"
+        raise UsageError(str(error)) from None
+    for row in rows:
         table.add_row(row["step"], row["what"], row["progress"], row["state"])
     Console(width=120).print(table)
 

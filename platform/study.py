@@ -47,6 +47,7 @@ the real runs in one store.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,9 +187,11 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     if scale not in SCALES:
         raise StudyError(f"--scale must be one of {', '.join(SCALES)}, got {scale!r}")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise StudyError(f"{path}: cannot read ({error.strerror or error})") from None
+    except UnicodeDecodeError:
+        raise StudyError(f"{path}: not a text file (not UTF-8)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
@@ -256,6 +259,8 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
             s["paired_seeds"],
         )  # fmt: skip
         _check_sweep(where, i, step)
+        if step.name in {x.name for x in study.sweeps}:
+            raise where.error("another sweep has this name", "sweep", i, "name")
         study.sweeps.append(step)
     sweeps = {s.name.removesuffix(suffix) for s in study.sweeps}
 
@@ -336,8 +341,13 @@ def _check_sweep(where: _Where, index: int, step: SweepStep) -> None:
         if algo not in ALGORITHMS:
             raise where.error(f"unknown algorithm {algo!r}; known: {', '.join(ALGORITHMS)}",
                               "sweep", index, "algos")  # fmt: skip
-    if any(x not in (0, 1) for x in step.leaders):
+    if any(isinstance(x, bool) or x not in (0, 1) for x in step.leaders):
         raise where.error("leaders are 0 and 1", "sweep", index, "leaders")
+    for lam in step.lambdas or ():
+        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 <= lam < math.inf:
+            raise where.error(f"a λ is a number ≥ 0, got {lam!r}", "sweep", index, "lambdas")
+    if step.lambdas is not None and len(set(step.lambdas)) != len(step.lambdas):
+        raise where.error("each λ once", "sweep", index, "lambdas")
     try:
         parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()], step.algos)
     except GridError as error:
@@ -445,13 +455,13 @@ def study_status(study: Study, url: str | None, root: Path) -> list[dict[str, An
     from sqlalchemy import select
     from sqlalchemy.orm import Session
 
-    from stackarena.platform.store import Run, StoreError, Sweep, open_store
+    from stackarena.platform.store import NoStoreError, Run, Sweep, open_store
 
     engine = None
     if url is not None:
         try:
             engine = open_store(url, create=False)
-        except StoreError:
+        except NoStoreError:  # nothing run yet: every step to do (other store errors: raised)
             engine = None
     rows: list[dict[str, Any]] = []
     try:

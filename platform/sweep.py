@@ -451,13 +451,20 @@ class CorruptStateError(RuntimeError):
 
 
 def _state_problem(run_dir: Path, step: int, sha256: str) -> str | None:
-    from stackarena.agents.checkpoint import sha256_file
+    """Why a run's state file cannot be resumed from (None: it can): missing, not the
+    stored bytes, or bytes that do not load as a checkpoint (weights_only refuses them,
+    whatever their hash says)."""
+    from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint, sha256_file
 
     path = run_dir / f"state-{step:09d}.pt"
     if not path.is_file():
         return f"{path} is missing"
     if sha256_file(path) != sha256:
         return f"{path} does not match its sha256 (corrupt)"
+    try:
+        load_checkpoint(path, sha256)
+    except CorruptCheckpointError:
+        return f"{path} cannot be read as a checkpoint (corrupt)"
     return None
 
 

@@ -109,6 +109,20 @@ CASES: list[list[str]] = [
     ["demo", "cartpole"],
     ["demo", "cartpoles", "--env-option", "bogus=1"],
     ["demo", "cartpoles", "--games", "0"],
+    [*S, "--set", "solver=bogus"],
+    [*S, "--set", "critic_loss=l1"],
+    [*S, "--set", "target_clip=maybe"],
+    [*S, "--set", "critic_grad_clip=-1"],
+    [*S, "--set", "residual_every=-1"],
+    [*S, "--axis", "solver=cg,cg"],
+    [*S, "--axis", "solver=cg,bogus"],
+    ["probe", "nosuch", "--run", "1"],
+    ["probe", "tiny", "--run", "999"],
+    ["probe", "tiny", "--run", "3", "--step", "7"],
+    ["probe", "tiny", "--run", "3", "--batches", "0"],
+    ["probe", "tiny", "--run", "3", "--leader", "2"],
+    ["probe", "../x", "--run", "3"],
+    ["probe", "tiny"],
 ]
 
 
@@ -152,6 +166,32 @@ def test_bad_input_is_refused_in_one_line_and_changes_nothing(
     assert len(err) == 1 and err[0].startswith("error: "), err
     assert snapshot(store) == before
     assert list(tmp_path.iterdir()) == []
+
+
+STUDY_FILES = {
+    "binary": b"\xff\xfe\x00\x01 not text",
+    "lambdas": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\nlambdas = ["x"]\n',
+    "duplicate": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+    b'[[sweep]]\nname = "a"\ngame = "cartpoles"\n',
+    "infinite": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+    b"lambdas = [inf]\n",
+}
+
+
+@pytest.mark.parametrize("case", sorted(STUDY_FILES))
+@pytest.mark.parametrize("command", ["run", "check", "status"])
+def test_a_bad_study_file_is_refused_in_one_line(
+    case: str, command: str, store: Path, tmp_path_factory, capsys
+) -> None:
+    path = tmp_path_factory.mktemp("studies") / f"{case}.toml"
+    path.write_bytes(STUDY_FILES[case])
+    before = snapshot(store)
+    argv = ["study", command, str(path)] + (["--root", str(store)] if command != "check" else [])
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert exit_info.value.code == 2 and len(err) == 1 and err[0].startswith("error: "), err
+    assert snapshot(store) == before
 
 
 def test_readers_never_create_a_store(tmp_path: Path, capsys) -> None:

@@ -263,6 +263,39 @@ def test_a_corrupt_state_file_fails_its_run_then_resumes_from_a_good_state(
     assert stored(tmp_path) == reference
 
 
+def test_a_state_file_whose_hash_matches_but_will_not_load_is_dropped_too(
+    reference: dict, tmp_path: Path
+) -> None:
+    """A state file rewritten with bytes that weights_only refuses, its stored sha256
+    rewritten to match: the run fails once in one line, the rerun falls back to the
+    previous good state and ends with the uninterrupted numbers."""
+    import hashlib
+
+    killed = cli([*SWEEP, "--no-ray"], tmp_path, failpoint="sweep:committed@2")
+    assert killed.returncode == -signal.SIGKILL
+    with sqlite3.connect(tmp_path / "arena.db") as c:
+        key, step = c.execute(
+            "select r.key, max(c.step) from runs r join checkpoints c on c.run_id = r.id"
+        ).fetchone()
+    state = tmp_path / "runs" / "k" / key[:16] / f"state-{step:09d}.pt"
+    _corrupt(state, "pickle", tmp_path / "marker")
+    with sqlite3.connect(tmp_path / "arena.db") as c:
+        c.execute(
+            "update checkpoints set state_sha256 = ? where step = ?",
+            (hashlib.sha256(state.read_bytes()).hexdigest(), step),
+        )
+    failed = cli([*SWEEP, "--no-ray"], tmp_path)
+    reasons = [line for line in failed.stderr.splitlines() if "cannot be read" in line]
+    assert failed.returncode == 1 and len(reasons) == 1, failed.stderr
+    assert not (tmp_path / "marker").exists()  # the pickle never ran
+    assert cli([*SWEEP, "--no-ray"], tmp_path).returncode == 0
+    assert (
+        cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path).returncode
+        == 0
+    )
+    assert stored(tmp_path) == reference
+
+
 def test_a_second_driver_is_refused_and_a_tournament_runs_beside_it(copy_trained) -> None:
     root = copy_trained("two-drivers")
     long = [*SWEEP[: -len(TINY)], *TINY]
