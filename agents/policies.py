@@ -49,6 +49,11 @@ class ActorPolicy:
         data: bytes | None = None,
     ) -> ActorPolicy:
         payload = load_checkpoint(path, sha256, data)
+        players = len(payload["actor_arch"])
+        if player not in range(players):
+            raise ValueError(
+                f"player must be 0 … {players - 1} in {Path(path).name}, got {player!r}"
+            )
         arch = payload["actor_arch"][player]
         actor = Actor(
             arch["obs_dim"],

@@ -180,6 +180,16 @@ def load_many(
         into.games = pd.concat([into.games, t.games], ignore_index=True)
     tournaments = list(pooled.values())
     settings = set(first.runs["setting"])
+    rated, pools, rated_agents = _merged_ratings(parts)
+    exploit: dict[int, pd.DataFrame] = {}
+    for role in (0, 1):
+        frames = [
+            p.exploit[role].assign(setting=p.sweep["name"] + ":" + p.exploit[role]["setting"])
+            for p in parts
+            if role in p.exploit
+        ]
+        if frames:
+            exploit[role] = pd.concat(frames, ignore_index=True)
     return ReportData(
         sweep=first.sweep,
         runs=pd.concat([p.runs for p in parts], ignore_index=True),
@@ -191,7 +201,34 @@ def load_many(
             f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
         ],
         paired_seeds=all(p.paired_seeds for p in parts),
+        rated=rated,
+        pools=pools,
+        rated_agents=rated_agents,
+        exploit=exploit,
     )
+
+
+def _merged_ratings(
+    parts: list[ReportData],
+) -> tuple[pd.DataFrame | None, dict[str, str], pd.DataFrame | None]:
+    """The sweeps' rated games as one pool of games: each trained agent named with its
+    sweep (`<sweep>:<setting> #…`); a scripted opponent is one agent in every sweep."""
+    games, agents, pools = [], [], {}
+    for p in parts:
+        if p.rated is None or p.rated_agents is None:
+            continue
+        prefix = p.sweep["name"] + ":"
+        trained = set(p.rated_agents.loc[p.rated_agents["setting"].notna(), "agent"])
+        rename = {a: prefix + a for a in trained}
+        games.append(p.rated.replace({"first": rename, "second": rename}))
+        frame = p.rated_agents.assign(agent=p.rated_agents["agent"].replace(rename))
+        frame["setting"] = [None if x is None else prefix + x for x in frame["setting"]]
+        agents.append(frame)
+        pools.update({rename.get(a, a): pool for a, pool in p.pools.items()})
+    if not games:
+        return None, {}, None
+    merged = pd.concat(agents, ignore_index=True).drop_duplicates("agent")
+    return pd.concat(games, ignore_index=True), pools, merged
 
 
 CHECKPOINTS_SQL = (

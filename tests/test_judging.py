@@ -124,6 +124,15 @@ def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path
     )
     (both,) = make_report(url, ["lad", "lad2"], tmp_path / "both", ("html",))
     assert both.read_text().count("<figcaption>Ladder matrix") >= 2  # one per sweep at least
+    # ... and rates the agents of both sweeps in one pool, each named with its sweep
+    from stackarena.platform.store import open_store
+    from stackarena.reports.data import load_many
+
+    data = load_many(open_store(url, create=False), ["lad", "lad2"])
+    assert data.rated is not None and data.rated_agents is not None
+    settings = set(data.rated_agents["setting"].dropna())
+    assert settings == {"lad:maddpg", "lad2:maddpg"}
+    assert "<h2>Ratings</h2>" in both.read_text()
 
 
 def _zero_the_actor(root: Path, player: int) -> None:

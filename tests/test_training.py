@@ -125,6 +125,13 @@ def test_checkpoint_round_trip_and_corruption(tmp_path: Path) -> None:
         load_checkpoint(result.last_checkpoint, sha256="0" * 64)
 
 
+def test_a_player_a_checkpoint_does_not_hold_is_a_clear_error(tmp_path: Path) -> None:
+    result = train(config("maddpg", steps=300, checkpoint_every=300), make("cartpoles"),
+                   run_dir=tmp_path)  # fmt: skip
+    with pytest.raises(ValueError, match="player must be 0 … 1"):
+        ActorPolicy.from_checkpoint(result.last_checkpoint, player=2)
+
+
 def test_policies_are_interchangeable() -> None:
     env = make("cartpoles")
     space = env.action_space("player_0")
