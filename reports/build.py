@@ -511,6 +511,7 @@ padding:12px;color:#222;line-height:1.4} h1{font-size:1.5em} h2{font-size:1.2em;
 border-bottom:1px solid #ccc} .scroll{overflow-x:auto} table{border-collapse:collapse;
 font-size:.85em;margin:.5em 0} td,th{border:1px solid #ddd;padding:3px 6px;text-align:right}
 th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
+td,th{overflow-wrap:anywhere}
 img{max-width:100%;height:auto} .note{margin:.2em 0} .warning{margin:.3em 0;padding:.3em .5em;
 background:#fff4e5;border-left:4px solid #e69500} .headline .note{font-size:1.05em}
 .sql{font-family:monospace;font-size:.75em;color:#555;word-break:break-all}
@@ -518,7 +519,8 @@ figcaption{font-size:.85em;color:#444} figure{margin:.5em 0}
 @page{size:A4 portrait;margin:14mm 12mm;@bottom-right{content:counter(page) " / " counter(pages);
 font-size:8pt;color:#666}}
 @media print{body{max-width:none;padding:0;font-size:9.5pt} .scroll{overflow:visible}
-table{font-size:6.5pt;width:100%} td,th{padding:1px 3px} h2{break-after:avoid}
+table{font-size:6.5pt;width:100%;table-layout:fixed} td,th{padding:1px 3px;
+overflow-wrap:anywhere;word-break:break-word} h2{break-after:avoid}
 figure,tr{break-inside:avoid} img{max-height:120mm;width:auto;max-width:100%}
 .sql{font-size:6pt}}
 """

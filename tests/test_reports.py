@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from conftest import tiny_runs
 from scipy import stats
@@ -264,3 +265,38 @@ def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) 
     assert any(c.startswith("Score against aggressiveness") for c in captions)
     (top,) = [t for c, t, _ in section.tables if c.startswith("The five best")]
     assert len(top) == 4 and set(top["seed_index"]) == {0, 1}
+
+
+def _overflow(page_html: str) -> float:
+    """How far any table, cell or line of text reaches past the right edge of its page's
+    content box in the PDF layout (0: nothing overflows)."""
+    import weasyprint
+    from weasyprint.formatting_structure import boxes
+
+    worst = 0.0
+    for page in weasyprint.HTML(string=page_html).render().pages:
+        box = page._page_box
+        right = box.margin_width() - box.margin_right
+        for b in box.descendants():
+            if isinstance(b, (boxes.TableBox, boxes.TableCellBox, boxes.LineBox, boxes.TextBox)):
+                worst = max(worst, b.position_x + b.margin_width() - right)
+    return worst
+
+
+def test_no_table_overflows_its_pdf_page(reported: Path) -> None:
+    """Wide tables wrap inside the page (the U-test tables used to lose every column
+    after the sixth at the edge of an A4 page)."""
+    from stackarena.reports.build import to_html
+    from stackarena.reports.parts import Section
+
+    wide = pd.DataFrame(
+        [
+            {
+                f"comparison {i}: p (Holm)": "st-maddpg-leader0-lam1-solvergauss-newton"
+                for i in range(14)
+            }
+        ]
+    )
+    assert _overflow(to_html("wide", [Section("Headline", [], [("wide", wide, "q")])])) <= 0.5
+    _, sections = sections_of(reported)
+    assert _overflow(to_html("report", sections)) <= 0.5
