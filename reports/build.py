@@ -118,6 +118,30 @@ class Finding:
             out[f"{name}: verdict"] = verdict
         return out
 
+    def verdict(self, alpha: float = 0.05) -> str:
+        """The comparison in one sentence: per seed (the independent unit) with its CI and
+        n, then per game."""
+        s, g = self.per_seed, self.per_game
+        head = s if s is not None else g
+        flip = head.mean_difference < 0
+        higher, lower = (self.b, self.a) if flip else (self.a, self.b)
+        low, high = (-head.ci_high, -head.ci_low) if flip else (head.ci_low, head.ci_high)
+
+        def said(t: UTest, unit: str) -> str:
+            word = "significant" if t.p_holm < alpha else "not significant"
+            if not t.can_reach:
+                word = "cannot be significant at these sizes"
+            return f"{unit} p = {num(t.p_holm)} (Holm, {t.n_a} v {t.n_b}): {word}"
+
+        parts = [said(s, "per seed")] if s is not None else []
+        parts.append(said(g, "per game"))
+        higher, lower = (f"“{n}”" if " vs " in n else n for n in (higher, lower))
+        return (
+            f"Tournament {self.tournament}: {higher} scores higher than {lower} by "
+            f"{num(abs(head.mean_difference))} (95% CI {num(low)} to {num(high)}, "
+            f"{'per seed' if s is not None else 'per game'}); " + "; ".join(parts) + "."
+        )
+
     @property
     def units_disagree(self) -> bool:
         s, g = self.per_seed, self.per_game
@@ -407,7 +431,10 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
             f"Run {r.id} ({r.setting}, seed {r.seed_index}) failed: {r.error or 'no reason kept'}."
             " It has no final agents, so its games are not in any comparison."
         )
-    health, critic_warnings = critic_health(data.metrics, data.runs, data.sweep["env_id"])
+    health, critic_warnings, critic_notes = critic_health(
+        data.metrics, data.runs, data.sweep["env_id"]
+    )
+    runs.notes += critic_notes
     if not health.empty:
         runs.tables.append(
             (
@@ -447,6 +474,18 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
         )
     unit_word = "per seed (each trained agent's mean score)" if unit == "seed" else "per game"
     if findings:
+        headline.notes += [f.verdict() for f in findings]
+        frames = [t.games for t in data.tournaments if kind(t.kind).headline and len(t.games)]
+        if frames:
+            first = next(t for t in data.tournaments if kind(t.kind).headline and len(t.games))
+            headline.figures.append(
+                (
+                    f"Score by setting, tournament {first.id}: each trained player 0's mean "
+                    "over its games (points) with the setting's bootstrap 95% CI (bar), every "
+                    "game faint behind",
+                    figures.headline(first.games),
+                )
+            )
         headline.tables.append(
             (
                 f"Who scores higher, by how much ({unit_word}; A12 = P(higher > lower) + ½P(=)),"
@@ -511,7 +550,7 @@ padding:12px;color:#222;line-height:1.4} h1{font-size:1.5em} h2{font-size:1.2em;
 border-bottom:1px solid #ccc} .scroll{overflow-x:auto} table{border-collapse:collapse;
 font-size:.85em;margin:.5em 0} td,th{border:1px solid #ddd;padding:3px 6px;text-align:right}
 th{background:#f3f3f3} td:first-child,th:first-child{text-align:left}
-td,th{overflow-wrap:anywhere}
+td,th{overflow-wrap:break-word}
 img{max-width:100%;height:auto} .note{margin:.2em 0} .warning{margin:.3em 0;padding:.3em .5em;
 background:#fff4e5;border-left:4px solid #e69500} .headline .note{font-size:1.05em}
 .sql{font-family:monospace;font-size:.75em;color:#555;word-break:break-all}

@@ -43,6 +43,34 @@ def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> F
     return fig
 
 
+def headline(games: pd.DataFrame, resamples: int = 2000) -> Figure:
+    """The report's first figure: per setting, each agent's mean score (its games' mean:
+    the per-seed unit) as a point, the bootstrap 95% CI of the setting's mean over its
+    agents as a bar, and every game faint behind."""
+    settings = sorted(games["setting"].unique())
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.4 * len(settings)), 3.8))
+    rng = np.random.default_rng(0)
+    for i, setting in enumerate(settings):
+        part = games[games["setting"] == setting]
+        ax.scatter(i + rng.uniform(-0.3, 0.3, len(part)), part["score"], s=3, alpha=0.08,
+                   color="grey")  # fmt: skip
+        means = part.groupby("p0")["score"].mean().to_numpy()
+        ax.scatter(i + rng.uniform(-0.08, 0.08, len(means)), means, s=22, zorder=3)
+        if len(means) > 1:
+            boot = rng.choice(means, (resamples, len(means))).mean(axis=1)
+            low, high = np.percentile(boot, [2.5, 97.5])
+            mean = means.mean()
+            ax.errorbar([i + 0.22], [mean], yerr=[[mean - low], [high - mean]], fmt="D",
+                        color="black", capsize=4, zorder=4)  # fmt: skip
+    ax.axhline(0, color="grey", lw=0.6)
+    ax.set_xticks(range(len(settings)), settings, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("player 0's score (return per game)")
+    ax.set_title("Score by setting: per-seed means (points), 95% CI (bars), games (grey)",
+                 fontsize=9)  # fmt: skip
+    fig.tight_layout()
+    return fig
+
+
 def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
     """Each trained agent's average score against its average attacks per game, per
     setting, agent ids printed and the `top` best highlighted (the paper's fencing figure)."""

@@ -49,14 +49,15 @@ def return_bound(env_id: str, config: dict) -> float:
 
 def critic_health(
     metrics: pd.DataFrame, runs: pd.DataFrame, env_id: str
-) -> tuple[pd.DataFrame, list[str]]:
-    """Per setting, how far its critics went past the return bound; and a sentence for
-    every run whose batch Q left it by more than `OUTSIDE`, with the step it first did."""
+) -> tuple[pd.DataFrame, list[str], list[str]]:
+    """Per setting, how far its critics went past the return bound; a warning for each
+    setting some of whose runs' batch Q left it by more than `OUTSIDE`; and a sentence
+    for every such run, with the step it first did."""
     part = metrics[metrics["name"].isin(CRITIC_METRICS)]
     if part.empty or "config" not in runs:
-        return pd.DataFrame(), []
+        return pd.DataFrame(), [], []
     bounds = {int(r.id): return_bound(env_id, r.config) for r in runs.itertuples()}
-    rows, warnings = [], []
+    rows, warnings, notes = [], [], []
     for setting, frame in part.groupby("setting"):
         per_run = []
         for run_id, run in frame.groupby("run_id"):
@@ -81,14 +82,23 @@ def critic_health(
             if first is not None:
                 seed = runs.loc[runs["id"] == run_id, "seed_index"]
                 which = f"seed {int(seed.iloc[0])}" if not seed.empty else f"run {run_id}"
-                warnings.append(
-                    f"Warning, {setting} {which}: its critic left the return bound ±{bound:g} "
-                    f"by more than {OUTSIDE:.0%} from step {first} (|Q| up to {worst:.4g}); "
-                    "its Q values, and every gradient taken through them, are not returns."
+                notes.append(
+                    f"{setting} {which}: its critic left the return bound ±{bound:g} by more "
+                    f"than {OUTSIDE:.0%} from step {first} (|Q| up to {worst:.4g})."
                 )
         if not per_run:
             continue
         bound = per_run[0][1]
+        out = [r for r in per_run if r[3] is not None]
+        if out:
+            steps = sorted(int(r[3]) for r in out)
+            warnings.append(
+                f"Warning, {setting}: the critics of {len(out)} of {len(per_run)} runs left the "
+                f"return bound ±{bound:g} by more than {OUTSIDE:.0%} (first from step "
+                f"{steps[0]}, the last from step {steps[-1]}; |Q| up to "
+                f"{max(r[2] for r in out):.4g}): their Q values, and every gradient taken "
+                "through them, are not returns."
+            )
         rows.append(
             {
                 "setting": setting,
@@ -106,7 +116,7 @@ def critic_health(
                 ),
             }
         )
-    return pd.DataFrame(rows), warnings
+    return pd.DataFrame(rows), warnings, notes
 
 
 def solve_health(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:

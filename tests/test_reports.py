@@ -81,6 +81,13 @@ def test_headline_comes_first_and_judges_per_seed(reported: Path) -> None:
     assert row["higher"] in ("maddpg", "st-maddpg-leader0-lam1") and row["by (mean)"] >= 0
     assert row["per seed: verdict"] == "not significant (cannot reach 0.05)"
     assert "per seed" in caption
+    # the first screen answers the question in a sentence, per seed first, with the CI
+    (verdict,) = [n for n in sections[0].notes if n.startswith("Tournament ")]
+    assert f"{row['higher']} scores higher than {row['than']} by" in verdict
+    assert "95% CI" in verdict and verdict.index("per seed p") < verdict.index("per game p")
+    assert "cannot be significant at these sizes" in verdict and "2 v 2" in verdict
+    (figure_caption, _) = sections[0].figures[0]
+    assert figure_caption.startswith("Score by setting")
 
 
 def test_per_seed_unit_has_one_value_per_agent_and_warns(reported: Path) -> None:
@@ -138,11 +145,13 @@ def test_a_critic_past_its_return_bound_is_flagged_with_its_step() -> None:
     metrics = pd.DataFrame(
         rows, columns=["run_id", "setting", "seed_index", "step", "name", "value"]
     )
-    table, warnings = critic_health(metrics, runs, "CompetitiveCartpoles-v0")
+    table, warnings, notes = critic_health(metrics, runs, "CompetitiveCartpoles-v0")
     assert table["critic left the bound (runs)"].tolist() == [1]  # 109 is within 10%
     assert table["largest |Q| / bound (median over runs)"].tolist() == pytest.approx([2.045])
     (warning,) = warnings
-    assert warning.startswith("Warning, a seed 1:") and "from step 2000" in warning
+    assert warning.startswith("Warning, a: the critics of 1 of 2 runs left the return bound")
+    (note,) = notes
+    assert note.startswith("a seed 1:") and "from step 2000" in note
 
 
 def test_empty_and_half_finished_tournaments_say_so(reported: Path, tmp_path: Path) -> None:

@@ -104,7 +104,7 @@ def main() -> None:
     for sweep in args.sweeps:
         data = load_many(engine, [sweep])
         round_robin_rows(sweep, data)
-        health, _ = critic_health(data.metrics, data.runs, data.sweep["env_id"])
+        health, _, _ = critic_health(data.metrics, data.runs, data.sweep["env_id"])
         solves, _ = solve_health(data.metrics)
         extra.append((sweep, health, solves, against_baseline(data)))
     for sweep, health, solves, versus in extra:
