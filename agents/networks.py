@@ -29,6 +29,31 @@ FUNCTIONAL: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 }
 
 
+class UnsupportedNetworkError(ValueError):
+    """A network the stacked, hand-differentiated MLPs do not model (one clear sentence)."""
+
+
+def check_modelled(net: nn.Sequential, activation: str, what: str) -> None:
+    """Refuse any Sequential but Linear layers (with biases) and, between them, the
+    activation `activation` at its default parameters: what `StackedMLP` and the fast
+    Stackelberg passes compute (an ELU with α = 2 or a LayerNorm would be computed as
+    something else)."""
+    expected = repr(ACTIVATIONS[activation]()) if activation in ACTIVATIONS else None
+    hint = "(set stackelberg_backend=reference for the Stackelberg term; stacking needs plain MLPs)"
+    for i, module in enumerate(net):
+        if i % 2 == 0:
+            ok = isinstance(module, nn.Linear) and module.bias is not None
+        else:
+            ok = repr(module) == expected
+        if not ok:
+            raise UnsupportedNetworkError(
+                f"{what}: the stacked networks model Linear layers with {expected} between "
+                f"them; found {module!r} at position {i} {hint}"
+            )
+    if len(net) % 2 == 0:
+        raise UnsupportedNetworkError(f"{what}: an MLP ends with a Linear layer {hint}")
+
+
 def mlp(sizes: Sequence[int], activation: str) -> nn.Sequential:
     """Linear layers of `sizes` with `activation` between them (none after the last)."""
     try:
@@ -102,6 +127,8 @@ class StackedMLP(nn.Module):
 
     def __init__(self, members: Sequence[nn.Sequential], activation: str) -> None:
         super().__init__()
+        for member in members:  # refuse, never stack something else silently
+            check_modelled(member, activation, "StackedMLP")
         linears = [[m for m in member if isinstance(m, nn.Linear)] for member in members]
         self.names = [name for name, m in members[0].named_children() if isinstance(m, nn.Linear)]
         self.params = nn.ParameterList()

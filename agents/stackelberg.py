@@ -41,7 +41,15 @@ import torch
 from torch import nn
 
 from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian, input_derivatives
-from stackarena.agents.networks import ACTIVATIONS, StackedActor, StackedCritic
+from stackarena.agents.networks import (
+    Actor,
+    Critic,
+    StackedActor,
+    StackedCritic,
+    StackedMLP,
+    UnsupportedNetworkError,
+    check_modelled,
+)
 from stackarena.agents.solvers.base import Operator, System
 from stackarena.agents.solvers.gauss_newton import psd_part
 from stackarena.agents.solvers.solve import solve
@@ -221,25 +229,20 @@ def _batched_matvec(m: Tensor, v: Tensor) -> Tensor:
     return (m @ v.unsqueeze(-1)).squeeze(-1)
 
 
-class UnsupportedNetworkError(ValueError):
-    """The fast MLP passes cannot differentiate this network (use the reference path)."""
-
-
 def check_fast_path(net: nn.Module) -> None:
-    """Refuse what the hand-written passes do not model: anything but a Sequential of
-    Linear layers with one known elementwise activation between them."""
-    body = getattr(net, "net", None)
-    if not isinstance(body, nn.Sequential):
-        raise UnsupportedNetworkError(f"{type(net).__name__} is no Sequential MLP")
-    kinds = {type(m) for m in body if not isinstance(m, nn.Linear)}
-    known = set(ACTIVATIONS.values())
-    if not kinds <= known or len(kinds) > 1:
-        names = ", ".join(sorted(k.__name__ for k in kinds - known)) or "mixed activations"
+    """Refuse what the hand-written passes do not model: an actor other than
+    act_limit·tanh(MLP) or a critic other than Q(s, a1, a2) = MLP([s, a1, a2]), or an MLP
+    with anything but Linear layers and its one activation at its default parameters."""
+    if not isinstance(net, (Actor, Critic, StackedActor, StackedCritic)):
         raise UnsupportedNetworkError(
-            f"the fast Stackelberg path supports Linear layers with one of "
-            f"{', '.join(ACTIVATIONS)}; {type(net).__name__} has {names} "
-            "(set stackelberg_backend=reference)"
+            f"the fast Stackelberg path models StackArena's Actor and Critic, not "
+            f"{type(net).__name__} (set stackelberg_backend=reference)"
         )
+    body = getattr(net, "net", None)
+    if isinstance(body, nn.Sequential):
+        check_modelled(body, net.activation, type(net).__name__)
+    elif not isinstance(body, StackedMLP):
+        raise UnsupportedNetworkError(f"{type(net).__name__} is no MLP")
 
 
 def reference_game_gradients(

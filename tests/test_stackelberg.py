@@ -322,6 +322,17 @@ def test_the_fast_path_refuses_networks_it_does_not_model() -> None:
     actors[0].net.insert(1, nn.LayerNorm(6))
     with pytest.raises(UnsupportedNetworkError, match="stackelberg_backend=reference"):
         check_fast_path(actors[0])
+    from stackarena.agents.networks import Actor, StackedMLP
+
+    with pytest.raises(UnsupportedNetworkError, match="LayerNorm"):
+        StackedMLP([actors[0].net], "tanh")  # stacking would drop it (it used to, silently)
+    elu = Actor(3, 2, (6, 5), 1.0, "elu")
+    check_fast_path(elu)  # α = 1: modelled
+    elu.net[1] = nn.ELU(alpha=2.0)
+    with pytest.raises(UnsupportedNetworkError, match=r"ELU\(alpha=2.0\)"):
+        check_fast_path(elu)
+    with pytest.raises(UnsupportedNetworkError, match="models StackArena's Actor"):
+        check_fast_path(nn.Sequential(nn.Linear(3, 2)))
     # a learner on the reference backend takes any network; its update equals the fast one
     spec = GameSpec(("a", "b"), (3, 4), (2, 3), (1.5, 0.7), 5)
     fast = MADDPG([default_config("CompetitiveCartpoles-v0", "st-maddpg", hidden=(8, 8))], spec)
