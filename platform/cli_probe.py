@@ -40,7 +40,7 @@ def probe(
     Rayleigh quotient of b, and every registered solver's x against the exact solves of
     its own system and of H + λI, on a few replay batches; a table and a figure.
 
-    Example: platform probe demo --run 4 --batches 2
+    Example: platform probe demo --run 1 --batches 2
     """
     from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
     from stackarena.agents.config import config_from_dict

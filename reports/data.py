@@ -222,7 +222,7 @@ def _merged_ratings(
         rename = {a: prefix + a for a in trained}
         games.append(p.rated.replace({"first": rename, "second": rename}))
         frame = p.rated_agents.assign(agent=p.rated_agents["agent"].replace(rename))
-        frame["setting"] = [None if x is None else prefix + x for x in frame["setting"]]
+        frame["setting"] = [None if pd.isna(x) else prefix + str(x) for x in frame["setting"]]
         agents.append(frame)
         pools.update({rename.get(a, a): pool for a, pool in p.pools.items()})
     if not games:
