@@ -146,9 +146,9 @@ def test_a_sweep_mirrors_its_stored_metrics_to_tensorboard(tmp_path: Path) -> No
     events.Reload()
     with sqlite3.connect(root / "arena.db") as c:
         stored = c.execute(
-            "select step, value from metrics where name='update/cg_residual' order by step"
+            "select step, value from metrics where name='update/residual_estimate' order by step"
         ).fetchall()
-    mirrored = [(e.step, e.value) for e in events.Scalars("update/cg_residual")]
+    mirrored = [(e.step, e.value) for e in events.Scalars("update/residual_estimate")]
     assert len(stored) == 3 and [s for s, _ in mirrored] == [s for s, _ in stored]
     assert [v for _, v in mirrored] == pytest.approx([v for _, v in stored], rel=1e-6)  # float32
 
