@@ -36,8 +36,14 @@ def markdown(title: str, table: pd.DataFrame) -> None:
         print("| " + " | ".join(cells) + " |")
 
 
+def largest(data: ReportData, kind: str):
+    """The sweep's tournament of `kind` with the most games (a grown sweep's latest)."""
+    found = [t for t in data.tournaments if t.kind == kind]
+    return max(found, key=lambda t: len(t.games)) if found else None
+
+
 def round_robin_rows(sweep: str, data: ReportData) -> None:
-    rr = next((t for t in data.tournaments if t.kind == "round-robin"), None)
+    rr = largest(data, "round-robin")
     if rr is None or rr.games.empty:
         print(f"| {sweep} | (no round-robin stored) | | | | | | | |")
         return
@@ -64,8 +70,7 @@ def against_baseline(data: ReportData) -> pd.DataFrame:
     (cross-setting games), beside the baseline's own player 0 against it (the round-
     robin's same-seed games): per game (U), per seed (U) and paired by seed (Wilcoxon)."""
     base = data.baseline
-    cross = next((t for t in data.tournaments if t.kind == "cross-setting"), None)
-    rr = next((t for t in data.tournaments if t.kind == "round-robin"), None)
+    cross, rr = largest(data, "cross-setting"), largest(data, "round-robin")
     if cross is None or rr is None:
         return pd.DataFrame()
     own = rr.games[(rr.games["p0_setting"] == base) & (rr.games["p0_seed"] == rr.games["p1_seed"])]
