@@ -15,17 +15,7 @@ from stackarena.agents.maddpg import MADDPG, GameSpec
 from stackarena.agents.networks import Actor
 from stackarena.agents.probe import dense_system, probe
 from stackarena.envs import make
-from stackarena.platform.cli import main
-
-
-def cli(capsys, *args: str) -> tuple[int, str, str]:
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as exit_:
-        code = int(exit_.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
+from tests.test_studies import cli
 
 
 def small_learner(leader: int = 0) -> MADDPG:

@@ -12,15 +12,13 @@ from stackarena.agents.solvers.base import Scalars, Solution, Solver, System
 from stackarena.agents.solvers.gauss_newton import psd_part
 from stackarena.agents.solvers.solve import solve
 from stackarena.agents.stackelberg import LeaderSolve, critic_game_gradients
-from tests.test_stackelberg import explicit_leader_gradient, one, tiny_game, vector
-
-
-@pytest.fixture(autouse=True)
-def double_precision():
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(previous)
+from tests.test_stackelberg import (  # noqa: F401 (double_precision: an autouse fixture)
+    double_precision,
+    explicit_leader_gradient,
+    one,
+    tiny_game,
+    vector,
+)
 
 
 def matrix_system(a: torch.Tensor, b: torch.Tensor, lam: float, iters: int, tol=1e-14):

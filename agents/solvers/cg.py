@@ -39,13 +39,15 @@ def conjugate_gradient(
     tol: float,
     shift: Vector | None = None,
     restart: Restart | None = None,
+    lam: float = 0.0,
 ) -> tuple[Solution, Vector]:
     """Solve (A_k + shift_k I) x_k = b_k per member from x = 0, A the operator's; returns
     out(x) with the stats, and the final shifts.
 
     A member stops after `iters` products, when ‖r‖ ≤ tol·‖b‖, or at pᵀAp ≤ 0 (unless
     `restart`); a stopped member's step size is 0 from then on, so its x and r stay as
-    they were. x = Σ αₖ pₖ, each pₖ a vector the operator was applied to, so out(x) =
+    they were. `lam` is the shift the operator already holds (reported in `lam_eff`
+    beside the extra shift). x = Σ αₖ pₖ, each pₖ a vector the operator was applied to, so out(x) =
     Σ αₖ out(pₖ) whatever linear map out is."""
     s = Scalars(b)
     shift = s.full(0.0) if shift is None else shift
@@ -98,7 +100,14 @@ def conjugate_gradient(
         truncated = (restarts > 0) & (since == 0)
     residual = s.where(b_norm > 0, s.sqrt(rs) / s.safe(b_norm), 0.0)
     found = stats(
-        s, products, first_bad, truncated, residual, min_curvature, shift, restarts=restarts
+        s,
+        products,
+        first_bad,
+        truncated,
+        residual,
+        min_curvature,
+        shift + lam,
+        restarts=restarts,
     )
     return Solution(x, found), shift
 
@@ -112,7 +121,10 @@ class ConjugateGradient(Solver):
 
     def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
         solution, _ = conjugate_gradient(
-            system.operator(self.curvature), system.b, system.iters, system.tol
+            system.operator(self.curvature),
+            system.b,
+            system.iters,
+            system.tol,
+            lam=system.lam,
         )
-        solution.stats["lam_eff"] += system.lam
         return solution

@@ -47,10 +47,10 @@ class Damped(Solver):
             system.tol,
             shift=start,
             restart=Restart(margin),
+            lam=system.lam,
         )
         met = solution.stats["nonpositive"] > 0
-        raised = torch.as_tensor(shift, dtype=torch.float64).to(mu.device)
+        raised = torch.as_tensor(shift, dtype=torch.float64).to(mu.device)  # μ, without λ
         decayed = torch.where(raised * DECAY < FLOOR * system.lam, 0.0, raised * DECAY)
         new_mu = torch.where(met.to(mu.device), raised, decayed)
-        solution.stats["lam_eff"] += system.lam  # the system solved: H + (λ + μ)I
         return Solution(solution.out, solution.stats, {"shift": new_mu.cpu()})

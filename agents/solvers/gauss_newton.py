@@ -12,8 +12,8 @@ from typing import ClassVar
 
 import torch
 
-from stackarena.agents.solvers.base import Solution, Solver, System, Tensor
-from stackarena.agents.solvers.cg import conjugate_gradient
+from stackarena.agents.solvers.base import Tensor
+from stackarena.agents.solvers.cg import ConjugateGradient
 
 
 def psd_part(curvature: Tensor) -> Tensor:
@@ -25,16 +25,11 @@ def psd_part(curvature: Tensor) -> Tensor:
     return (vectors * values.clamp(min=0.0).unsqueeze(-2)) @ vectors.transpose(-1, -2)
 
 
-class GaussNewton(Solver):
+class GaussNewton(ConjugateGradient):
+    """The paper's CG, on the Gauss–Newton curvature instead of the Hessian."""
+
     name: ClassVar[str] = "gauss-newton"
     curvature: ClassVar[str] = "gauss-newton"
     summary: ClassVar[str] = (
         "CG on the PSD Gauss–Newton part of the follower's curvature + λI (never truncates)"
     )
-
-    def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
-        solution, _ = conjugate_gradient(
-            system.operator(self.curvature), system.b, system.iters, system.tol
-        )
-        solution.stats["lam_eff"] += system.lam
-        return solution

@@ -242,25 +242,33 @@ def test_a_foreign_pickle_is_refused_without_running_it(tmp_path: Path) -> None:
     assert not marker.exists()
 
 
-def test_a_corrupt_state_file_fails_its_run_then_resumes_from_a_good_state(
-    reference: dict, tmp_path: Path
-) -> None:
-    killed = cli([*SWEEP, "--no-ray"], tmp_path, failpoint="sweep:committed@2")
+def _killed_after_two_checkpoints(root: Path) -> tuple[Path, int]:
+    """The sweep killed just after its second checkpoint commit: its last state file
+    and that checkpoint's step."""
+    killed = cli([*SWEEP, "--no-ray"], root, failpoint="sweep:committed@2")
     assert killed.returncode == -signal.SIGKILL
-    with sqlite3.connect(tmp_path / "arena.db") as c:
+    with sqlite3.connect(root / "arena.db") as c:
         key, step = c.execute(
             "select r.key, max(c.step) from runs r join checkpoints c on c.run_id = r.id"
         ).fetchone()
-    state = tmp_path / "runs" / "k" / key[:16] / f"state-{step:09d}.pt"
+    return root / "runs" / "k" / key[:16] / f"state-{step:09d}.pt", step
+
+
+def _resumes_to(reference: dict, root: Path) -> None:
+    """The rerun completes, and its tournament and store equal the uninterrupted ones."""
+    assert cli([*SWEEP, "--no-ray"], root).returncode == 0
+    assert cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], root).returncode == 0
+    assert stored(root) == reference
+
+
+def test_a_corrupt_state_file_fails_its_run_then_resumes_from_a_good_state(
+    reference: dict, tmp_path: Path
+) -> None:
+    state, _ = _killed_after_two_checkpoints(tmp_path)
     _corrupt(state, "flip", tmp_path / "marker")
     failed = cli([*SWEEP, "--no-ray"], tmp_path)
     assert failed.returncode == 1 and "does not match its sha256" in failed.stderr
-    assert cli([*SWEEP, "--no-ray"], tmp_path).returncode == 0
-    assert (
-        cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path).returncode
-        == 0
-    )
-    assert stored(tmp_path) == reference
+    _resumes_to(reference, tmp_path)
 
 
 def test_a_state_file_whose_hash_matches_but_will_not_load_is_dropped_too(
@@ -271,13 +279,7 @@ def test_a_state_file_whose_hash_matches_but_will_not_load_is_dropped_too(
     previous good state and ends with the uninterrupted numbers."""
     import hashlib
 
-    killed = cli([*SWEEP, "--no-ray"], tmp_path, failpoint="sweep:committed@2")
-    assert killed.returncode == -signal.SIGKILL
-    with sqlite3.connect(tmp_path / "arena.db") as c:
-        key, step = c.execute(
-            "select r.key, max(c.step) from runs r join checkpoints c on c.run_id = r.id"
-        ).fetchone()
-    state = tmp_path / "runs" / "k" / key[:16] / f"state-{step:09d}.pt"
+    state, step = _killed_after_two_checkpoints(tmp_path)
     _corrupt(state, "pickle", tmp_path / "marker")
     with sqlite3.connect(tmp_path / "arena.db") as c:
         c.execute(
@@ -288,12 +290,7 @@ def test_a_state_file_whose_hash_matches_but_will_not_load_is_dropped_too(
     reasons = [line for line in failed.stderr.splitlines() if "cannot be read" in line]
     assert failed.returncode == 1 and len(reasons) == 1, failed.stderr
     assert not (tmp_path / "marker").exists()  # the pickle never ran
-    assert cli([*SWEEP, "--no-ray"], tmp_path).returncode == 0
-    assert (
-        cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path).returncode
-        == 0
-    )
-    assert stored(tmp_path) == reference
+    _resumes_to(reference, tmp_path)
 
 
 def test_a_second_driver_is_refused_and_a_tournament_runs_beside_it(copy_trained) -> None:
