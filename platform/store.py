@@ -259,24 +259,29 @@ def open_store(url: str, create: bool = True) -> Engine:
         raise StoreError(f"cannot open the store {parsed.render_as_string()}: {error}") from None
     if backend == "sqlite":
         event.listen(engine, "connect", _sqlite_pragmas)
-    lock = Path(database + ".lock") if in_file else None
+    # A SQLite file is opened under an exclusive lock on `<db>.lock` beside it, from
+    # the first connection on: that connection turns the file to WAL, which SQLite does
+    # without waiting for a busy file, and the schema step must see what a concurrent
+    # opener made. PostgreSQL takes an advisory lock around the schema step instead.
+    guard = _file_lock(Path(database + ".lock")) if in_file else contextlib.nullcontext()
     try:
-        tables = set(inspect(engine).get_table_names())
-        if not create:
-            if "schema_info" not in tables:
-                engine.dispose()
-                raise NoStoreError(
-                    f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
-                )
-            _check_version(engine)
-            with Session(engine) as session:
-                version = session.scalar(select(SchemaInfo.version))
-            if version is not None and version < SCHEMA_VERSION:  # an earlier release's:
-                with _schema_lock(engine, backend, lock) as bind:  # its migrations only
-                    _create_or_upgrade(bind)
-            return engine
-        with _schema_lock(engine, backend, lock) as bind:
-            _create_or_upgrade(bind)
+        with guard:
+            tables = set(inspect(engine).get_table_names())
+            if not create:
+                if "schema_info" not in tables:
+                    engine.dispose()
+                    raise NoStoreError(
+                        f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
+                    )
+                _check_version(engine)
+                with Session(engine) as session:
+                    version = session.scalar(select(SchemaInfo.version))
+                if version is not None and version < SCHEMA_VERSION:  # an earlier release's:
+                    with _schema_lock(engine, backend) as bind:  # its migrations only
+                        _create_or_upgrade(bind)
+                return engine
+            with _schema_lock(engine, backend) as bind:
+                _create_or_upgrade(bind)
     except DatabaseError as error:  # not a database, locked, unreachable: one line
         engine.dispose()
         first = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
@@ -288,16 +293,10 @@ SCHEMA_LOCK = 0x57AC4A  # the PostgreSQL advisory lock that serializes schema ch
 
 
 @contextlib.contextmanager
-def _schema_lock(engine: Engine, backend: str, lock: Path | None = None) -> Iterator[Any]:
+def _schema_lock(engine: Engine, backend: str) -> Iterator[Any]:
     """One connection holding the right to create or upgrade the schema: drivers that
-    open a new store at the same moment take turns (PostgreSQL: an advisory lock; a
-    SQLite file: an exclusive lock on the file `lock` beside it, so that the second
-    finds the schema the first made)."""
-    if lock is not None:
-        with _file_lock(lock), engine.connect() as connection:
-            yield connection
-            connection.commit()
-        return
+    open a new PostgreSQL store at the same moment take turns on an advisory lock (a
+    SQLite file's openers already hold the file lock of `open_store`)."""
     with engine.connect() as connection:
         if backend == "postgresql":
             connection.exec_driver_sql(f"SELECT pg_advisory_lock({SCHEMA_LOCK})")
@@ -314,10 +313,17 @@ def _schema_lock(engine: Engine, backend: str, lock: Path | None = None) -> Iter
 
 @contextlib.contextmanager
 def _file_lock(path: Path) -> Iterator[None]:
-    """An exclusive advisory lock on `path` (made if missing), held for the block."""
+    """An exclusive advisory lock on `path` (made if missing), held for the block. Where
+    the lock file cannot be made (a reader of a store in a read-only folder), the block
+    runs unlocked: nothing there can create a schema."""
     import fcntl
 
-    with open(path, "a+b") as handle:
+    try:
+        handle = open(path, "a+b")  # noqa: SIM115 (a failed open means: no lock)
+    except OSError:
+        yield
+        return
+    with handle:
         fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
         try:
             yield
