@@ -319,8 +319,10 @@ def _file_lock(path: Path) -> Iterator[None]:
     import fcntl
 
     try:
-        handle = open(path, "a+b")  # noqa: SIM115 (a failed open means: no lock)
+        handle = open(path, "a+b")  # noqa: SIM115 (closed below; a failed open: no lock)
     except OSError:
+        handle = None
+    if handle is None:
         yield
         return
     with handle:
