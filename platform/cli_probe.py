@@ -10,7 +10,7 @@ import typer
 
 from stackarena.platform.cli_sweep import DbOption, RootOption
 from stackarena.platform.errors import GridError
-from stackarena.platform.store import StoreError
+from stackarena.platform.store import StoreError, confined
 
 
 def register(app: typer.Typer) -> None:
@@ -63,10 +63,7 @@ def probe(
         config = config_from_dict(target["config"])
         if not hasattr(config, "cg_iters"):
             raise GridError(f"run {run} is {config.algo}: the probe takes MADDPG-family runs")
-        actors = Path(target["actors"])
-        state_path = (root / actors).parent / f"state-{target['step']:09d}.pt"
-        if actors.is_absolute() or ".." in actors.parts:
-            raise GridError(f"run {run}'s stored path {actors} leaves the root")
+        state_path = confined(root, target["actors"]).parent / f"state-{target['step']:09d}.pt"
         if not state_path.is_file():
             raise GridError(f"run {run}'s state at step {target['step']} is not kept on disk")
         saved = load_checkpoint(state_path, target["state_sha256"])
@@ -100,7 +97,7 @@ def probe(
             typer.echo(f"{r.batch:5d} {r.solver:13s} {r.lam_eff:8.4g} {r.iterations:5.0f} "
                        f"{truncated:>5} {r.residual_own:9.3g} {r.residual_true:9.3g} "
                        f"{r.cosine_own:8.3f} {r.cosine_true:8.3f}")  # fmt: skip
-    folder = out or root / "reports"
+    folder = out or confined(root, "reports")
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"probe-{sweep}-run{run}-step{target['step']}.png"
     probe_figure(spectra, rows, f"Probe of {where}").savefig(path, dpi=110)

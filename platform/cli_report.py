@@ -8,8 +8,8 @@ from typing import Annotated
 import typer
 
 from stackarena.platform.cli_sweep import DbOption, RootOption
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import StoreError
+from stackarena.platform.errors import ArtifactError, GridError
+from stackarena.platform.store import StoreError, confined
 
 
 def register(app: typer.Typer) -> None:
@@ -76,7 +76,7 @@ def report(
             paths = make_study_report(
                 _existing_store(root, db),
                 sweeps,
-                out or root / "reports",
+                out or confined(root, "reports"),
                 formats,
                 unit,
                 title or "StackArena report",
@@ -86,14 +86,14 @@ def report(
             paths = make_report(
                 _existing_store(root, db),
                 sweeps,
-                out or root / "reports",
+                out or confined(root, "reports"),
                 formats,
                 tournament,
                 unit,
                 title,
                 name,
             )
-    except (GridError, StoreError) as error:
+    except (GridError, StoreError, ArtifactError) as error:
         raise UsageError(str(error)) from None
     for path in paths:
         typer.echo(f"report: {path.resolve()}")

@@ -27,7 +27,14 @@ from stackarena.platform.grid import (
 )
 from stackarena.platform.progress import Progress
 from stackarena.platform.ray_session import RayStartError
-from stackarena.platform.store import StoreError, can_create_in, check_url, default_url
+from stackarena.platform.store import (
+    ROOT_LAYOUT,
+    StoreError,
+    can_create_in,
+    check_url,
+    confined,
+    default_url,
+)
 
 RootOption = Annotated[
     Path, typer.Option("--root", help="Run root: checkpoints and the SQLite store.")
@@ -107,11 +114,14 @@ def check_device(device: str, address: str | None = None) -> None:
 
 
 def check_root(root: Path) -> None:
-    """Refuse a root that exists as a file or cannot be created or written."""
+    """Refuse a root that exists as a file, cannot be created or written, or whose
+    layout (the store, runs, tournaments, reports, tensorboard) leads out of it."""
     if root.exists() and not root.is_dir():
         raise GridError(f"--root {root} is not a directory")
     if not can_create_in(root):
         raise GridError(f"--root {root} is not writable")
+    for name in ROOT_LAYOUT:
+        confined(root, name)
 
 
 def _existing_store(root: Path, db: str | None) -> str:

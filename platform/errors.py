@@ -1,7 +1,11 @@
 """The errors every layer may raise: the bottom of StackArena's layers.
 
-`GridError` is bad input, told to the user in one line (the CLI exits 2); it names the
-option or field at fault in its message.
+Each is told to the user in one line (the CLI exits 2), by kind:
+
+- `GridError`: bad input, naming the option or field at fault;
+- `StoreError` (and `NoStoreError`): the store cannot be opened or used;
+- `ArtifactError`: a file the store names is missing, damaged, or outside the root;
+- `NoSpaceError`: the disk filled up (the CLI exits 1: free space and rerun).
 """
 
 from __future__ import annotations
@@ -9,6 +13,19 @@ from __future__ import annotations
 
 class GridError(ValueError):
     """Bad input (one line for the user, naming the option or field)."""
+
+
+class StoreError(Exception):
+    """The store cannot be opened or used (one line for the user)."""
+
+
+class NoStoreError(StoreError):
+    """The database holds no StackArena store (yet): a reader's refusal, a writer's start."""
+
+
+class ArtifactError(ValueError):
+    """A file the store names (a trajectory, a checkpoint) is missing, damaged, or lies
+    outside the root (one line for the user, naming the file)."""
 
 
 class NoSpaceError(OSError):

@@ -30,6 +30,7 @@ from stackarena.platform.sweep import (
     execute_run,
     register_sweep,
     run_dir_of,
+    run_folder,
 )
 
 BEST_RESPONSE = {"lr": 8e-4, "batch_size": 100, "warmup_steps": 10_000}
@@ -74,7 +75,7 @@ def stage_specs(request: PretrainRequest) -> list[RunSpec]:
         player = stage % 2
         init = ""
         if previous is not None:
-            folder = run_dir_of(Path("."), request.name, previous.key)
+            folder = run_folder(request.name, previous.key)
             init = str(folder / f"actors-{request.steps:09d}.pt")
         values = {
             **BEST_RESPONSE,

@@ -33,6 +33,8 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
+from stackarena.platform.errors import ArtifactError, NoStoreError, StoreError
+
 # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
 # 3: + checkpoints.state_sha256, leases; 4: + games.p0_checkpoint_id, p1_checkpoint_id
 SCHEMA_VERSION = 4
@@ -169,16 +171,26 @@ class Lease(Base):
     heartbeat: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
 
 
-class StoreError(Exception):
-    """The store cannot be opened or used (one line for the user)."""
-
-
-class NoStoreError(StoreError):
-    """The database holds no StackArena store (yet): a reader's refusal, a writer's start."""
-
-
 def default_url(root: Path) -> str:
-    return f"sqlite:///{(root / 'arena.db').resolve()}"
+    """The root's own SQLite store, `ROOT/arena.db` (refused if a symlink leads it out)."""
+    return f"sqlite:///{confined(root, 'arena.db').resolve()}"
+
+
+ROOT_LAYOUT = ("arena.db", "runs", "tournaments", "reports", "tensorboard")  # under a root
+
+
+def confined(root: Path, stored: str | Path) -> Path:
+    """The path `stored` (read from the store or named by the layout) under `root`,
+    refused unless it stays there: no absolute path, no `..`, and no symlink inside the
+    root that leads out of it (one line, `ArtifactError`)."""
+    relative = Path(stored)
+    if relative.is_absolute() or ".." in relative.parts:
+        raise ArtifactError(f"the stored path {str(stored)!r} leaves the root {root}")
+    path = root / relative
+    home = root.resolve()
+    if not path.resolve().is_relative_to(home):
+        raise ArtifactError(f"{path} leads outside the root {root} (a symlink)")
+    return path
 
 
 def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:

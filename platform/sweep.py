@@ -27,7 +27,15 @@ from stackarena.platform.grid import Grid, GridError, RunSpec, merge_grids, runs
 from stackarena.platform.lease import lease
 from stackarena.platform.progress import Progress
 from stackarena.platform.ray_session import Placement, ray_session
-from stackarena.platform.store import Checkpoint, Metric, Run, Sweep, open_store, utcnow
+from stackarena.platform.store import (
+    Checkpoint,
+    Metric,
+    Run,
+    Sweep,
+    confined,
+    open_store,
+    utcnow,
+)
 
 
 @dataclass(frozen=True)
@@ -56,8 +64,14 @@ class SweepOutcome:
 
 
 # Worker side ------------------------------------------------------------------------
+def run_folder(sweep: str, run_key: str) -> Path:
+    """Where a run keeps its files, relative to the root."""
+    return Path("runs") / sweep / run_key[:16]
+
+
 def run_dir_of(root: Path, sweep: str, run_key: str) -> Path:
-    return root / "runs" / sweep / run_key[:16]
+    """A run's folder under `root` (refused if a symlink leads it out of the root)."""
+    return confined(root, run_folder(sweep, run_key))
 
 
 Report = Callable[[str, dict[str, Any]], "int | None"]
@@ -322,7 +336,7 @@ class Driver:
         from stackarena.agents.train import KEEP_STATES, state_files
 
         assert self.root is not None, "a driver that receives files needs a root"
-        actors = self.root / record["path"]
+        actors = confined(self.root, record["path"])
         state = actors.with_name(f"state-{record['step']:09d}.pt")
         for path, data, sha in (
             (actors, record.pop("actors_bytes"), record["sha256"]),
@@ -399,7 +413,7 @@ class Driver:
         """A started run's job moved back to its checkpoint at `step` (None: the start),
         dropping the checkpoints and metrics it stored after; None where that state file
         is gone."""
-        run_dir = root / job["run_dir"]
+        run_dir = confined(root, job["run_dir"])
         if step is not None and not (run_dir / f"state-{step:09d}.pt").is_file():
             return None
         cutoff = -1 if step is None else step
@@ -443,7 +457,7 @@ def attach_files(job: dict[str, Any], root: Path, run_dir: Path) -> None:
         else None
     )
     init = job["config"].get("init")
-    job["init_bytes"] = (root / init).read_bytes() if init else None
+    job["init_bytes"] = confined(root, init).read_bytes() if init else None
 
 
 class CorruptStateError(RuntimeError):
@@ -506,7 +520,7 @@ def _drive_sweep(
         steps_per_run=request.grid.steps,
         keys=[key for _, key in todo],
     )
-    mirror = TensorBoardMirror(request.root / "tensorboard" / request.name)
+    mirror = TensorBoardMirror(confined(request.root, Path("tensorboard") / request.name))
     driver = Driver(engine, sweep_id, progress, mirror, request.root)
     start = time.perf_counter()
 

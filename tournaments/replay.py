@@ -8,6 +8,8 @@ and draws each step with MuJoCo's renderer.
 from __future__ import annotations
 
 import hashlib
+import io
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,11 +17,12 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import Game, open_store
+from stackarena.platform.errors import ArtifactError, GridError
+from stackarena.platform.store import Game, confined, open_store
 
 PICTURES = (".png", ".pdf", ".svg")
 VIDEOS = (".mp4", ".gif")
+TRAJECTORY_KEYS = ("state", "act0", "act1", "reward")  # what a replay reads (play writes obs too)
 
 
 @dataclass(frozen=True)
@@ -43,7 +46,7 @@ def load_game(url: str, root: Path, game_id: int) -> StoredGame:
             raise GridError(f"no game {game_id} in the store (see `platform games TOURNAMENT`)")
         if game.trajectory is None:
             raise GridError(f"game {game_id} has no stored trajectory (see --trajectories)")
-        path, sha, env_id = root / game.trajectory, game.sha256, game.env_id
+        path, sha, env_id = confined(root, game.trajectory), game.sha256, game.env_id
         takes = set(arguments(env_id))
         options = {
             **game.tournament.sweep.grid.get("env_options", {}),
@@ -56,13 +59,55 @@ def load_game(url: str, root: Path, game_id: int) -> StoredGame:
         seed = game.seed
     engine.dispose()
     if not path.is_file():
-        raise GridError(f"trajectory {path} is missing")
+        raise ArtifactError(f"trajectory {path} is missing")
     data = path.read_bytes()
     if hashlib.sha256(data).hexdigest() != sha:
-        raise GridError(f"trajectory {path} does not match its sha256")
-    with np.load(path, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files}
+        raise ArtifactError(f"trajectory {path} does not match its sha256")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except (ValueError, OSError, zipfile.BadZipFile) as error:  # object arrays: not executed
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else "unreadable"
+        raise ArtifactError(f"trajectory {path} is no trajectory file: {reason}") from None
+    check_trajectory(arrays, env_id, options, path)
     return StoredGame(game_id, env_id, options, seed, title, arrays)
+
+
+def check_trajectory(
+    arrays: dict[str, np.ndarray], env_id: str, options: dict[str, Any], path: Path
+) -> None:
+    """Refuse, in one line, a trajectory that is not one game of `env_id` as `play`
+    writes it: its keys, float dtypes, shapes (T steps of the game's state, actions and
+    player 0's rewards) and finite values."""
+    from stackarena.envs import make
+
+    missing = [k for k in TRAJECTORY_KEYS if k not in arrays]
+    if missing:
+        raise ArtifactError(f"trajectory {path} lacks {', '.join(missing)}")
+    env = make(env_id, **options)
+    try:
+        a0, a1 = env.possible_agents
+        env.reset(seed=0)
+        widths = {
+            "state": env.state().shape,
+            "act0": env.action_space(a0).shape,
+            "act1": env.action_space(a1).shape,
+            "reward": (),
+        }
+    finally:
+        env.close()
+    steps = len(arrays["reward"]) if arrays["reward"].ndim == 1 else -1
+    for key, width in widths.items():
+        array = arrays[key]
+        if array.dtype.kind != "f":
+            raise ArtifactError(f"trajectory {path}: {key} holds {array.dtype}, not floats")
+        if steps < 1 or array.shape != (steps, *width):
+            raise ArtifactError(
+                f"trajectory {path}: {key} has shape {array.shape}, "
+                f"expected {(max(steps, 1), *width)} for {env_id}"
+            )
+        if not np.isfinite(array).all():
+            raise ArtifactError(f"trajectory {path}: {key} holds values that are not finite")
 
 
 def replay(url: str, root: Path, game_id: int, out: Path, fps: float | None = None) -> Path:

@@ -22,10 +22,18 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
-from stackarena.platform.errors import GridError
+from stackarena.platform.errors import ArtifactError, GridError
 from stackarena.platform.lease import lease
 from stackarena.platform.ray_session import Placement, ray_session
-from stackarena.platform.store import Checkpoint, Game, Run, Sweep, Tournament, open_store
+from stackarena.platform.store import (
+    Checkpoint,
+    Game,
+    Run,
+    Sweep,
+    Tournament,
+    confined,
+    open_store,
+)
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.kinds import Params, kind
 from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
@@ -249,11 +257,14 @@ def read_files(
     good, bad = {}, {}
     for label, (path, sha) in files.items():
         try:
-            data = (root / path).read_bytes()
-            load_checkpoint(root / path, sha, data)
+            file = confined(root, path)
+            data = file.read_bytes()
+            load_checkpoint(file, sha, data)
             good[label] = data
         except FileNotFoundError:
             bad[label] = f"{path}: missing"
+        except ArtifactError as error:  # a path that leaves the root
+            bad[label] = str(error)
         except CorruptCheckpointError as error:
             reason = "does not match its sha256" if "sha256" in str(error) else "unreadable"
             bad[label] = f"{path}: {reason}"
@@ -348,7 +359,7 @@ def _drive_tournament(
                 if row["trajectory"]:  # the driver writes every file under the root
                     if hashlib.sha256(data).hexdigest() != row["sha256"]:
                         raise GridError(f"trajectory {row['trajectory']} arrived damaged")
-                    write_atomic(request.root / row["trajectory"], data)
+                    write_atomic(confined(request.root, row["trajectory"]), data)
                     size = len(data)
                 ids = {
                     f"{side}_checkpoint_id": int(label.split(":", 1)[1])
