@@ -26,7 +26,7 @@ from stackarena.platform.grid import (
     runs,
 )
 from stackarena.platform.progress import Progress
-from stackarena.platform.ray_session import RayStartError
+from stackarena.platform.ray_session import RayStartError, reap_stale_sessions
 from stackarena.platform.store import (
     ROOT_LAYOUT,
     StoreError,
@@ -132,7 +132,10 @@ def _existing_store(root: Path, db: str | None) -> str:
 
 
 def resolve_store(root: Path, db: str | None) -> str:
-    """The store's URL, once the root can be written and the database reached."""
+    """The store's URL, once the root can be written and the database reached. Every
+    command that opens a store first ends the local Ray processes of drivers that were
+    killed (a rerun with nothing left to train never starts Ray, so would never reap)."""
+    reap_stale_sessions()
     check_root(root)
     url = db or default_url(root)
     check_url(url, must_exist=db is not None)

@@ -9,6 +9,7 @@ import os
 import signal
 import socket
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -208,10 +209,11 @@ def _descendants(root: int) -> list[int]:
     return found
 
 
-def reap_stale_sessions() -> int:
+def reap_stale_sessions(wait: float = 5.0) -> int:
     """End the processes of local clusters whose driver died (a SIGKILL leaves Ray's
-    agents running for minutes); return how many were ended."""
-    ended = 0
+    agents running for minutes), waiting up to `wait` seconds for them to be gone;
+    return how many were ended."""
+    ended: list[tuple[int, int]] = []
     for path in SESSIONS.glob("*.json") if SESSIONS.is_dir() else []:
         try:
             info = json.loads(path.read_text())
@@ -225,6 +227,17 @@ def reap_stale_sessions() -> int:
             with contextlib.suppress(OSError, ValueError, IndexError):
                 if _start_time(pid) == started:  # the same process, not a reused pid
                     os.kill(pid, signal.SIGKILL)
-                    ended += 1
+                    ended.append((pid, started))
         path.unlink(missing_ok=True)
-    return ended
+    deadline = time.monotonic() + wait
+    while any(_alive(pid, started) for pid, started in ended) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return len(ended)
+
+
+def _alive(pid: int, started: int) -> bool:
+    """Whether process `pid`, started at `started`, still runs (a zombie does not)."""
+    try:
+        return _start_time(pid) == started and _stat(pid)[0] != "Z"
+    except (OSError, ValueError, IndexError):
+        return False

@@ -140,16 +140,9 @@ def _content(run_dir: Path) -> str | None:
 
 
 def _still_running(processes: list[list[int]]) -> list[int]:
-    from stackarena.platform.ray_session import _start_time, _stat
+    from stackarena.platform.ray_session import _alive
 
-    alive = []
-    for pid, started in processes:
-        try:
-            if _start_time(pid) == started and _stat(pid)[0] != "Z":  # not a zombie
-                alive.append(pid)
-        except (OSError, ValueError, IndexError):
-            continue
-    return alive
+    return [pid for pid, started in processes if _alive(pid, started)]
 
 
 @pytest.mark.slow
@@ -170,17 +163,27 @@ def test_a_killed_ray_worker_fails_its_run_and_the_rerun_completes_it(
 
 
 @pytest.mark.slow
-def test_a_killed_ray_driver_leaves_no_cluster_behind(reference: dict, tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "point, later",
+    [
+        ("sweep:committed@1", SWEEP),  # the rerun trains what is left
+        ("sweep:committed@1", ["runs", "k"]),  # any later command of the root, Ray or not
+    ],
+)
+def test_a_killed_ray_driver_leaves_no_cluster_behind(
+    reference: dict, tmp_path: Path, point: str, later: list[str]
+) -> None:
     from stackarena.platform.ray_session import SESSIONS
 
     before = set(SESSIONS.glob("*.json")) if SESSIONS.is_dir() else set()
-    killed = cli(SWEEP, tmp_path, failpoint="sweep:committed@1")
+    killed = cli(SWEEP, tmp_path, failpoint=point)
     assert killed.returncode == -signal.SIGKILL
     (record,) = set(SESSIONS.glob("*.json")) - before
     processes = json.loads(record.read_text())["processes"]
     assert _still_running(processes)  # Ray's agents outlive their driver…
+    assert cli(later, tmp_path).returncode == 0
+    assert _still_running(processes) == [] and not record.exists()  # …until a later command
     assert cli(SWEEP, tmp_path).returncode == 0
-    assert _still_running(processes) == [] and not record.exists()  # …until the rerun
     assert (
         cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path).returncode
         == 0
