@@ -228,7 +228,8 @@ def sweep(
             help="Runs of one setting trained together in one task, as one population "
             "(stacked networks, batched updates; each run keeps its own files and rows). "
             "Default: where a population is faster (a GPU; on a CPU, hidden ≤ 128 and batch "
-            "≤ 256), enough to keep every worker busy, at most 8; else 1."
+            "≤ 256), enough to keep every worker busy, at most 8; else 1. A run keeps the "
+            "pack it was first planned in when a sweep resumes (the same numbers)."
         ),
     ] = None,
 ) -> None:

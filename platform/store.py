@@ -36,8 +36,9 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, rela
 from stackarena.platform.errors import ArtifactError, NoStoreError, StoreError
 
 # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
-# 3: + checkpoints.state_sha256, leases; 4: + games.p0_checkpoint_id, p1_checkpoint_id
-SCHEMA_VERSION = 4
+# 3: + checkpoints.state_sha256, leases; 4: + games.p0_checkpoint_id, p1_checkpoint_id;
+# 5: + runs.pack
+SCHEMA_VERSION = 5
 
 
 def utcnow() -> dt.datetime:
@@ -84,6 +85,8 @@ class Run(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    # the id of the first run of the pack it trains in, fixed at its first plan
+    pack: Mapped[int | None] = mapped_column(Integer, nullable=True)
     started: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     finished: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     sweep: Mapped[Sweep] = relationship(back_populates="runs")
@@ -357,7 +360,7 @@ def _check_version(bind: Any) -> None:
 
 
 # The Alembic revision of each schema version (platform/migrations/versions).
-REVISIONS = {2: "v2", 3: "v3", 4: "v4"}
+REVISIONS = {2: "v2", 3: "v3", 4: "v4", 5: "v5"}
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 
 

@@ -595,21 +595,35 @@ def plan_packs(engine: Engine, ids: list[int], pack: int | None, workers: int) -
     """The runs to train, in packs of up to `pack` runs of one setting (a population
     each). None packs automatically where a population is faster than its members one
     after another (`packs_well`): as many runs as keep every worker busy, at most
-    AUTO_PACK; elsewhere one run a pack."""
+    AUTO_PACK; elsewhere one run a pack.
+
+    A run keeps the pack of its first plan (stored in `runs.pack`): a population's
+    arithmetic depends on its members, so a resumed run trains beside the members it
+    started with, whatever `pack` and `workers` the rerun is given, and ends with the
+    numbers of an uninterrupted sweep."""
     from stackarena.agents.config import population_key
 
-    with Session(engine) as session:
-        configs = {r.id: r.config for r in session.scalars(select(Run).where(Run.id.in_(ids)))}
-    auto = min(AUTO_PACK, max(1, -(-len(ids) // workers)))
-    groups: dict[str, list[int]] = {}
-    for run_id in ids:
-        group = json.dumps(population_key(configs[run_id]), sort_keys=True)
-        groups.setdefault(group, []).append(run_id)
-    out = []
-    for members in groups.values():
-        size = pack if pack is not None else (auto if packs_well(configs[members[0]]) else 1)
-        out += [members[i : i + size] for i in range(0, len(members), size)]
-    return out
+    with Session(engine) as session, session.begin():
+        runs = {r.id: r for r in session.scalars(select(Run).where(Run.id.in_(ids)))}
+        kept: dict[int, list[int]] = {}
+        for run_id in sorted(ids):
+            if runs[run_id].pack is not None:
+                kept.setdefault(runs[run_id].pack, []).append(run_id)
+        new = [run_id for run_id in ids if runs[run_id].pack is None]
+        auto = min(AUTO_PACK, max(1, -(-len(new) // workers)))
+        groups: dict[str, list[int]] = {}
+        for run_id in new:
+            group = json.dumps(population_key(runs[run_id].config), sort_keys=True)
+            groups.setdefault(group, []).append(run_id)
+        planned = []
+        for members in groups.values():
+            config = runs[members[0]].config
+            size = pack if pack is not None else (auto if packs_well(config) else 1)
+            planned += [members[i : i + size] for i in range(0, len(members), size)]
+        for members in planned:
+            for run_id in members:
+                runs[run_id].pack = members[0]
+    return [*kept.values(), *planned]
 
 
 AUTO_PACK = 8

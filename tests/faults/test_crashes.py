@@ -386,6 +386,25 @@ def test_a_killed_packed_sweep_resumes_to_the_uninterrupted_numbers(
     assert stored(tmp_path) == packed_reference
 
 
+@pytest.mark.parametrize("point", ["train:metrics@7", "sweep:committed@3"])
+def test_a_resumed_sweep_keeps_its_packs_whatever_the_workers(
+    point: str, packed_reference: dict, tmp_path: Path
+) -> None:
+    """The automatic pack follows the workers (1 worker: the 2 seeds of a setting in one
+    pack, as PACKED; 4 workers: one run a pack). A sweep killed under 1 worker and
+    resumed under 4 trains on in the packs of its first plan, to the same numbers."""
+    automatic = PACKED[: PACKED.index("--pack")]
+    killed = cli([*automatic, "--workers", "1", "--no-ray"], tmp_path, failpoint=point)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    assert cli([*automatic, "--workers", "4", "--no-ray"], tmp_path).returncode == 0
+    done = cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert stored(tmp_path) == packed_reference
+    with sqlite3.connect(tmp_path / "arena.db") as c:
+        packs = c.execute("select pack, count(*) from runs group by pack").fetchall()
+    assert [n for _, n in packs] == [2, 2]
+
+
 def test_a_diverged_member_of_a_pack_fails_alone(tmp_path: Path) -> None:
     done = cli([*PACKED, "--no-ray"], tmp_path, failpoint="train:nan@30")
     assert done.returncode == 1
