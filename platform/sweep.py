@@ -607,8 +607,8 @@ def plan_packs(engine: Engine, ids: list[int], pack: int | None, workers: int) -
         runs = {r.id: r for r in session.scalars(select(Run).where(Run.id.in_(ids)))}
         kept: dict[int, list[int]] = {}
         for run_id in sorted(ids):
-            if runs[run_id].pack is not None:
-                kept.setdefault(runs[run_id].pack, []).append(run_id)
+            if (first := runs[run_id].pack) is not None:
+                kept.setdefault(first, []).append(run_id)
         new = [run_id for run_id in ids if runs[run_id].pack is None]
         auto = min(AUTO_PACK, max(1, -(-len(new) // workers)))
         groups: dict[str, list[int]] = {}
