@@ -77,7 +77,7 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
                         f"score_last{SCORE_EPISODES}": (
                             sum(scores) / len(scores) if scores else None
                         ),
-                        "error": _reason(run.error),
+                        "error": reason_of(run.error),
                         "actors": final if run.status == "done" else None,
                         "last_metrics": latest.get(run.id, {}),
                     }
@@ -86,7 +86,7 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
     return rows
 
 
-def _reason(error: str | None) -> str | None:
+def reason_of(error: str | None) -> str | None:
     """The last line of a stored traceback: the exception and its message."""
     if not error:
         return None

@@ -22,6 +22,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from stackarena.agents.solvers import DIAGNOSTICS
+from stackarena.platform.queries import reason_of
 from stackarena.platform.store import open_store
 from stackarena.reports import figures
 from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, load_many, with_agents
@@ -50,6 +51,12 @@ PACKAGES = [
     "scipy",
     "matplotlib",
 ]
+
+
+def _involving(games: pd.DataFrame, setting: str, seed_index: int) -> pd.Series:
+    """Which games one trained agent (a setting's seed) played, on either side."""
+    p0 = (games["p0_setting"] == setting) & (games["p0_seed"] == seed_index)
+    return p0 | ((games["p1_setting"] == setting) & (games["p1_seed"] == seed_index))
 
 
 def _kinds(rated: bool) -> str:
@@ -427,9 +434,17 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
         runs.notes.append("No metrics stored yet.")
     failed = data.runs[data.runs["status"] == "failed"]
     for r in failed.itertuples():
+        played = sum(
+            int(_involving(t.games, r.setting, r.seed_index).sum()) for t in data.tournaments
+        )
+        where = (
+            f" {played} games of its agents, played before it failed, are in the comparisons."
+            if played
+            else " It has no final agents, so it plays in no comparison."
+        )
         runs.notes.append(
-            f"Run {r.id} ({r.setting}, seed {r.seed_index}) failed: {r.error or 'no reason kept'}."
-            " It has no final agents, so its games are not in any comparison."
+            f"Run {r.id} ({r.setting}, seed {r.seed_index}) failed: "
+            f"{reason_of(r.error) or 'no reason kept'}.{where}"
         )
     health, critic_warnings, critic_notes = critic_health(
         data.metrics, data.runs, data.sweep["env_id"]

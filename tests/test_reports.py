@@ -189,6 +189,25 @@ def test_report_cli_writes_html_and_pdf(reported: Path, tmp_path: Path) -> None:
     assert not (tmp_path / "no").exists()
 
 
+def test_a_failed_run_is_named_with_its_reason(
+    trained: Path, reported: Path, tmp_path: Path
+) -> None:
+    """A run that failed (here: a diverged one, its traceback stored) is named in the
+    report with the last line of its traceback, and said to be in no comparison."""
+    error = "Traceback (most recent call last):\n  File x\nDivergedError: diverged at env step 120"
+    for name, games in (("unplayed", False), ("played", True)):
+        root = Path(shutil.copytree(trained if not games else reported, tmp_path / name))
+        with sqlite3.connect(root / "arena.db") as c:
+            c.execute("update runs set status = 'failed', error = ? where id = 2", (error,))
+        _, sections = sections_of(root)
+        notes = [n for s in sections for n in s.notes if n.startswith("Run 2 ")]
+        assert len(notes) == 1 and "DivergedError: diverged at env step 120" in notes[0], notes
+        assert "Traceback" not in notes[0]
+        # its setting's round-robin: 2 × 2 seed pairs × 5 games, 3 of the pairs its own
+        said = "15 games of its agents, played before it failed" if games else "no comparison"
+        assert said in notes[0], notes[0]
+
+
 @pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
 )
