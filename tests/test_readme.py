@@ -50,6 +50,20 @@ def readme_lines() -> list[str]:
     return lines
 
 
+def readme_python() -> list[str]:
+    """The README's python blocks."""
+    blocks, current = [], None
+    for line in README.read_text().splitlines():
+        if line.strip() == "```python":
+            current = []
+        elif line.startswith("```") and current is not None:
+            blocks.append("\n".join(current))
+            current = None
+        elif current is not None:
+            current.append(line)
+    return blocks
+
+
 def help_examples() -> list[str]:
     """Each command's `Example: platform ...` lines, from its help text."""
     from stackarena.platform.cli import _register, app
@@ -138,6 +152,13 @@ def test_every_documented_command_line_runs(tmp_path: Path) -> None:
             ok = done.returncode == 0
         if not ok:
             failures.append(f"{line}\n  → exit {done.returncode}: {done.stderr.strip()[-800:]}")
+    # The python blocks, from the folder that holds the root `arena` of the lines above.
+    assert readme_python()
+    for block in readme_python():
+        done = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True,
+                              cwd=tmp_path, timeout=600)  # fmt: skip
+        if done.returncode != 0 or ("evaluate(" in block and "over 10 games" not in done.stdout):
+            failures.append(f"{block}\n  → exit {done.returncode}: {done.stderr.strip()[-800:]}")
     (tmp_path / "failures.txt").write_text("\n".join(failures))
     assert not failures, "\n".join(failures)
     assert (tmp_path / "game.mp4").stat().st_size > 1000

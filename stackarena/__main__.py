@@ -1,0 +1,5 @@
+"""`python -m stackarena …` is the `platform` command."""
+
+from stackarena.platform.cli import main
+
+main()
