@@ -32,6 +32,15 @@ def tiny_runs(**changes: object) -> dict[str, object]:
     return base | changes
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests that start or join Ray run one after another on one worker under
+    `pytest -n` (`--dist loadgroup`): a `ray start` head of one test is what a local
+    `ray.init()` of another would join, and each kills its own cluster's processes."""
+    for item in items:
+        if item.get_closest_marker("ray") is not None:
+            item.add_marker(pytest.mark.xdist_group("ray"))
+
+
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory) -> Path:
     """A finished sweep: MADDPG and ST-MADDPG (leader 0), 2 seeds each, tiny runs."""

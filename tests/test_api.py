@@ -28,7 +28,8 @@ def test_a_stored_agent_loads_by_index_or_name_and_plays(trained: Path) -> None:
     by_index = stackarena.load_policy(trained, "tiny", "maddpg", seed=1, role=1)
     env = make("cartpoles")
     by_name = stackarena.load_policy(trained, "tiny", "maddpg", seed=1, role=env.possible_agents[1])
-    obs = np.random.default_rng(0).normal(size=(5, env.observation_space(env.possible_agents[1]).shape[0]))
+    width = env.observation_space(env.possible_agents[1]).shape[0]
+    obs = np.random.default_rng(0).normal(size=(5, width))
     assert np.array_equal(by_index.act(obs), by_name.act(obs))
     first = stackarena.load_policy(trained, "tiny", "maddpg", seed=1, role=1, step=300)
     assert np.array_equal(first.act(obs), by_index.act(obs))  # 300 steps: the final one

@@ -25,6 +25,8 @@ from pathlib import Path
 import pytest
 from conftest import TINY_SET, TINY_SWEEP, end_processes_of
 
+pytestmark = pytest.mark.ray  # every test here starts a `ray start` head
+
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
 RAY = str(Path(sys.executable).with_name("ray"))
 TINY, SWEEP = TINY_SET, TINY_SWEEP

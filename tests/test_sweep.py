@@ -55,6 +55,7 @@ def cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess
     )
 
 
+@pytest.mark.ray
 def test_tiny_sweep_through_the_cli_on_ray(tmp_path: Path) -> None:
     root = tmp_path / "arena"
     args = [
@@ -118,6 +119,7 @@ def stored_checkpoints(db: Path) -> int:
         return 0
 
 
+@pytest.mark.ray
 def test_sigkill_mid_run_then_rerun_finishes_without_lost_or_repeated_work(tmp_path: Path) -> None:
     root = tmp_path / "arena"
     args = [
@@ -301,6 +303,7 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
     engine.dispose()
 
 
+@pytest.mark.ray
 def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
     ray_cli = Path(sys.executable).with_name("ray")
     port = "6388"

@@ -68,6 +68,7 @@ def test_round_robin_stores_settings_x_seeds_x_seeds_x_games(copy_trained) -> No
                 assert t["state"].shape == (length, 10) and t["reward"].sum() == score
 
 
+@pytest.mark.ray
 def test_sigkill_mid_tournament_then_rerun_gives_the_uninterrupted_scores(copy_trained):
     straight = copy_trained("straight")
     killed = copy_trained("killed")

@@ -145,6 +145,7 @@ def _still_running(processes: list[list[int]]) -> list[int]:
     return [pid for pid, started in processes if _alive(pid, started)]
 
 
+@pytest.mark.ray
 @pytest.mark.slow
 def test_a_killed_ray_worker_fails_its_run_and_the_rerun_completes_it(
     reference: dict, tmp_path: Path
@@ -162,6 +163,7 @@ def test_a_killed_ray_worker_fails_its_run_and_the_rerun_completes_it(
     assert stored(tmp_path) == reference
 
 
+@pytest.mark.ray
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "point, later",
@@ -180,7 +182,9 @@ def test_a_killed_ray_driver_leaves_no_cluster_behind(
     assert killed.returncode == -signal.SIGKILL
     (record,) = set(SESSIONS.glob("*.json")) - before
     processes = json.loads(record.read_text())["processes"]
-    assert _still_running(processes)  # Ray's agents outlive their driver…
+    # Ray's agents outlive their driver (unless a command of a test on another xdist
+    # worker has reaped them already: every command does)…
+    assert processes
     assert cli(later, tmp_path).returncode == 0
     assert _still_running(processes) == [] and not record.exists()  # …until a later command
     assert cli(SWEEP, tmp_path).returncode == 0
