@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from stackarena.envs.mujoco_base import MujocoParallelEnv, load_model, name_id
+from stackarena.envs.mujoco_base import MujocoParallelEnv, check_number, load_model, name_id
 
 AGENTS = ["player_0", "player_1"]
 CART_JOINTS = ("cart_0_slide", "cart_1_slide")
@@ -105,15 +105,13 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
             ("angle_limit", angle_limit),
             ("track_limit", track_limit),
         ]:
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+            check_number(name, value)
         for name, value in [
             ("spring_stiffness", spring_stiffness),
             ("spring_rest_length", spring_rest_length),
             ("reset_noise", reset_noise),
         ]:
-            if not np.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a finite number ≥ 0, got {value}")
+            check_number(name, value, strict=False)
         model = load_model("competitive_cartpoles.xml")
         super().__init__(model, frame_skip=frame_skip, max_steps=max_steps, render_mode=render_mode)
         self.force_ratio = force_ratio

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from stackarena.envs.mujoco_base import MujocoParallelEnv, load_model, name_id
+from stackarena.envs.mujoco_base import MujocoParallelEnv, check_number, load_model, name_id
 
 AGENTS = ["protector", "attacker"]
 JOINTS = (
@@ -107,10 +107,8 @@ class FencingEnv(MujocoParallelEnv):
         render_mode: str | None = None,
     ) -> None:
         for name, value in [("max_delta", max_delta), ("target_radius", target_radius)]:
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {value}")
-        if camp_limit < 0:
-            raise ValueError(f"camp_limit must be ≥ 0, got {camp_limit}")
+            check_number(name, value)
+        check_number("camp_limit", camp_limit, strict=False)
         super().__init__(
             load_model("fencing.xml"),
             frame_skip=frame_skip,

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from stackarena.envs.mujoco_base import MujocoParallelEnv, name_id
+from stackarena.envs.mujoco_base import MujocoParallelEnv, check_number, name_id
 
 AGENTS = ["hopper", "adversary"]
 FOOT = "foot"
@@ -89,10 +89,8 @@ class HopperAdversaryEnv(MujocoParallelEnv):
         reset_noise: float = 5e-3,
         render_mode: str | None = None,
     ) -> None:
-        if not np.isfinite(max_force) or max_force < 0:
-            raise ValueError(f"max_force must be a finite number ≥ 0, got {max_force}")
-        if not np.isfinite(reset_noise) or reset_noise < 0:
-            raise ValueError(f"reset_noise must be a finite number ≥ 0, got {reset_noise}")
+        check_number("max_force", max_force, strict=False)
+        check_number("reset_noise", reset_noise, strict=False)
         super().__init__(
             gymnasium_hopper_model(),
             frame_skip=frame_skip,

@@ -20,6 +20,17 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 
+def check_number(name: str, value: Any, minimum: float = 0.0, strict: bool = True) -> None:
+    """Refuse, in one line, a game argument that is not a finite number above `minimum`
+    (at least `minimum` where not `strict`): a string or a bool included."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
+    if not number or not math.isfinite(value) or value < minimum or (strict and value == minimum):
+        bound = f"> {minimum:g}" if strict else f"≥ {minimum:g}"
+        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+
+
 def load_model(asset: str) -> mujoco.MjModel:
     """Load an MJCF file shipped in `stackarena/envs/assets/`."""
     xml = resources.files("stackarena.envs").joinpath("assets", asset).read_text()

@@ -123,6 +123,62 @@ CASES: list[list[str]] = [
     ["probe", "tiny", "--run", "3", "--leader", "2"],
     ["probe", "../x", "--run", "3"],
     ["probe", "tiny"],
+    # game options: the game's own check, in one line that names the option
+    [*S, "--env-option", "force_ratio=abc"],
+    [*S, "--env-option", "force_ratio=-1"],
+    [*S, "--env-option", "force_ratio=inf"],
+    [*S, "--env-option", "spring_stiffness=-0.5"],
+    ["demo", "cartpoles", "--env-option", "force_ratio=abc"],
+    ["demo", "hopper", "--env-option", "max_force=-1"],
+    ["demo", "hopper", "--env-option", "reset_noise=x"],
+    ["demo", "fencing", "--env-option", "camp_limit=x"],
+    ["demo", "fencing", "--env-option", "target_radius=0"],
+    # axes: duplicate keys and values, game options checked as --env-option is
+    [*S, "--axis", "env.force_ratio=-1,1"],
+    [*S, "--axis", "env.nosuch=1,2"],
+    [*S, "--axis", "lr=0.001", "--axis", "lr=0.0001"],
+    [*S, "--axis", "lr="],
+    [*S, "--axis", "noequals"],
+    [*S, "--axis", "bogus=1,2"],
+    [*S, "--axis", "batch_size=x,8"],
+    # counts and numbers
+    [*S, "--pack", "0"],
+    [*S, "--pack", "x"],
+    [*S, "--steps", "-5"],
+    [*S, "--seeds", "1e3"],
+    [*S, "--lambda", "nan"],
+    [*S, "--set", "batch_size=0"],
+    [*S, "--set", "buffer_size=-1"],
+    [*S, "--set", "warmup_steps=-1"],
+    [*S, "--set", "cg_iters=-1"],
+    [*S, "--set", "lr=-0.1"],
+    [*S, "--set", "hidden=16,-16"],
+    # the store and the root
+    ["runs", "tiny", "--db", "nosuchdialect://x/y"],
+    ["report", "tiny", "--db", "nosuchdialect://x/y"],
+    ["tournament", "list", "--db", "nosuchdialect://x/y"],
+    ["runs", "tiny", "--db", "sqlite:////nonexistent/dir/x.db"],
+    ["runs", "tiny", "--export", "/nonexistent/dir/runs.csv"],
+    # tournaments, best responses, ratings, games
+    ["tournament", "ladder", "nosuch"],
+    ["tournament", "ladder", "tiny", "--every", "0"],
+    ["tournament", "ladder", "tiny", "--games", "0"],
+    ["tournament", "round-robin", "tiny", "--games", "x"],
+    ["tournament", "disturbance", "tiny", "--forces", "0,1", "--trials", "0"],
+    ["tournament", "disturbance", "tiny", "--forces", "-1"],
+    ["tournament", "heuristic", "tiny", "--opponent", "balancer", "--role", "x"],
+    ["exploit", "nosuch", "--role", "0"],
+    ["exploit", "tiny", "--role", "2"],
+    ["exploit", "tiny", "--role", "0", "--steps", "0"],
+    ["exploit", "tiny", "--role", "0", "--games", "0"],
+    ["exploit", "tiny", "--role", "0", "--set", "bogus=1"],
+    ["exploit", "tiny", "--role", "0", "--workers", "0"],
+    ["ratings", "nosuch"],
+    ["ratings", "tiny", "--resamples", "-1"],
+    ["games", "1", "--limit", "x"],
+    ["games", "abc"],
+    ["replay", "abc", "--out", "x.png"],
+    ["replay", "1"],
 ]
 
 
@@ -149,7 +205,23 @@ def snapshot(root: Path) -> tuple[str, dict[str, int]]:
 
 
 def test_the_table_is_large() -> None:
-    assert len(CASES) >= 60
+    assert len(CASES) >= 150
+
+
+# Refusals whose message once named something else (a ufunc, another option).
+MESSAGES = [
+    ([*S, "--env-option", "force_ratio=abc"], "force_ratio must be a finite number > 0, got 'abc'"),
+    (["demo", "fencing", "--env-option", "camp_limit=x"], "camp_limit must be a finite number"),
+    (["tournament", "disturbance", "tiny", "--forces", "0,1", "--trials", "0"], "--trials"),
+]
+
+
+@pytest.mark.parametrize("argv, words", MESSAGES, ids=lambda a: " ".join(a)[:60])
+def test_a_refusal_names_what_is_wrong(argv: list[str], words: str, store: Path, capsys) -> None:
+    with pytest.raises(SystemExit):
+        main([*argv, "--root", str(store)] if argv[0] != "demo" else argv)
+    err = capsys.readouterr().err
+    assert words in err, err
 
 
 @pytest.mark.parametrize("argv", CASES, ids=lambda a: " ".join(a)[:60])
