@@ -317,3 +317,25 @@ def config_from_dict(values: dict[str, Any]) -> Any:
     """A stored config (`to_dict`) back as its dataclass."""
     cls = algorithm(values.get("algo", "maddpg")).config
     return cls(**{**values, "hidden": tuple(values["hidden"])})
+
+
+def config_sources(
+    env_id: str, algo: str, layers: list[tuple[str, dict[str, Any]]]
+) -> list[tuple[str, Any, str]]:
+    """Every field of `algo`'s config on `env_id` as a sweep would resolve it, with
+    where its value comes from: "default" (the config class), "game" (the paper's values
+    in the game's EnvSpec) or the name of each of `layers` ((source, values), applied in
+    order: a study's `set`, then `--set`). The result is checked as a config is."""
+    from stackarena.envs import spec as env_spec
+
+    a = algorithm(algo)
+    source = {f.name: "default" for f in fields(a.config)}
+    values: dict[str, Any] = {}
+    for name in env_spec(env_id).defaults.get(a.baseline, {}):
+        source[name] = "game"
+    for label, given in layers:
+        for name, value in given.items():
+            if name in source:
+                source[name], values[name] = label, value
+    config = default_config(env_id, algo, **values)
+    return [(f.name, getattr(config, f.name), source[f.name]) for f in fields(a.config)]

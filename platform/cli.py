@@ -51,6 +51,7 @@ def _register() -> None:
         return
     _registered.append(True)
     from stackarena.platform import (
+        cli_config,
         cli_demo,
         cli_exploit,
         cli_probe,
@@ -61,6 +62,7 @@ def _register() -> None:
     )
 
     cli_demo.register(app)
+    cli_config.register(app)
     cli_study.register(app)
     cli_exploit.register(app)
     cli_report.register(app)

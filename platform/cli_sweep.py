@@ -12,9 +12,10 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.agents.config import ALGORITHMS, algorithm
+from stackarena.agents.config import ALGORITHMS, CONFIG_FIELDS, algorithm
 from stackarena.envs import UnknownEnvError, make, spec
 from stackarena.platform.grid import (
+    MANAGED,
     Grid,
     GridError,
     check_name,
@@ -87,6 +88,12 @@ def placement_from(gpus: float | None, resources: list[str] | None, device: str)
             raise GridError(f"--task-resource {key}: {raw!r} is not a positive amount")
         amounts.append((key, amount))
     return Placement(share, tuple(amounts))
+
+
+SET_HELP = (
+    "Config override KEY=VALUE (repeatable); `platform config GAME --algo A` prints every "
+    f"value and its source. Keys: {', '.join(sorted(CONFIG_FIELDS - MANAGED))}."
+)
 
 
 def check_cluster_first(address: str | None, device: str, no_ray: bool) -> None:
@@ -170,9 +177,7 @@ def sweep(
     ] = None,
     seeds: Annotated[int, typer.Option(help="Seeds per setting.")] = 3,
     steps: Annotated[int, typer.Option(help="Env steps per run.")] = 100_000,
-    set_: Annotated[
-        list[str] | None, typer.Option("--set", help="Config override KEY=VALUE (repeatable).")
-    ] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help=SET_HELP)] = None,
     env_option: Annotated[
         list[str] | None, typer.Option("--env-option", help="Game argument KEY=VALUE (repeatable).")
     ] = None,

@@ -32,13 +32,26 @@ def tiny_runs(**changes: object) -> dict[str, object]:
     return base | changes
 
 
+# The longest tests, started first so that no worker of `pytest -n` is left with one
+# of them at the end while the others idle.
+LONGEST = ("test_every_documented_command_line_runs", "test_a_quick_study_runs_resumes")
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Tests that start or join Ray run one after another on one worker under
     `pytest -n` (`--dist loadgroup`): a `ray start` head of one test is what a local
-    `ray.init()` of another would join, and each kills its own cluster's processes."""
+    `ray.init()` of another would join, and each kills its own cluster's processes.
+    The longest tests and the Ray group go first."""
     for item in items:
         if item.get_closest_marker("ray") is not None:
             item.add_marker(pytest.mark.xdist_group("ray"))
+
+    def order(item: pytest.Item) -> int:
+        if item.name.startswith(LONGEST):
+            return 0
+        return 1 if item.get_closest_marker("ray") is not None else 2
+
+    items.sort(key=order)
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,8 @@
 """Every `platform` line of the README and of the commands' help examples runs.
 
-The lines run in the README's order, through the real CLI in a subprocess, on a store
-that holds a tiny sweep named `demo` (what `make demo` makes, at test size). Lines that
+The lines run in the README's order, through the CLI's entry point (`main`, which the
+console script calls) in this process, on a store that holds a tiny sweep named `demo`
+(what `make demo` makes, at test size). Lines that
 would train or play for long run with tiny overrides (fewer steps, seeds and games;
 small networks; in-process instead of Ray); lines marked `# refused` must exit 2 with
 exactly one line on stderr and change nothing.
@@ -9,18 +10,21 @@ exactly one line on stderr and change nothing.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
+import os
 import re
 import shlex
 import subprocess
 import sys
+import traceback
 from pathlib import Path
 
 import pytest
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 STUDIES = README.parent / "studies"
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
 TINY_SET = {
     "hidden": "16,16",
     "warmup_steps": "50",
@@ -117,6 +121,30 @@ def with_root(argv: list[str], root: Path) -> list[str]:
     return [*argv, "--root", str(root)]
 
 
+def run_cli(argv: list[str], cwd: Path) -> tuple[int, str]:
+    """`platform ARGV` from `cwd` through the console script's function, `main(argv)`,
+    in this process (what a subprocess would run, without importing everything again
+    for each of a hundred lines): its exit code and stderr."""
+    from stackarena.platform.cli import main
+
+    err, here = io.StringIO(), os.getcwd()
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+            try:
+                main(argv)
+                code = 0
+            except SystemExit as exit_info:
+                status = exit_info.code
+                code = status if isinstance(status, int) else int(bool(status))
+            except Exception:  # a traceback is a failure of the line, reported as such
+                traceback.print_exc(file=err)
+                code = 1
+    finally:
+        os.chdir(here)
+    return code, err.getvalue()
+
+
 def tree_digest(root: Path) -> str:
     """The file tree and every file's bytes, for 'nothing written'."""
     digest = hashlib.sha256()
@@ -142,16 +170,14 @@ def test_every_documented_command_line_runs(tmp_path: Path) -> None:
         refused = comment.strip().startswith("refused")
         argv = with_root(tiny(shlex.split(text)), root)
         before = tree_digest(root) if refused else None
-        done = subprocess.run(
-            [*PLATFORM, *argv[1:]], capture_output=True, text=True, cwd=tmp_path, timeout=600
-        )
-        stderr = [s for s in done.stderr.splitlines() if s.strip()]
+        code, err = run_cli(argv[1:], tmp_path)
+        stderr = [s for s in err.splitlines() if s.strip()]
         if refused:
-            ok = done.returncode == 2 and len(stderr) == 1 and tree_digest(root) == before
+            ok = code == 2 and len(stderr) == 1 and tree_digest(root) == before
         else:
-            ok = done.returncode == 0
+            ok = code == 0
         if not ok:
-            failures.append(f"{line}\n  → exit {done.returncode}: {done.stderr.strip()[-800:]}")
+            failures.append(f"{line}\n  → exit {code}: {err.strip()[-800:]}")
     # The python blocks, from the folder that holds the root `arena` of the lines above.
     assert readme_python()
     for block in readme_python():

@@ -1,6 +1,8 @@
 """The fault campaign as tests: kills at named points, a killed Ray worker, corrupt
 files, a second driver, a full disk. After each fault, rerunning the same command ends
-with what an uninterrupted run stores: the same metric values, checkpoints and games.
+with what an uninterrupted run stores: the same metric values, checkpoints (the actors
+files' bytes, which decide every game they play) and final states; after a tournament
+fault, the same games.
 
 Kills use fail points (`STACKARENA_FAILPOINT`, see `agents/failpoints.py`): the process
 SIGKILLs itself at a named place, as `kill -9` or a crash would.
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -74,9 +77,23 @@ def stored(root: Path, db: Path | None = None) -> dict:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> dict:
+def reference_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("ref")
     assert cli([*SWEEP, "--no-ray"], root).returncode == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(reference_root: Path) -> dict:
+    """What the uninterrupted sweep stores: its metrics, checkpoints (the actors files'
+    sha256) and final states. Equal actors files play equal games, so the sweep faults
+    compare these; the tournament faults compare games (`played_reference`)."""
+    return stored(reference_root)
+
+
+@pytest.fixture(scope="module")
+def played_reference(reference_root: Path, tmp_path_factory) -> dict:
+    root = Path(shutil.copytree(reference_root, tmp_path_factory.mktemp("played") / "r"))
     done = cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], root)
     assert done.returncode == 0, done.stderr
     return stored(root)
@@ -99,19 +116,20 @@ def test_a_killed_sweep_resumes_to_the_uninterrupted_numbers(
     killed = cli([*SWEEP, "--no-ray"], tmp_path, failpoint=point)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
     assert cli([*SWEEP, "--no-ray"], tmp_path).returncode == 0
-    done = cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path)
-    assert done.returncode == 0, done.stderr
     assert stored(tmp_path) == reference  # values, not only counts
 
 
-def test_a_killed_tournament_resumes_to_the_same_games(reference: dict, tmp_path: Path) -> None:
+def test_a_killed_tournament_resumes_to_the_same_games(
+    played_reference: dict, tmp_path: Path
+) -> None:
     assert cli([*SWEEP, "--no-ray"], tmp_path).returncode == 0
     play = ["tournament", "round-robin", "k", "--games", "3", "--no-ray"]
     assert cli(play, tmp_path, failpoint="tournament:stored@1").returncode == -signal.SIGKILL
     with sqlite3.connect(tmp_path / "arena.db") as c:
-        assert 0 < c.execute("select count(*) from games").fetchone()[0] < len(reference["games"])
+        stored_games = c.execute("select count(*) from games").fetchone()[0]
+        assert 0 < stored_games < len(played_reference["games"])
     assert cli(play, tmp_path).returncode == 0
-    assert stored(tmp_path) == reference
+    assert stored(tmp_path) == played_reference
 
 
 def _content(run_dir: Path) -> str | None:
@@ -156,42 +174,26 @@ def test_a_killed_ray_worker_fails_its_run_and_the_rerun_completes_it(
         errors = [e for (e,) in c.execute("select error from runs where status='failed'")]
     assert len(errors) == 2 and all("died" in e or "Worker" in e for e in errors), errors
     assert cli(SWEEP, tmp_path).returncode == 0
-    assert (
-        cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path).returncode
-        == 0
-    )
     assert stored(tmp_path) == reference
 
 
 @pytest.mark.ray
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "point, later",
-    [
-        ("sweep:committed@1", SWEEP),  # the rerun trains what is left
-        ("sweep:committed@1", ["runs", "k"]),  # any later command of the root, Ray or not
-    ],
-)
-def test_a_killed_ray_driver_leaves_no_cluster_behind(
-    reference: dict, tmp_path: Path, point: str, later: list[str]
-) -> None:
+def test_a_killed_ray_driver_leaves_no_cluster_behind(reference: dict, tmp_path: Path) -> None:
+    """Ray's agents outlive a killed driver until a later command of the root: any
+    command (here one that starts no Ray: a rerun with nothing to train never would),
+    and the rerun that trains what is left ends with the uninterrupted numbers."""
     from stackarena.platform.ray_session import SESSIONS
 
     before = set(SESSIONS.glob("*.json")) if SESSIONS.is_dir() else set()
-    killed = cli(SWEEP, tmp_path, failpoint=point)
+    killed = cli(SWEEP, tmp_path, failpoint="sweep:committed@1")
     assert killed.returncode == -signal.SIGKILL
     (record,) = set(SESSIONS.glob("*.json")) - before
     processes = json.loads(record.read_text())["processes"]
-    # Ray's agents outlive their driver (unless a command of a test on another xdist
-    # worker has reaped them already: every command does)…
-    assert processes
-    assert cli(later, tmp_path).returncode == 0
-    assert _still_running(processes) == [] and not record.exists()  # …until a later command
+    assert processes  # (a test's command on another xdist worker may reap them first)
+    assert cli(["runs", "k"], tmp_path).returncode == 0
+    assert _still_running(processes) == [] and not record.exists()
     assert cli(SWEEP, tmp_path).returncode == 0
-    assert (
-        cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path).returncode
-        == 0
-    )
     assert stored(tmp_path) == reference
 
 
@@ -262,9 +264,8 @@ def _killed_after_two_checkpoints(root: Path) -> tuple[Path, int]:
 
 
 def _resumes_to(reference: dict, root: Path) -> None:
-    """The rerun completes, and its tournament and store equal the uninterrupted ones."""
+    """The rerun completes, and its store equals the uninterrupted one."""
     assert cli([*SWEEP, "--no-ray"], root).returncode == 0
-    assert cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], root).returncode == 0
     assert stored(root) == reference
 
 
@@ -351,8 +352,6 @@ def test_a_full_disk_fails_cleanly_and_the_run_resumes_after_space_is_freed(
             assert c.execute("pragma integrity_check").fetchone()[0] == "ok"
         filler.unlink()
         assert cli([*SWEEP, "--no-ray", "--db", f"sqlite:///{db}"], disk).returncode == 0
-        play = ["tournament", "round-robin", "k", "--games", "3", "--no-ray"]
-        assert cli([*play, "--db", f"sqlite:///{db}"], disk).returncode == 0
         assert stored(disk, db) == reference
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
@@ -366,7 +365,6 @@ def packed_reference(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("packed")
     done = cli([*PACKED, "--no-ray"], root)
     assert done.returncode == 0, done.stderr
-    assert cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], root).returncode == 0
     return stored(root)
 
 
@@ -385,8 +383,6 @@ def test_a_killed_packed_sweep_resumes_to_the_uninterrupted_numbers(
     killed = cli([*PACKED, "--no-ray"], tmp_path, failpoint=point)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
     assert cli([*PACKED, "--no-ray"], tmp_path).returncode == 0
-    done = cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path)
-    assert done.returncode == 0, done.stderr
     assert stored(tmp_path) == packed_reference
 
 
@@ -401,8 +397,6 @@ def test_a_resumed_sweep_keeps_its_packs_whatever_the_workers(
     killed = cli([*automatic, "--workers", "1", "--no-ray"], tmp_path, failpoint=point)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
     assert cli([*automatic, "--workers", "4", "--no-ray"], tmp_path).returncode == 0
-    done = cli(["tournament", "round-robin", "k", "--games", "3", "--no-ray"], tmp_path)
-    assert done.returncode == 0, done.stderr
     assert stored(tmp_path) == packed_reference
     with sqlite3.connect(tmp_path / "arena.db") as c:
         packs = c.execute("select pack, count(*) from runs group by pack").fetchall()
