@@ -373,10 +373,30 @@ def exploit_section(data: ReportData, baseline: str) -> Section | None:
     for role, frame in sorted(data.exploit.items()):
         summary = pd.DataFrame(
             [
-                {"setting": s, **summarize(g["exploitability"].to_numpy())}
+                {
+                    "setting": s,
+                    **summarize(g["exploitability"].to_numpy()),
+                    "partner mean": g["partner"].mean(),
+                    "undertrained": f"{int(g['undertrained'].sum())}/{len(g)}",
+                }
                 for s, g in frame.groupby("setting")
             ]
         )
+        weak = int(frame["undertrained"].sum())
+        bound = " (lower bounds only)" if weak else ""
+        if weak:
+            section.notes.append(
+                f"Role {role}: {weak} of {len(frame)} best responses do not beat the agent's "
+                "co-trained partner (its own final pair's other role): they are undertrained, "
+                "so their scores bound the agents' exploitability from below and the "
+                f"comparisons of role {role} compare lower bounds only. More best-response "
+                "steps (platform exploit --steps) would tighten them."
+            )
+        elif frame["partner"].isna().all():
+            section.notes.append(
+                f"Role {role}: no self games of the sweep's own pairs are stored, so whether "
+                "each best response beats the agent's co-trained partner is not known."
+            )
         source = f"games of kind 'self' in sweep {data.sweep['name']}-exploit{role}"
         section.tables.append((f"Exploitability of the role-{role} agents", summary, source))
         groups = {s: g["exploitability"].to_numpy() for s, g in frame.groupby("setting")}
@@ -393,8 +413,9 @@ def exploit_section(data: ReportData, baseline: str) -> Section | None:
                 less = t.a if t.mean_a < t.mean_b else t.b
                 verdict = "significant" if t.p_holm < 0.05 else "not significant"
                 section.notes.append(
-                    f"Role {role}: {less} is less exploitable ({t.a} {num(t.mean_a)} vs "
-                    f"{t.b} {num(t.mean_b)}; p = {num(t.p)}, Holm {num(t.p_holm)}, {verdict})."
+                    f"Role {role}: {less} is less exploitable{bound} ({t.a} {num(t.mean_a)} "
+                    f"vs {t.b} {num(t.mean_b)}; p = {num(t.p)}, Holm {num(t.p_holm)}, "
+                    f"{verdict})."
                 )
     return section
 

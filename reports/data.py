@@ -317,27 +317,45 @@ def with_agents(table: pd.DataFrame, agents: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+EXPLOIT_COLUMNS = ["setting", "seed_index", "exploitability", "games", "partner", "undertrained"]
+
+
 def exploitability(engine: Engine, sweep: str, role: int) -> pd.DataFrame:
-    """Per agent of `sweep` in `role`: its best response's mean score against it."""
+    """Per agent of `sweep` in `role`: its best response's mean score against it, and
+    its co-trained partner's (the other role of its own final pair, from the sweep's
+    `self` games, where played; NaN otherwise). A best response that does not beat the
+    partner is `undertrained`: its score bounds the agent's exploitability from below."""
     from stackarena.platform.grid import exploit_name
 
+    sign = 1.0 if role == 1 else -1.0  # the best response plays role 1 − role
     with engine.connect() as c:
         try:
-            sweep_id, _ = _sweep_id(c, exploit_name(sweep, role))
+            exploit_id, _ = _sweep_id(c, exploit_name(sweep, role))
         except GridError:
-            return pd.DataFrame(columns=["setting", "seed_index", "exploitability", "games"])
-        names = agent_names(c, sweep_id)
-        games = pd.read_sql(
-            text(
-                "SELECT g.p0, g.score FROM games g JOIN tournaments t ON t.id = "
-                f"g.tournament_id WHERE t.sweep_id = :s AND t.kind = '{SelfPlay.name}'"
-            ),
-            c,
-            params={"s": sweep_id},
-        )
-    sign = 1.0 if role == 1 else -1.0  # the best response plays role 1 − role
+            return pd.DataFrame(columns=EXPLOIT_COLUMNS)
+        out = _self_scores(c, exploit_id, sign, "exploitability")
+        partner = _self_scores(c, _sweep_id(c, sweep)[0], sign, "partner")
+    out = out.merge(partner[["setting", "seed_index", "partner"]], how="left")
+    out["undertrained"] = out["exploitability"] <= out["partner"]
+    return out[EXPLOIT_COLUMNS]
+
+
+def _self_scores(c, sweep_id: int, sign: float, column: str) -> pd.DataFrame:
+    """Per pair of a sweep, the mean score of role 1 − role in its `self` games."""
+    names = agent_names(c, sweep_id)
+    games = pd.read_sql(
+        text(
+            "SELECT g.p0, g.score FROM games g JOIN tournaments t ON t.id = "
+            f"g.tournament_id WHERE t.sweep_id = :s AND t.kind = '{SelfPlay.name}'"
+        ),
+        c,
+        params={"s": sweep_id},
+    )
+    games = games[games["p0"].isin(names)].copy()
+    if games.empty:
+        return pd.DataFrame(columns=["setting", "seed_index", column, "games"])
     games["score"] = sign * games["score"]
     games["setting"] = games["p0"].map(lambda p: names[p][0])
     games["seed_index"] = games["p0"].map(lambda p: names[p][1])
     out = games.groupby(["setting", "seed_index"], as_index=False)["score"].agg(["mean", "count"])
-    return out.rename(columns={"mean": "exploitability", "count": "games"})
+    return out.rename(columns={"mean": column, "count": "games"})

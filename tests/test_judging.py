@@ -16,8 +16,10 @@ import torch
 from conftest import tiny_runs
 
 from stackarena.platform.grid import Grid
-from stackarena.platform.store import default_url
+from stackarena.platform.store import default_url, open_store
 from stackarena.platform.sweep import SweepRequest, run_sweep
+from stackarena.reports.build import exploit_section
+from stackarena.reports.data import load
 from stackarena.reports.ratings import ELO, ratings
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
@@ -177,5 +179,21 @@ def test_a_best_response_beats_a_frozen_zero_action_player(tmp_path: Path) -> No
     )
     (row,) = exploitability_table(url, "z", 0)
     assert row["mean"] > 0 and row["mean"] > start + 10  # it learned to outlast the zero player
+    # the co-trained partner's score against the agent is the baseline it had to beat
+    assert row["partner"] == pytest.approx(start) and row["undertrained"] == 0
     again = train_best_responses(url, tmp_path, "z", 0, 10_000, {}, use_ray=False)
     assert (again.done, again.skipped) == (0, 1)  # stored and resumable like any run
+
+    # A best response that scores below the partner is flagged, and so is the comparison.
+    with sqlite3.connect(tmp_path / "arena.db") as c:
+        c.execute(
+            "update games set score = 1000 where tournament_id in (select t.id from "
+            "tournaments t join sweeps s on s.id = t.sweep_id where s.name = 'z-exploit0')"
+        )
+    (row,) = exploitability_table(url, "z", 0)
+    assert row["mean"] == -1000 and row["undertrained"] == 1
+    engine = open_store(url)
+    section = exploit_section(load(engine, "z"), "maddpg")
+    engine.dispose()
+    assert section is not None
+    assert any("undertrained" in n and "lower bounds only" in n for n in section.notes)
