@@ -325,19 +325,27 @@ def exploitability(engine: Engine, sweep: str, role: int) -> pd.DataFrame:
     its co-trained partner's (the other role of its own final pair, from the sweep's
     `self` games, where played; NaN otherwise). A best response that does not beat the
     partner is `undertrained`: its score bounds the agent's exploitability from below."""
-    from stackarena.platform.grid import exploit_name
-
     sign = 1.0 if role == 1 else -1.0  # the best response plays role 1 − role
     with engine.connect() as c:
-        try:
-            exploit_id, _ = _sweep_id(c, exploit_name(sweep, role))
-        except GridError:
+        exploit_id = _best_responses(c, sweep, role)
+        if exploit_id is None:
             return pd.DataFrame(columns=EXPLOIT_COLUMNS)
         out = _self_scores(c, exploit_id, sign, "exploitability")
         partner = _self_scores(c, _sweep_id(c, sweep)[0], sign, "partner")
     out = out.merge(partner[["setting", "seed_index", "partner"]], how="left")
     out["undertrained"] = out["exploitability"] <= out["partner"]
     return out[EXPLOIT_COLUMNS]
+
+
+def _best_responses(c, sweep: str, role: int) -> int | None:
+    """The id of the best-response sweep against `sweep`'s role-`role` agents with the
+    largest budget (steps; the newest among equals), or None."""
+    found = [
+        (grid.get("steps", 0), sweep_id)
+        for sweep_id, raw in c.execute(text("SELECT id, grid FROM sweeps"))
+        if (grid := _json(raw)).get("exploit_of") == sweep and grid.get("role") == role
+    ]
+    return max(found)[1] if found else None
 
 
 def _self_scores(c, sweep_id: int, sign: float, column: str) -> pd.DataFrame:
