@@ -13,11 +13,12 @@ from typing import Annotated, Any
 import typer
 
 from stackarena.agents.config import ALGORITHMS, CONFIG_FIELDS, algorithm
-from stackarena.envs import UnknownEnvError, make, spec
+from stackarena.envs import UnknownEnvError, spec
 from stackarena.platform.grid import (
     MANAGED,
     Grid,
     GridError,
+    check_game_options,
     check_name,
     parse_assignments,
     parse_axes,
@@ -280,10 +281,7 @@ def sweep(
         for key in axes:
             if key in overrides or key.removeprefix("env.") in options:
                 raise GridError(f"--axis {key}: also given a single value (--set/--env-option)")
-        try:
-            make(env_spec.id, **options)
-        except (TypeError, ValueError) as error:
-            raise GridError(f"--env-option: {error}") from None
+        check_game_options(env_spec.id, options, axes)
         check_cluster_first(address, device, no_ray)
         url = None
         if init is not None and not all(algorithm(a).starts_from_pair for a in algos):
@@ -410,6 +408,8 @@ def list_runs(
     try:
         if export is not None and export.suffix not in (".csv", ".parquet"):
             raise GridError(f"--export: use a .csv or .parquet file, got {export}")
+        if export is not None and not export.resolve().parent.is_dir():
+            raise GridError(f"--export: the folder {export.resolve().parent} does not exist")
         rows = run_table(_existing_store(root, db), sweep_name)
     except (GridError, StoreError) as error:
         raise UsageError(str(error)) from None
@@ -417,7 +417,6 @@ def list_runs(
         import pandas as pd
 
         frame = pd.DataFrame(flat_rows(rows))
-        export.parent.mkdir(parents=True, exist_ok=True)
         if export.suffix == ".parquet":
             frame.to_parquet(export, index=False)
         else:

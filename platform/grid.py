@@ -178,6 +178,11 @@ def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple
     values the grid spans along it. Values of a tuple-valued key (hidden) are separated by
     '/' (`hidden=64,64/256,256`), others by ','."""
     types = _field_types()
+    keys = [pair.partition("=")[0].strip() for pair in pairs]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise GridError(f"--axis {twice[0]} given twice: give its values in one --axis "
+                        f"{twice[0]}=A,B")  # fmt: skip
     out: dict[str, tuple[Any, ...]] = {}
     for key, raw in parse_assignments(pairs, "--axis").items():
         if key.startswith(ENV_AXIS):
@@ -199,6 +204,24 @@ def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple
             raise GridError(f"--axis {key}: give each value once, got {raw!r}")
         out[key] = values
     return out
+
+
+def check_game_options(
+    env_id: str, options: dict[str, Any], axes: dict[str, tuple[Any, ...]] | None = None
+) -> None:
+    """The game options (`--env-option`) and each value of a game-option axis
+    (`--axis env.NAME=…`) as the game itself checks them, in one line."""
+    from stackarena.envs import make
+
+    trials = [("--env-option", options)]
+    for key, values in (axes or {}).items():
+        if key.startswith(ENV_AXIS):
+            trials += [(f"--axis {key}", {**options, _axis_label(key): v}) for v in values]
+    for what, given in trials:
+        try:
+            make(env_id, **given).close()
+        except (TypeError, ValueError) as error:
+            raise GridError(f"{what}: {error}") from None
 
 
 def parse_env_options(pairs: list[str]) -> dict[str, Any]:

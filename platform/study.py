@@ -335,7 +335,8 @@ def _split_axes(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, tuple
 def _check_sweep(where: _Where, index: int, step: SweepStep) -> None:
     """The sweep's values as the CLI checks them (the same parsers), before anything runs."""
     from stackarena.agents.config import ALGORITHMS
-    from stackarena.platform.grid import parse_axes, parse_overrides
+    from stackarena.envs import spec
+    from stackarena.platform.grid import check_game_options, parse_axes, parse_overrides
 
     for algo in step.algos:
         if algo not in ALGORITHMS:
@@ -359,6 +360,10 @@ def _check_sweep(where: _Where, index: int, step: SweepStep) -> None:
             parse_axes([f"{key}={_cli_axis(values)}"], step.algos)
         except GridError as error:
             raise where.error(str(error), "sweep", index, key.removeprefix("env.")) from None
+    try:
+        check_game_options(spec(step.game).id, step.env, step.axes)
+    except GridError as error:
+        raise where.error(str(error), "sweep", index, "env") from None
 
 
 def _check_tournament(

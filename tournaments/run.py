@@ -153,7 +153,10 @@ def plan(
     tournament_kind = kind(request.kind)
     params = request.chosen
     if params.games < 1:
-        raise GridError(f"--games must be ≥ 1, got {params.games}")
+        games = next(  # the option's own name: disturbance trials are its games
+            o.name for o in tournament_kind.options() if o.field == "games"
+        )
+        raise GridError(f"--{games.replace('_', '-')} must be ≥ 1, got {params.games}")
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.sweep))
     if sweep is None:
         known = ", ".join(session.scalars(select(Sweep.name))) or "none"

@@ -161,7 +161,7 @@ CASES: list[list[str]] = [
     ["runs", "tiny", "--export", "/nonexistent/dir/runs.csv"],
     # tournaments, best responses, ratings, games
     ["tournament", "ladder", "nosuch"],
-    ["tournament", "ladder", "tiny", "--every", "0"],
+    ["tournament", "ladder", "tiny", "--every", "-1"],
     ["tournament", "ladder", "tiny", "--games", "0"],
     ["tournament", "round-robin", "tiny", "--games", "x"],
     ["tournament", "disturbance", "tiny", "--forces", "0,1", "--trials", "0"],
