@@ -281,6 +281,10 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     })  # fmt: skip
     if report["unit"] not in ("seed", "game"):
         raise where.error("must be seed or game", "report", None, "unit")
+    formats = [f.strip() for f in report["format"].split(",")]
+    if not all(f in ("html", "pdf") for f in formats):
+        raise where.error(f"use html, pdf or html,pdf, got {report['format']!r}", "report",
+                          None, "format")  # fmt: skip
     for name in report["sweeps"] or []:
         if name not in sweeps:
             raise where.error(f"no sweep named {name!r} in this study", "report", None, "sweeps")
@@ -393,6 +397,8 @@ def _check_tournament(
         if not isinstance(value, expected) or isinstance(value, bool):
             raise where.error(f"expected {_type_names(expected)}, got {value!r}",
                               "tournament", index, key)  # fmt: skip
+        if param.field in ("games", "max_steps") and value < 1:  # counts (trials: games)
+            raise where.error(f"must be ≥ 1, got {value}", "tournament", index, key)
     for name in ("games", "trials", "max_steps"):
         if shrink.get(name) and name in params:
             options[name] = min(options.get(name, params[name].default), shrink[name])

@@ -247,6 +247,16 @@ STUDY_FILES = {
     b'[[sweep]]\nname = "a"\ngame = "cartpoles"\n',
     "infinite": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
     b"lambdas = [inf]\n",
+    "games0": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+    b'[[tournament]]\nkind = "round-robin"\nsweep = "a"\ngames = 0\n',
+    "docx": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+    b'[report]\nformat = "docx"\n',
+    "game-option": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+    b"env = { force_ratio = -1 }\n",
+    "unknown-option": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+    b"env = { nosuch = 1 }\n",
+    "axis-option": b'[study]\nname = "s"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+    b"env = { force_ratio = [1, -1] }\n",
 }
 
 
