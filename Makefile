@@ -43,7 +43,7 @@ typecheck: $(STAMP)
 	$(BIN)/python tools/typecheck.py
 
 test: lint typecheck
-	$(BIN)/python -m pytest -q -n auto --dist loadgroup
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup --durations=15
 
 clean:
 	rm -rf $(VENV) $(ROOT) .pytest_cache .typecheck

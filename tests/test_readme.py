@@ -116,7 +116,8 @@ def tiny(argv: list[str]) -> list[str]:
 
 
 def with_root(argv: list[str], root: Path) -> list[str]:
-    if argv[1:2] in (["--help"], ["demo"]) or "--help" in argv or argv[1:3] == ["study", "check"]:
+    reads_no_store = argv[1:2] in (["--help"], ["demo"], ["config"])
+    if reads_no_store or "--help" in argv or argv[1:3] == ["study", "check"]:
         return argv
     return [*argv, "--root", str(root)]
 
