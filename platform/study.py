@@ -397,7 +397,7 @@ def _check_tournament(
         if not isinstance(value, expected) or isinstance(value, bool):
             raise where.error(f"expected {_type_names(expected)}, got {value!r}",
                               "tournament", index, key)  # fmt: skip
-        if param.field in ("games", "max_steps") and value < 1:  # counts (trials: games)
+        if param.field in ("games", "max_steps") and isinstance(value, int) and value < 1:
             raise where.error(f"must be ≥ 1, got {value}", "tournament", index, key)
     for name in ("games", "trials", "max_steps"):
         if shrink.get(name) and name in params:
