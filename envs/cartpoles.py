@@ -52,8 +52,9 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
     ## Episode End
     Terminated once both players have fallen ("fallen" = |pole angle| > `angle_limit`
     or |cart x| > `track_limit`; fallen is absorbing). Truncated after `max_steps`
-    steps. `infos[agent]["outcome"]` is "ongoing" during the game, then the winner
-    ("player_0" or "player_1", the one who fell second or not at all) or "draw".
+    steps. `infos[agent]["outcome"]` is "ongoing" during the game, then the winner by
+    the score's sign (`protocol.outcome`), which here is the one who fell second or
+    not at all, or "draw" (both fell in the same step, or neither fell).
 
     ## Arguments
     `force_ratio` (1.0; 0.3 is the paper's asymmetric game), `max_force` (10 N),
@@ -141,7 +142,6 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
         self._action_spaces = {agent: spaces.Box(-1.0, 1.0, (1,), np.float32) for agent in AGENTS}
         self.state_space = obs_space
         self._fallen = [False, False]
-        self._winner = "ongoing"
 
     # Hooks ----------------------------------------------------------------------------
     def reset_model(self) -> None:
@@ -151,14 +151,12 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
         self.data.qpos[:] = qpos + rng.uniform(-noise, noise, 4)
         self.data.qvel[:] = rng.uniform(-noise, noise, 4)
         self._fallen = [False, False]
-        self._winner = "ongoing"
 
     def _game_state(self) -> dict[str, Any]:
-        return {"fallen": list(self._fallen), "winner": self._winner}
+        return {"fallen": list(self._fallen)}
 
     def _set_game_state(self, state: dict[str, Any]) -> None:
         self._fallen = [bool(f) for f in state["fallen"]]
-        self._winner = str(state["winner"])
 
     def _apply_actions(self, actions: list[np.ndarray]) -> None:
         ctrl = self.data.ctrl  # clamped to ctrlrange [-1, 1] by MuJoCo
@@ -195,21 +193,12 @@ class CompetitiveCartpolesEnv(MujocoParallelEnv):
         )
         fallen[0], fallen[1] = down
         terminated = down[0] and down[1]
-        if self._winner == "ongoing" and (down[0] or down[1]):
-            if terminated and not (was[0] or was[1]):
-                self._winner = "draw"  # both fell in the same step
-            else:
-                self._winner = "player_1" if down[0] else "player_0"
         # Exactly one player down: it loses a point per step to the other.
         fall = float(down[1]) - float(down[0])
-        done = terminated or self.steps >= self.max_steps
-        outcome = "ongoing"
-        if done:
-            outcome = "draw" if self._winner == "ongoing" else self._winner
         other = 0.0 - fall  # never −0.0
         rewards = {"player_0": fall, "player_1": other}
-        infos = {
-            "player_0": {"outcome": outcome, "fallen": down[0], "reward_terms": {"fall": fall}},
-            "player_1": {"outcome": outcome, "fallen": down[1], "reward_terms": {"fall": other}},
+        infos: dict[str, dict[str, Any]] = {
+            "player_0": {"fallen": down[0], "reward_terms": {"fall": fall}},
+            "player_1": {"fallen": down[1], "reward_terms": {"fall": other}},
         }
         return rewards, terminated, infos

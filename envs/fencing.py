@@ -80,6 +80,10 @@ class FencingEnv(MujocoParallelEnv):
 
     ## Episode End
     Truncated after `max_steps` (1000 steps of 0.01 s); never terminated.
+    `infos[agent]["outcome"]` is "ongoing" during the game, then the winner by the
+    score's sign (`protocol.outcome`; the score is player 0's, the protector's, return):
+    "attacker" when its hits and camping penalties outweigh its parried attacks,
+    "protector" when they fall short, "draw" when they cancel or neither happened.
 
     ## Arguments
     `max_delta` (0.05 rad), `target_radius` (0.25 m), `camp_limit` (200),
@@ -255,7 +259,6 @@ class FencingEnv(MujocoParallelEnv):
         self._camp = self._camp + 1 if protector_in else 0
         camping = 10.0 if self._camp > self.camp_limit else 0.0
         score = hit + parried + camping
-        outcome = "draw" if self.steps >= self.max_steps else "ongoing"
         infos = {
             "protector": {
                 "reward_terms": {
@@ -265,13 +268,11 @@ class FencingEnv(MujocoParallelEnv):
                 },
                 "attacks": self._attacks,
                 "touch": touch,
-                "outcome": outcome,
             },
             "attacker": {
                 "reward_terms": {"attack": hit, "parried": parried, "camping": camping},
                 "attacks": self._attacks,
                 "touch": touch,
-                "outcome": outcome,
             },
         }
         return {"protector": -score, "attacker": score}, False, infos

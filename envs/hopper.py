@@ -51,7 +51,10 @@ class HopperAdversaryEnv(MujocoParallelEnv):
     ## Episode End
     Terminated when the hopper is unhealthy (height ≤ 0.7, |torso angle| ≥ 0.2 or a
     state entry beyond ±100); truncated after `max_steps` (1000 for training, 3000 in
-    the paper's evaluation).
+    the paper's evaluation). `infos[agent]["outcome"]` is "ongoing" during the game,
+    then the winner by the score's sign (`protocol.outcome`): "hopper" for a positive
+    return (it survived long enough to outweigh moving backwards), "adversary" for a
+    negative one, "draw" for zero.
 
     ## Arguments
     `max_force` (0.001 N, the paper's training bound), `max_steps` (1000),
@@ -150,12 +153,8 @@ class HopperAdversaryEnv(MujocoParallelEnv):
         ctrl = -1e-3 * float(np.sum(np.square(self._hopper_action)))
         reward = survive + x_velocity + ctrl
         terms = {"reward_forward": x_velocity, "reward_survive": survive, "reward_ctrl": ctrl}
-        outcome = "ongoing"
-        done = not healthy or self.steps >= self.max_steps
-        if done:
-            outcome = "adversary" if not healthy else "draw"
         infos: dict[str, dict[str, Any]] = {
-            "hopper": {"outcome": outcome, "reward_terms": terms, "x_velocity": x_velocity},
-            "adversary": {"outcome": outcome, "reward_terms": {k: -v for k, v in terms.items()}},
+            "hopper": {"reward_terms": terms, "x_velocity": x_velocity},
+            "adversary": {"reward_terms": {k: -v for k, v in terms.items()}},
         }
         return {"hopper": reward, "adversary": -reward}, not healthy, infos

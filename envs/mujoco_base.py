@@ -19,6 +19,8 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
+from stackarena.envs.protocol import outcome
+
 
 def check_number(name: str, value: Any, minimum: float = 0.0, strict: bool = True) -> None:
     """Refuse, in one line, a game argument that is not a finite number above `minimum`
@@ -77,6 +79,7 @@ class MujocoParallelEnv(ParallelEnv):
         self.max_steps = max_steps
         self.agents: list[str] = []
         self.steps = 0
+        self.score = 0.0
         self._np_random, self._np_random_seed = seeding.np_random(None)
         self._observation_spaces: dict[str, spaces.Box] = {}
         self._action_spaces: dict[str, spaces.Box] = {}
@@ -116,6 +119,7 @@ class MujocoParallelEnv(ParallelEnv):
             self._np_random, self._np_random_seed = seeding.np_random(seed)
         mujoco.mj_resetData(self.model, self.data)
         self.steps = 0
+        self.score = 0.0  # player 0's return so far: its sign decides the game
         self.agents = list(self.possible_agents)
         self.reset_model()
         mujoco.mj_forward(self.model, self.data)
@@ -139,6 +143,10 @@ class MujocoParallelEnv(ParallelEnv):
         truncated = not terminated and self.steps >= self.max_steps
         observations = self._get_obs()
         agents = self.agents
+        self.score += rewards[agents[0]]
+        result = outcome(self.score, agents) if terminated or truncated else "ongoing"
+        for agent in agents:
+            infos[agent]["outcome"] = result
         terminations = dict.fromkeys(agents, terminated)
         truncations = dict.fromkeys(agents, truncated)
         if terminated or truncated:
@@ -228,6 +236,7 @@ class MujocoParallelEnv(ParallelEnv):
         return {
             "physics": torch.from_numpy(physics),
             "steps": self.steps,
+            "score": self.score,
             "agents": list(self.agents),
             "rng": self._np_random.bit_generator.state,
             "game": self._game_state(),
@@ -238,6 +247,9 @@ class MujocoParallelEnv(ParallelEnv):
         mujoco.mj_setState(self.model, self.data, physics, self._STATE_SPEC)
         mujoco.mj_forward(self.model, self.data)
         self.steps = int(snapshot["steps"])
+        self.score = float(snapshot.get("score", 0.0))  # absent from a training checkpoint
+        # written before games kept their score: only that episode's outcome, unused
+        # in training, counts from the restore
         self.agents = list(snapshot["agents"])
         self._np_random.bit_generator.state = snapshot["rng"]
         self._set_game_state(snapshot["game"])

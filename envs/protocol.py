@@ -2,12 +2,15 @@
 
 The learners need a centralized state, the training loop snapshots and restores games
 mid-episode, tournaments read the winner from the last infos, and everything assumes a
-zero-sum game between two players with symmetric action boxes. `tests/test_games.py`
+zero-sum game between two players with symmetric action boxes. Winning has one
+definition, `outcome` below: the score's sign (a game's score is player 0's return),
+which every game's last infos carry and every rating and report counts. `tests/test_games.py`
 runs every registered game through this protocol and its rules.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -17,7 +20,8 @@ from gymnasium import spaces
 @runtime_checkable
 class TwoPlayerZeroSumGame(Protocol):
     """Two agents; player 0's reward is player 1's negative at every step; the last
-    infos of a game carry `outcome`: the winner's agent name or "draw"."""
+    infos of a game carry `outcome` (`outcome(score, agents)`): the winner's agent name
+    or "draw"; "ongoing" before the last step."""
 
     possible_agents: list[str]
     state_space: spaces.Box  # the centralized critic's input, `state()`
@@ -52,3 +56,15 @@ class TwoPlayerZeroSumGame(Protocol):
     def dt(self) -> float:
         """Seconds of simulated time per step."""
         ...
+
+
+def result(scores: Any) -> np.ndarray:
+    """+1 where player 0 won, 0 for a draw, −1 where player 1 won, from scores (player
+    0's returns): the one definition of winning, for one score or an array of them."""
+    return np.sign(np.asarray(scores, dtype=float)).astype(int)
+
+
+def outcome(score: float, agents: Sequence[str]) -> str:
+    """The winner's agent name or "draw", for a finished game's score (player 0's
+    return): player 0 wins a positive score, player 1 a negative one."""
+    return {1: agents[0], 0: "draw", -1: agents[1]}[int(result(score))]

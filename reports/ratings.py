@@ -21,6 +21,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import minimize
 
+from stackarena.envs.protocol import result
+
 ELO = 400.0 / np.log(10.0)
 PRIOR = 1.0 / 10.0**2  # precision of the prior on each θ
 
@@ -93,12 +95,13 @@ def ratings(
     level: float = 0.95,
 ) -> pd.DataFrame:
     """One row per agent: games, rating, bootstrap CI (resampling games), from a frame
-    with columns `first`, `second`, `score` (the first agent's; its sign is the result).
+    with columns `first`, `second`, `score` (the first agent's; the game's result is
+    its sign, `protocol.result`, as the game's own outcome).
 
     `groups` maps agents to a pool (e.g. their role): each pool's ratings are centred on
     1500 on their own; agents not in `groups` share one pool."""
     first, second = games["first"].tolist(), games["second"].tolist()
-    outcome = np.sign(games["score"].to_numpy()).astype(int)
+    outcome = result(games["score"].to_numpy())
     point = fit(first, second, outcome)
     pool = np.array([(groups or {}).get(a, "") for a in point.agents])
 

@@ -14,6 +14,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from stackarena.envs.protocol import result
+
 NAN = float("nan")
 # Up to this many ways to split the two groups, a test with ties enumerates them all
 # (exact permutation distribution) instead of using the normal approximation.
@@ -21,12 +23,14 @@ EXACT_PERMUTATIONS = 50_000
 
 
 def summarize(scores: np.ndarray) -> dict[str, float]:
-    """n, mean, std, median, IQR, min, max and win/draw/loss rates of the scores
-    (std is NaN for one score: a single value has no spread)."""
+    """n, mean, std, median, IQR, min, max and win/draw/loss rates of the scores (a
+    result is the score's sign, `protocol.result`, as the game's outcome; std is NaN
+    for one score: a single value has no spread)."""
     x = np.asarray(scores, dtype=float)
     if len(x) == 0:
         return {"n": 0}
     q1, q3 = np.percentile(x, [25, 75])
+    won = result(x)
     return {
         "n": len(x),
         "mean": float(x.mean()),
@@ -35,9 +39,9 @@ def summarize(scores: np.ndarray) -> dict[str, float]:
         "iqr": float(q3 - q1),
         "min": float(x.min()),
         "max": float(x.max()),
-        "win": float((x > 0).mean()),
-        "draw": float((x == 0).mean()),
-        "loss": float((x < 0).mean()),
+        "win": float((won == 1).mean()),
+        "draw": float((won == 0).mean()),
+        "loss": float((won == -1).mean()),
     }
 
 
