@@ -148,16 +148,39 @@ def status(
     for row in rows:
         table.add_row(row["step"], row["what"], row["progress"], row["state"])
     Console(width=120).print(table)
+    if url is not None and all(row["state"] == "to do" for row in rows):
+        _point_to_other_scales(file, scale, url, root)
+
+
+def _point_to_other_scales(file: Path, scale: str, url: str, root: Path) -> None:
+    """Nothing of SCALE is stored: name the scales of this study that are."""
+    from stackarena.platform.study import SCALES, study_status
+
+    stored = [
+        other
+        for other in SCALES
+        if other != scale
+        and any(row["state"] != "to do" for row in study_status(_load(file, other), url, root))
+    ]
+    if stored:
+        typer.echo(
+            f"note: nothing of this study at the {scale} scale is stored; "
+            f"{' and '.join(stored)} {'is' if len(stored) == 1 else 'are'}: "
+            f"platform study status {file} --scale {stored[0]}",
+            err=True,
+        )
 
 
 @study_app.command("check")
 def check(file: StudyFile, scale: Scale = "paper") -> None:
-    """Validate a study file; print its steps' command lines.
+    """Validate a study file at every scale; print the steps' command lines at SCALE.
 
     Example: platform study check studies/hopper.toml
     """
-    from stackarena.platform.study import commands
+    from stackarena.platform.study import SCALES, commands
 
+    for other in SCALES:  # a mistake in any scale's table is a mistake in the file
+        _load(file, other)
     study = _load(file, scale)
     for line in commands(study):
         typer.echo(f"platform {shlex.join(line)}")

@@ -137,9 +137,13 @@ class _Where:
                     return n + 1
         return start + 1
 
-    def error(self, message: str, table: str | None, index: int | None, key: str | None):
+    def error(
+        self, message: str, table: str | None, index: int | None, key: str | None,
+        within: str | None = None,
+    ):  # fmt: skip
+        """The error at `key` of a table (`within`: the inline table holding the key)."""
         where = f"{table}[{index}]" if index is not None else (table or "")
-        label = ".".join(p for p in (where, key or "") if p)
+        label = ".".join(p for p in (where, within or "", key or "") if p)
         return StudyError(f"{self.path}:{self.line(table, index, key)}: {label}: {message}")
 
 
@@ -226,6 +230,8 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
         values = {**p["set"], **shrink["set"]}
         steps = shrink["pretrain_steps"] or p["steps"]
         _positive(where, "pretrain", i, rounds=p["rounds"], steps=steps)
+        origin = _Origin(("pretrain", i), (f"scale.{scale}", None), set(shrink["set"]))
+        _check_values(where, origin, values, {}, ("maddpg",))
         study.pretrains.append(PretrainStep(_name(where, p["name"], "pretrain", i) + suffix,
                                             _game(where, p["game"], "pretrain", i), p["rounds"],
                                             steps, values))  # fmt: skip
@@ -258,7 +264,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
             seeds, steps, values, axes, env, s["init"] + suffix if s["init"] else None, s["pack"],
             s["paired_seeds"],
         )  # fmt: skip
-        _check_sweep(where, i, step)
+        _check_sweep(where, i, step, set(shrink["set"]), f"scale.{scale}")
         if step.name in {x.name for x in study.sweeps}:
             raise where.error("another sweep has this name", "sweep", i, "name")
         study.sweeps.append(step)
@@ -336,7 +342,47 @@ def _split_axes(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, tuple
     return single, axes
 
 
-def _check_sweep(where: _Where, index: int, step: SweepStep) -> None:
+@dataclass(frozen=True)
+class _Origin:
+    """Where a step's `set` values come from: its own table, or the scale's `set` for
+    the keys the scale gives (so that an error names the line the value is on)."""
+
+    own: tuple[str, int | None]
+    scale: tuple[str, None]
+    scale_keys: set[str]
+
+    def of(self, key: str) -> tuple[str, int | None]:
+        return self.scale if key in self.scale_keys else self.own
+
+
+def _check_values(
+    where: _Where,
+    origin: _Origin,
+    values: dict[str, Any],
+    axes: dict[str, tuple[Any, ...]],
+    algos: tuple[str, ...],
+) -> None:
+    """Each `set` value and axis as the CLI parses it, one key at a time, so that an
+    error is reported at the key's own line."""
+    from stackarena.platform.grid import parse_axes, parse_overrides
+
+    for key, value in values.items():
+        try:
+            parse_overrides([f"{key}={_cli_value(value)}"], algos)
+        except GridError as error:
+            raise where.error(str(error), *origin.of(key), key, "set") from None
+    for key, choices in axes.items():
+        if key.startswith("env."):
+            continue
+        try:
+            parse_axes([f"{key}={_cli_axis(choices)}"], algos)
+        except GridError as error:
+            raise where.error(str(error), *origin.of(key), key, "set") from None
+
+
+def _check_sweep(
+    where: _Where, index: int, step: SweepStep, scale_keys: set[str], scale_table: str
+) -> None:
     """The sweep's values as the CLI checks them (the same parsers), before anything runs."""
     from stackarena.agents.config import ALGORITHMS
     from stackarena.envs import spec
@@ -353,13 +399,15 @@ def _check_sweep(where: _Where, index: int, step: SweepStep) -> None:
             raise where.error(f"a λ is a number ≥ 0, got {lam!r}", "sweep", index, "lambdas")
     if step.lambdas is not None and len(set(step.lambdas)) != len(step.lambdas):
         raise where.error("each λ once", "sweep", index, "lambdas")
-    try:
+    origin = _Origin(("sweep", index), (scale_table, None), scale_keys)
+    _check_values(where, origin, step.values, step.axes, step.algos)
+    try:  # all together too: a value may be refused beside another (an axis and a value)
         parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()], step.algos)
     except GridError as error:
-        key = next((k for k in step.values if f" {k}" in str(error) or f"{k!r}" in str(error)),
-                   None)  # fmt: skip
-        raise where.error(str(error), "sweep", index, key or "set") from None
+        raise where.error(str(error), "sweep", index, "set") from None
     for key, values in step.axes.items():
+        if not key.startswith("env."):
+            continue
         try:
             parse_axes([f"{key}={_cli_axis(values)}"], step.algos)
         except GridError as error:
@@ -499,8 +547,8 @@ def study_status(study: Study, url: str | None, root: Path) -> list[dict[str, An
             stored_games = max((r["games_stored"] for r in mine), default=0)
             expected = max((r["games_expected"] for r in mine), default=0)
             row = _row("tournament", f"{t.kind} {t.sweep}", stored_games, expected, "games")
-            if not mine:
-                row["state"] = "to do"
+            if not mine:  # not started: how many games it will play is not known yet
+                row.update(state="to do", progress="")
             rows.append(row)
         label = study.name + ("" if study.scale == "paper" else f"-{study.scale}")
         report = root / "reports" / f"report-{label}.html"

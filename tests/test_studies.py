@@ -92,8 +92,8 @@ games = 2
     [
         (("seeds = 2", 'seeds = "two"'), 7, "sweep[0].seeds: expected an integer"),
         (("steps = 300", "steps = 300\nstep = 5"), 9, "sweep[0].step: unknown key"),
-        (("batch_size = 16", "batch_size = -3"), 9, "sweep[0].batch_size: --set batch_size=-3"),
-        (("batch_size = 16", "lr = [0.001, -1]"), 9, "sweep[0].lr: --axis lr"),
+        (("batch_size = 16", "batch_size = -3"), 9, "sweep[0].set.batch_size: --set batch_size=-3"),
+        (("batch_size = 16", "lr = [0.001, -1]"), 9, "sweep[0].set.lr: --axis lr"),
         (('game = "cartpoles"', 'game = "chess"'), 6, "sweep[0].game: unknown"),
         (('sweep = "a"', 'sweep = "b"'), 13, "tournament[0].sweep: no sweep named 'b'"),
         (("games = 2", 'games = 2\nopponent = "x"'), 15, "tournament[0].opponent: round-robin"),
@@ -111,6 +111,27 @@ def test_a_bad_study_file_names_its_file_line_and_key(tmp_path, change, line, me
     text = str(error.value)
     assert text.startswith(f"{path}:{line}: " if line else f"{path}: "), text
     assert message in text and "\n" not in text
+
+
+SCALED = (
+    GOOD
+    + """
+[scale.quick]
+steps = 200
+set = { hidden = [8, 8], warmup_step = 50 }
+"""
+)
+
+
+def test_a_mistake_in_a_scale_is_named_at_its_line_by_check_at_any_scale(tmp_path, capsys) -> None:
+    path = tmp_path / "scaled.toml"
+    path.write_text(SCALED)
+    with pytest.raises(StudyError) as error:
+        load_study(path, "quick")
+    assert str(error.value).startswith(f"{path}:18: scale.quick.set.warmup_step: "), error.value
+    load_study(path)  # the paper scale does not use the quick table
+    code, _, err = cli(capsys, "study", "check", str(path))  # every scale checked
+    assert code == 2 and "scale.quick.set.warmup_step" in err
 
 
 def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) -> None:
@@ -138,6 +159,10 @@ def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) 
     code, out, _ = cli(capsys, "study", "status", str(study), "--scale", "quick",
                        "--root", str(root))  # fmt: skip
     assert code == 0 and out.count("done") >= 7 and "to do" not in out
+    # at the scale that was not run: every step to do, no "0/0", and where to look
+    code, out, err = cli(capsys, "study", "status", str(study), "--root", str(root))
+    assert code == 0 and "done" not in out and "0/0" not in out
+    assert f"platform study status {study} --scale quick" in err
 
     # a third seed: the sweep grows by one run per setting, the others stay as they are
     grown = tmp_path / "grown.toml"
@@ -221,7 +246,7 @@ def test_the_machine_scale_is_the_issues_size(name) -> None:
     (sweep,) = study.sweeps
     if name == "hopper":
         assert sweep.seeds == 8 and sweep.steps >= 200_000
-        assert sweep.algos == ("maddpg", "st-maddpg", "ppo", "st-ppo")
+        assert sweep.algos == ("maddpg", "st-maddpg")  # PPO does not fit 2.5 h beside them
         assert study.tournaments[0].options["trials"] >= 20
     else:
         assert sweep.seeds >= 4 and len(study.pretrains) == 1
