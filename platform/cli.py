@@ -7,6 +7,7 @@ before anything is written.
 
 from __future__ import annotations
 
+import inspect
 import sys
 from importlib.metadata import version
 from typing import Annotated
@@ -69,6 +70,50 @@ def _register() -> None:
     cli_probe.register(app)
     cli_sweep.register(app)
     cli_tournament.register(app)
+    _unwrap_helps(app)
+
+
+def aligned(header: list[str], rows: list[list[str]], right: frozenset[int]) -> list[str]:
+    """A plain-text table: each column as wide as its widest cell (`right`: the columns,
+    by index, aligned right); the last column is not padded."""
+    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
+
+    def line(row: list[str]) -> str:
+        cells = [
+            cell.rjust(w) if i in right else (cell if i == len(row) - 1 else cell.ljust(w))
+            for i, (cell, w) in enumerate(zip(row, widths, strict=True))
+        ]
+        return "  ".join(cells).rstrip()
+
+    return [line(header), *map(line, rows)]
+
+
+def unwrap(text: str) -> str:
+    """A docstring's paragraphs as single lines (Rich wraps them to the terminal; the
+    source's own line breaks would break each line a second time). A line that starts
+    a list item or is indented keeps its break."""
+    paragraphs = []
+    for paragraph in inspect.cleandoc(text).split("\n\n"):
+        lines = paragraph.splitlines()
+        out = lines[:1]
+        for line in lines[1:]:
+            if line.startswith(("- ", "  ", "Example")):
+                out.append(line)
+            else:
+                out[-1] += " " + line.strip()
+        paragraphs.append("\n".join(out))
+    return "\n\n".join(paragraphs)
+
+
+def _unwrap_helps(group: typer.Typer) -> None:
+    """Every command's and group's help, unwrapped (see `unwrap`)."""
+    for command in group.registered_commands:
+        text = command.help or inspect.getdoc(command.callback)
+        if text:
+            command.help = unwrap(text)
+    for sub_group in group.registered_groups:
+        if sub_group.typer_instance is not None:
+            _unwrap_helps(sub_group.typer_instance)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -186,15 +186,16 @@ def list_tournaments(
     if not rows:
         typer.echo("no tournaments yet (platform tournament round-robin SWEEP)")
         return
-    typer.echo(
-        f"{'id':>4}  {'kind':13s} {'sweep':16s} {'games':>11}  {'trajectories':>12}  settings"
-    )
-    for r in rows:
-        games = f"{r['games_stored']}/{r['games_expected']}"
-        typer.echo(
-            f"{r['id']:4d}  {r['kind']:13s} {r['sweep']:16s} {games:>11}  "
-            f"{r['trajectory_bytes'] / 1e6:9.2f} MB  {', '.join(r['settings'])}"
-        )
+    from stackarena.platform.cli import aligned
+
+    header = ["id", "kind", "sweep", "games", "trajectories", "settings"]
+    cells = [
+        [str(r["id"]), r["kind"], r["sweep"], f"{r['games_stored']}/{r['games_expected']}",
+         f"{r['trajectory_bytes'] / 1e6:.2f} MB", ", ".join(r["settings"])]
+        for r in rows
+    ]  # fmt: skip
+    for line in aligned(header, cells, right=frozenset({0, 3, 4})):
+        typer.echo(line)
 
 
 def list_games(
@@ -221,16 +222,17 @@ def list_games(
     if as_json:
         typer.echo(json.dumps(shown, indent=2))
         return
-    typer.echo(
-        f"{'game':>6}  {'player 0':16s} {'player 1':24s} {'setting':28s} {'#':>3} "
-        f"{'score':>9} {'length':>6}  {'outcome':10s} trajectory"
-    )
-    for r in shown:
-        typer.echo(
-            f"{r['id']:6d}  {r['p0']:16s} {r['p1']:24s} {r['setting']:28s} {r['game_index']:3d} "
-            f"{r['score']:+9.1f} {r['length']:6d}  {r['outcome']:10s} "
-            f"{'yes' if r['trajectory'] else '-'}"
-        )
+    from stackarena.platform.cli import aligned
+
+    header = ["game", "player 0", "player 1", "setting", "#", "score", "length", "outcome",
+              "trajectory"]  # fmt: skip
+    cells = [
+        [str(r["id"]), r["p0"], r["p1"], r["setting"], str(r["game_index"]),
+         f"{r['score']:+.1f}", str(r["length"]), r["outcome"], "yes" if r["trajectory"] else "-"]
+        for r in shown
+    ]  # fmt: skip
+    for line in aligned(header, cells, right=frozenset({0, 4, 5, 6})):
+        typer.echo(line)
     if len(shown) < len(rows):
         typer.echo(f"… {len(rows) - len(shown)} more (--limit 0 shows all)")
 
@@ -242,7 +244,11 @@ def replay(
         typer.Option(help="File to write: a video (.mp4, .gif) or a picture (.png, .pdf, .svg)."),
     ],
     fps: Annotated[
-        float | None, typer.Option(help="Video frames per second (default: real time, ≤ 30).")
+        float | None,
+        typer.Option(
+            help="About this many video frames per second (default: up to 30); the video "
+            "always plays at real time, every k-th step at step rate / k."
+        ),
     ] = None,
     root: RootOption = Path("arena"),
     db: DbOption = None,

@@ -318,6 +318,7 @@ def ratings_section(data: ReportData) -> Section | None:
     from stackarena.reports.ratings import ratings
 
     table = with_agents(ratings(data.rated, data.pools), data.rated_agents)
+    pooled = any(data.pools.values())  # else one scale: no pool column, always "-"
     section = Section("Ratings")
     section.notes.append(
         f"Bradley–Terry strengths with draws as ties (Davidson's model), fitted by maximum "
@@ -326,19 +327,20 @@ def ratings_section(data: ReportData) -> Section | None:
         "from 200 bootstrap resamples of the games. "
         + (
             "Roles are centred separately (they are not interchangeable)."
-            if any(data.pools.values())
+            if pooled
             else "Both roles share one scale (a symmetric game)."
         )
     )
     per_setting = (
         table.dropna(subset=["setting"])
-        .groupby(["pool", "setting"], as_index=False)["rating"]
+        .groupby(["pool", "setting"] if pooled else ["setting"], as_index=False)["rating"]
         .agg(["count", "mean", "min", "max"])
     )
     section.tables.append(
         ("Mean rating of each setting's agents", per_setting, data.queries["ratings"])
     )
-    shown = table[["agent", "pool", "games", "rating", "ci95_low", "ci95_high"]]
+    shown = table[["agent", *(["pool"] if pooled else []), "games", "rating", "ci95_low",
+                   "ci95_high"]]  # fmt: skip
     section.tables.append(("Every agent's rating", shown, data.queries["ratings"]))
     section.figures.append(
         ("Ratings per setting", figures.ratings_plot(table, "Ratings of the trained agents"))

@@ -109,6 +109,8 @@ def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path
     text = html.read_text()
     assert "Ladder matrix" in text and "Spearman ρ" in text
     assert "<h2>Ratings</h2>" in text and "Bradley–Terry" in text
+    ratings = text.split("<h2>Ratings</h2>")[1].split("<h2>")[0]
+    assert "<th>rating</th>" in ratings and "<th>pool</th>" not in ratings  # one scale
     ratings_out = subprocess.run(
         [*PLATFORM, "ratings", "lad", "--json", "--root", str(checkpointed)],
         capture_output=True,

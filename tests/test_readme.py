@@ -190,3 +190,12 @@ def test_every_documented_command_line_runs(tmp_path: Path) -> None:
     assert not failures, "\n".join(failures)
     assert (tmp_path / "game.mp4").stat().st_size > 1000
     assert (tmp_path / "runs.parquet").exists() and (root / "reports" / "report-demo.pdf").exists()
+
+
+def test_the_readme_lists_every_tournament_kind_as_the_registry_has_it() -> None:
+    from stackarena.tournaments.kinds import KINDS
+
+    text = README.read_text()
+    table = text.split("<!-- kinds:")[1].split("<!-- /kinds -->")[0]
+    rows = [line for line in table.splitlines() if line.startswith("| `")]
+    assert rows == [f"| `{k.name}` | {k.help} |" for k in KINDS.values()]

@@ -197,3 +197,15 @@ def test_the_cli_answers_help_without_torch_ray_or_mujoco() -> None:
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_a_replay_plays_at_real_time_at_every_game_rate() -> None:
+    from stackarena.envs import REGISTRY, make
+    from stackarena.tournaments.replay import video_rate
+
+    assert video_rate(50.0) == (2, 25.0)  # cartpoles: not 30 fps of every second step
+    assert video_rate(50.0, 50.0) == (1, 50.0) and video_rate(125.0, 60.0) == (2, 62.5)
+    for env_id in REGISTRY:
+        step_fps = 1.0 / make(env_id).dt
+        every, fps = video_rate(step_fps)
+        assert fps <= 30.0 and every * fps == step_fps  # a second of frames: a second of game

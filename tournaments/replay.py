@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -175,6 +176,14 @@ def replay_frames(game: StoredGame, width: int = 480, height: int = 360):
         env.close()
 
 
+def video_rate(step_fps: float, fps: float | None = None) -> tuple[int, float]:
+    """(every, frames per second): keep one step in `every` and play the frames at
+    step_fps / every, so that a video runs at real time; `every` is the one that brings
+    the rate nearest `fps` (default: the largest rate up to 30)."""
+    every = max(1, round(step_fps / fps)) if fps else max(1, math.ceil(step_fps / 30.0))
+    return every, step_fps / every
+
+
 def write_video(game: StoredGame, out: Path, fps: float | None = None) -> Path:
     """An .mp4 (H.264 through the ffmpeg that imageio-ffmpeg ships) or a .gif."""
     import imageio.v2 as imageio
@@ -183,9 +192,7 @@ def write_video(game: StoredGame, out: Path, fps: float | None = None) -> Path:
     from stackarena.envs import env_class
 
     dt = env_class(game.env_id)(**game.env_options).dt
-    step_fps = 1.0 / dt
-    fps = fps or min(step_fps, 30.0)
-    every = max(1, round(step_fps / fps))  # real time: keep one step in `every`
+    every, fps = video_rate(1.0 / dt, fps)
     frames = [f for i, f in enumerate(replay_frames(game)) if i % every == 0]
     if out.suffix.lower() == ".gif":
         iio.imwrite(out, frames, extension=".gif", duration=1000.0 / fps, loop=0)
