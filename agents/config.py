@@ -6,11 +6,13 @@ import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from stackarena.agents.solvers import SOLVERS
 
-PPO_ALGORITHMS = ("ppo", "st-ppo")
+if TYPE_CHECKING:
+    from stackarena.agents.protocols import CollectorClass, Learner
+
 # The activations `agents.networks` builds (kept here so that checking a config imports
 # no torch; a test holds the two lists equal).
 ACTIVATION_NAMES = ("silu", "tanh", "elu", "softplus", "relu")
@@ -22,8 +24,59 @@ def _check_activation(name: str, value: object) -> None:
         raise ValueError(f"{name} must be one of {', '.join(ACTIVATION_NAMES)}, got {value!r}")
 
 
+class AlgorithmConfig:
+    """What every algorithm's config is: a frozen dataclass (the subclass) with at least
+    these fields, registered with its algorithms in `ALGORITHM_SPECS`. The fields are the
+    subclass's own (their order is each config's stored order); this class adds what the
+    platform asks of every config."""
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]  # a dataclass, as `fields` asks
+    algo: str  # the algorithm's registered name
+    leader: int | None  # the leading player of a Stackelberg algorithm, else None
+    steps: int  # env steps of training
+    hidden: tuple[int, ...]  # hidden layer sizes
+    activation: str  # the actors' activation
+    seed: int  # seed of networks, sampling and the env
+    checkpoint_every: int  # env steps between checkpoints
+    device: str  # torch device
+    env_options: dict[str, Any]  # arguments of the game
+
+    @property
+    def stackelberg(self) -> bool:
+        """A leader and a follower (what the registry says of `algo`)."""
+        return algorithm(self.algo).stackelberg
+
+    def replace(self, **changes: Any) -> Any:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["hidden"] = list(self.hidden)
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Any:
+        values = dict(values)
+        if "hidden" in values:
+            values["hidden"] = tuple(values["hidden"])
+        return cls(**values)
+
+
+def _check_algo(config: AlgorithmConfig, family: type) -> None:
+    """`config.algo` is a registered algorithm whose config class is this one's."""
+    known = [n for n, s in ALGORITHM_SPECS.items() if issubclass(s.config, family)]
+    spec = ALGORITHM_SPECS.get(config.algo)
+    if spec is None or not isinstance(config, spec.config):
+        raise ValueError(f"unknown algo {config.algo!r}; known: {', '.join(known)}")
+    if spec.stackelberg and config.leader not in (0, 1):
+        raise ValueError(f"{config.algo} needs leader 0 or 1, got {config.leader!r}")
+    if not spec.stackelberg and config.leader is not None:
+        leading = [n for n in known if ALGORITHM_SPECS[n].stackelberg]
+        raise ValueError(f"{config.algo} has no leader; use algo {' or '.join(leading)}")
+
+
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(AlgorithmConfig):
     """PPO and ST-PPO (Spinning Up's defaults)."""
 
     algo: str = "ppo"  # "ppo" or "st-ppo" (the follower takes k× the leader's policy steps)
@@ -47,12 +100,7 @@ class PPOConfig:
     env_options: dict[str, Any] = field(default_factory=dict)  # arguments of the game
 
     def __post_init__(self) -> None:
-        if self.algo not in PPO_ALGORITHMS:
-            raise ValueError(f"unknown algo {self.algo!r}; known: {', '.join(PPO_ALGORITHMS)}")
-        if self.algo == "st-ppo" and self.leader not in (0, 1):
-            raise ValueError(f"st-ppo needs leader 0 or 1, got {self.leader!r}")
-        if self.algo == "ppo" and self.leader is not None:
-            raise ValueError("ppo has no leader; use algo st-ppo")
+        _check_algo(self, PPOConfig)
         for name in ["steps", "rollout_steps", "pi_iters", "v_iters", "k"]:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -65,10 +113,6 @@ class PPOConfig:
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
 
-    @property
-    def stackelberg(self) -> bool:
-        return self.algo == "st-ppo"
-
     def policy_iters(self) -> tuple[int, int]:
         """Policy steps per batch of player 0 and player 1."""
         if not self.stackelberg:
@@ -77,20 +121,9 @@ class PPOConfig:
         follower = leader * self.k
         return (leader, follower) if self.leader == 0 else (follower, leader)
 
-    def replace(self, **changes: Any) -> PPOConfig:
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
-
-
-MADDPG_ALGORITHMS = ("maddpg", "st-maddpg")
-
 
 @dataclass(frozen=True)
-class MADDPGConfig:
+class MADDPGConfig(AlgorithmConfig):
     """MADDPG and ST-MADDPG: the same learner, with or without the Stackelberg term."""
 
     algo: str = "maddpg"  # "maddpg" (plain gradients) or "st-maddpg" (leader's total derivative)
@@ -133,34 +166,10 @@ class MADDPGConfig:
     def __post_init__(self) -> None:
         check_config(self)
 
-    @property
-    def stackelberg(self) -> bool:
-        return self.algo == "st-maddpg"
-
-    def replace(self, **changes: Any) -> MADDPGConfig:
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> MADDPGConfig:
-        values = dict(values)
-        if "hidden" in values:
-            values["hidden"] = tuple(values["hidden"])
-        return cls(**values)
-
 
 def check_config(c: MADDPGConfig) -> None:
     """Raise ValueError with one clear sentence for the first bad field."""
-    if c.algo not in MADDPG_ALGORITHMS:
-        raise ValueError(f"unknown algo {c.algo!r}; known: {', '.join(MADDPG_ALGORITHMS)}")
-    if c.stackelberg and c.leader not in (0, 1):
-        raise ValueError(f"st-maddpg needs leader 0 or 1, got {c.leader!r}")
-    if not c.stackelberg and c.leader is not None:
-        raise ValueError("maddpg has no leader; use algo st-maddpg")
+    _check_algo(c, MADDPGConfig)
     positive_ints = ["steps", "batch_size", "buffer_size", "log_every"]
     non_negative_ints = [
         "cg_iters", "warmup_steps", "update_after", "checkpoint_every", "residual_every",
@@ -200,12 +209,14 @@ def check_config(c: MADDPGConfig) -> None:
         raise ValueError(f"init must be a file under the run root, got {c.init!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class AlgorithmSpec:
-    """Everything the rest of StackArena needs to know about one algorithm."""
+    """Everything the rest of StackArena needs to know about one algorithm: a new
+    algorithm is its config class (an `AlgorithmConfig`), its learner and collector (the
+    `agents.protocols` they keep) and one entry in `ALGORITHM_SPECS`."""
 
     name: str
-    config: type[MADDPGConfig] | type[PPOConfig]  # its typed config
+    config: type[AlgorithmConfig]  # its typed config
     stackelberg: bool  # a leader and a follower (the grid's `leader` axis applies)
     axes: tuple[str, ...]  # the grid axes its settings span: "leader", "lam"
     baseline: str  # the plain algorithm its settings are compared with first
@@ -231,24 +242,48 @@ ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
     spec.name: spec
     for spec in [
         AlgorithmSpec(
-            "maddpg", MADDPGConfig, False, (), "maddpg", True, True, ignores=STACKELBERG_SOLVE
+            name="maddpg", config=MADDPGConfig, stackelberg=False, axes=(), baseline="maddpg",
+            starts_from_pair=True, deterministic_actor=True, ignores=STACKELBERG_SOLVE,
         ),
-        AlgorithmSpec("st-maddpg", MADDPGConfig, True, ("leader", "lam"), "maddpg", True, True),
-        AlgorithmSpec("ppo", PPOConfig, False, (), "ppo", False, False, **PPO_PARTS),
+        AlgorithmSpec(
+            name="st-maddpg", config=MADDPGConfig, stackelberg=True, axes=("leader", "lam"),
+            baseline="maddpg", starts_from_pair=True, deterministic_actor=True,
+        ),
+        AlgorithmSpec(
+            name="ppo", config=PPOConfig, stackelberg=False, axes=(), baseline="ppo",
+            starts_from_pair=False, deterministic_actor=False, **PPO_PARTS,
+        ),
         # no λ: the follower's k× policy steps approximate the leader's best response
-        AlgorithmSpec("st-ppo", PPOConfig, True, ("leader",), "ppo", False, False, **PPO_PARTS),
+        AlgorithmSpec(
+            name="st-ppo", config=PPOConfig, stackelberg=True, axes=("leader",), baseline="ppo",
+            starts_from_pair=False, deterministic_actor=False, **PPO_PARTS,
+        ),
     ]
-}
-ALGORITHMS = tuple(ALGORITHM_SPECS)
-BASELINES = tuple(dict.fromkeys(s.baseline for s in ALGORITHM_SPECS.values()))
-Config = MADDPGConfig | PPOConfig
+}  # fmt: skip
+Config = AlgorithmConfig
+
+
+# What the registry holds, read from it when asked (an entry added at run time counts).
+def algorithms() -> tuple[str, ...]:
+    """Every registered algorithm's name."""
+    return tuple(ALGORITHM_SPECS)
+
+
+def baselines() -> tuple[str, ...]:
+    """The plain algorithms the others are compared with, in registry order."""
+    return tuple(dict.fromkeys(s.baseline for s in ALGORITHM_SPECS.values()))
+
+
+def config_fields() -> set[str]:
+    """Every field of every registered algorithm's config."""
+    return {f.name for s in ALGORITHM_SPECS.values() for f in fields(s.config)}
 
 
 def algorithm(name: str) -> AlgorithmSpec:
     try:
         return ALGORITHM_SPECS[name]
     except KeyError:
-        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}") from None
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(algorithms())}") from None
 
 
 def _imported(path: str) -> Any:
@@ -258,17 +293,17 @@ def _imported(path: str) -> Any:
     return getattr(importlib.import_module(module), name)
 
 
-def learner_class(algo: str) -> Any:
+def learner_class(algo: str) -> type[Learner]:
     """The learner class of `algo` (imported when first asked for: it imports torch)."""
     return _imported(algorithm(algo).learner)
 
 
-def collector_class(algo: str) -> Any:
+def collector_class(algo: str) -> CollectorClass:
     """The class that collects `algo`'s training batches (a replay buffer, rollouts)."""
     return _imported(algorithm(algo).collector)
 
 
-def config_class(algo: str) -> type[MADDPGConfig] | type[PPOConfig]:
+def config_class(algo: str) -> type[AlgorithmConfig]:
     return algorithm(algo).config
 
 
@@ -283,7 +318,6 @@ def population_key(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k not in MEMBER_FIELDS}
 
 
-CONFIG_FIELDS = {f.name for s in ALGORITHM_SPECS.values() for f in fields(s.config)}
 # Fields added after runs were first keyed by their config: at these values they are left
 # out of a run's key, so that the runs of earlier releases keep theirs.
 KEY_NEUTRAL = {

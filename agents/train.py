@@ -27,10 +27,17 @@ import numpy as np
 import torch
 
 from stackarena.agents.checkpoint import load_checkpoint, save_checkpoint
-from stackarena.agents.config import MADDPGConfig, algorithm, collector_class, learner_class
+from stackarena.agents.config import (
+    AlgorithmConfig,
+    MADDPGConfig,
+    algorithm,
+    collector_class,
+    learner_class,
+)
 from stackarena.agents.failpoints import fires
 from stackarena.agents.maddpg import MADDPG, GameSpec
 from stackarena.agents.ppo import PPO, PPOConfig, gae
+from stackarena.agents.protocols import StartsFromPair
 from stackarena.agents.replay import ReplayBuffer
 
 MetricsCallback = Callable[[int, dict[str, float]], None]
@@ -66,7 +73,7 @@ def seed_everything(seed: int) -> tuple[np.random.Generator, np.random.Generator
     return np.random.default_rng(explore), np.random.default_rng(replay), env_seed
 
 
-def actor_arch(config: MADDPGConfig | PPOConfig, spec: GameSpec) -> list[dict[str, Any]]:
+def actor_arch(config: AlgorithmConfig, spec: GameSpec) -> list[dict[str, Any]]:
     return [
         {
             "obs_dim": spec.obs_dims[i],
@@ -105,7 +112,7 @@ def _prune_states(run_dir: Path, keep: int | None) -> None:
 def _write_checkpoint(
     run_dir: Path,
     step: int,
-    config: MADDPGConfig | PPOConfig,
+    config: AlgorithmConfig,
     arch: list[dict[str, Any]],
     actors: list[dict],
     learner_state: dict[str, Any],
@@ -491,7 +498,7 @@ class Member:
     """One run of a population: its config, its game, where its files go, and who hears
     of its metrics and checkpoints (`train`'s arguments, per run)."""
 
-    config: MADDPGConfig | PPOConfig
+    config: AlgorithmConfig
     env: Any
     run_dir: Path | None = None
     on_metrics: MetricsCallback | None = None
@@ -500,7 +507,7 @@ class Member:
 
 
 def train(
-    config: MADDPGConfig | PPOConfig,
+    config: AlgorithmConfig,
     env: Any,
     *,
     run_dir: str | Path | None = None,
@@ -581,15 +588,16 @@ def train_population(
     episodes = [Episodes(emitter(k)) for k in range(len(members))]
     rngs = [seed_everything(m.seed) for m in configs]
     entry = algorithm(c.algo)  # the registry says which learner and which collector
-    learner: Any = learner_class(c.algo).for_game(configs, spec)  # seeds torch per member
+    learner = learner_class(c.algo).for_game(configs, spec)  # seeds torch per member
     if entry.starts_from_pair and init_root is not None:  # a pre-trained pair (`--init`)
+        assert isinstance(learner, StartsFromPair), f"{c.algo}'s learner has no load_actors"
         for k, member in enumerate(configs):
             init, sha = getattr(member, "init", ""), getattr(member, "init_sha256", "")
             if init:
                 saved_init = load_checkpoint(init_root / init, sha)
                 learner.load_actors(k, saved_init["learner"]["actors"])
     envs = [m.env for m in members]
-    collector: Any = collector_class(c.algo)(configs, envs, learner, spec, episodes, rngs)
+    collector = collector_class(c.algo)(configs, envs, learner, spec, episodes, rngs)
     logs = [MetricLog(collector.log_every, emitter(k)) for k in range(len(members))]
     checkpointer = Checkpointer(c.checkpoint_every, checkpoint_seconds)
     last_checkpoint: list[Path | None] = [None] * len(members)

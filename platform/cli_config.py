@@ -40,15 +40,15 @@ def config(
 
     Example: platform config cartpoles --algo st-maddpg --set lr=3e-4
     """
-    from stackarena.agents.config import ALGORITHMS, config_sources
+    from stackarena.agents.config import algorithms, config_sources
     from stackarena.envs import UnknownEnvError, spec
     from stackarena.platform.cli import UsageError
     from stackarena.platform.grid import parse_overrides
 
     try:
         env_id = spec(game).id
-        if algo not in ALGORITHMS:
-            raise GridError(f"--algo: unknown algorithm {algo!r}; known: {', '.join(ALGORITHMS)}")
+        if algo not in algorithms():
+            raise GridError(f"--algo: unknown algorithm {algo!r}; known: {', '.join(algorithms())}")
         layers: list[tuple[str, dict[str, Any]]] = []
         if study is not None:
             layers.append(_study_layer(study, scale, sweep, env_id, algo))

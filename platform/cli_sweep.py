@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.agents.config import ALGORITHMS, CONFIG_FIELDS, algorithm
+from stackarena.agents.config import algorithm, algorithms, config_fields
 from stackarena.envs import UnknownEnvError, spec
 from stackarena.platform.grid import (
     MANAGED,
@@ -93,7 +93,7 @@ def placement_from(gpus: float | None, resources: list[str] | None, device: str)
 
 SET_HELP = (
     "Config override KEY=VALUE (repeatable); `platform config GAME --algo A` prints every "
-    f"value and its source. Keys: {', '.join(sorted(CONFIG_FIELDS - MANAGED))}."
+    f"value and its source. Keys: {', '.join(sorted(config_fields() - MANAGED))}."
 )
 
 
@@ -256,8 +256,10 @@ def sweep(
         env_spec = spec(env)
         algos = tuple(a.strip() for a in algo.split(","))
         for a in algos:
-            if a not in ALGORITHMS:
-                raise GridError(f"--algo: unknown algorithm {a!r}; known: {', '.join(ALGORITHMS)}")
+            if a not in algorithms():
+                raise GridError(
+                    f"--algo: unknown algorithm {a!r}; known: {', '.join(algorithms())}"
+                )
         leaders = tuple(int(x) for x in parse_number_list(leader, "--leader", integer=True))
         if any(x not in (0, 1) for x in leaders):
             raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")

@@ -21,13 +21,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from stackarena.agents.config import (
-    ALGORITHMS,
-    CONFIG_FIELDS,
+    ALGORITHM_SPECS,
     KEY_NEUTRAL,
-    MADDPGConfig,
-    PPOConfig,
+    AlgorithmConfig,
     algorithm,
+    algorithms,
     config_class,
+    config_fields,
     default_config,
 )
 from stackarena.platform.errors import GridError
@@ -99,7 +99,11 @@ def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
 
 
 def _field_types() -> dict[str, Any]:
-    return {**typing.get_type_hints(PPOConfig), **typing.get_type_hints(MADDPGConfig)}
+    """Each config field's type, over every registered algorithm's config class."""
+    configs = dict.fromkeys(s.config for s in ALGORITHM_SPECS.values())
+    return {
+        k: t for c in configs for k, t in typing.get_type_hints(c).items() if k in config_fields()
+    }
 
 
 def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -108,14 +112,14 @@ def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, 
     With `algos`, a key that none of their configs has is refused, not dropped."""
     types = _field_types()
     fields_of = {a: {f.name for f in dataclasses.fields(config_class(a))} for a in algos}
-    settable = set().union(*fields_of.values()) - MANAGED if algos else CONFIG_FIELDS - MANAGED
+    settable = set().union(*fields_of.values()) - MANAGED if algos else config_fields() - MANAGED
     out: dict[str, Any] = {}
     for key, raw in parse_assignments(pairs, "--set").items():
         if key in ("init", "init_sha256"):
             raise GridError(
                 "--set init: a starting pair is chosen with --init NAME (a pre-training)"
             )
-        if key in CONFIG_FIELDS and key not in MANAGED and key not in settable:
+        if key in config_fields() and key not in MANAGED and key not in settable:
             raise GridError(
                 f"--set: {key!r} does not apply to {', '.join(algos)}; settable: "
                 f"{', '.join(sorted(settable))}"
@@ -131,7 +135,7 @@ def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, 
 
 def _check_values(values: dict[str, Any], algos: tuple[str, ...]) -> None:
     """Each value as its config checks it (choices, ranges), before anything is written."""
-    for algo in algos or ALGORITHMS:
+    for algo in algos or algorithms():
         cls = config_class(algo)
         own = {f.name for f in dataclasses.fields(cls)}
         for key, value in values.items():
@@ -279,7 +283,7 @@ class RunSpec:
 
     setting: Setting
     seed_index: int
-    config: MADDPGConfig | PPOConfig
+    config: AlgorithmConfig
     env_id: str
 
     @property

@@ -384,13 +384,13 @@ def _check_sweep(
     where: _Where, index: int, step: SweepStep, scale_keys: set[str], scale_table: str
 ) -> None:
     """The sweep's values as the CLI checks them (the same parsers), before anything runs."""
-    from stackarena.agents.config import ALGORITHMS
+    from stackarena.agents.config import algorithms
     from stackarena.envs import spec
     from stackarena.platform.grid import check_game_options, parse_axes, parse_overrides
 
     for algo in step.algos:
-        if algo not in ALGORITHMS:
-            raise where.error(f"unknown algorithm {algo!r}; known: {', '.join(ALGORITHMS)}",
+        if algo not in algorithms():
+            raise where.error(f"unknown algorithm {algo!r}; known: {', '.join(algorithms())}",
                               "sweep", index, "algos")  # fmt: skip
     if any(isinstance(x, bool) or x not in (0, 1) for x in step.leaders):
         raise where.error("leaders are 0 and 1", "sweep", index, "leaders")

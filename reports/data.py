@@ -69,12 +69,12 @@ class ReportData:
 
 
 def baseline_of(settings: set[str], prefix: str = "") -> str:
-    from stackarena.agents.config import BASELINES
+    from stackarena.agents.config import baselines
 
-    for name in BASELINES:
+    for name in baselines():
         if prefix + name in settings:
             return prefix + name
-    return prefix + BASELINES[0]
+    return prefix + baselines()[0]
 
 
 def _json(value):

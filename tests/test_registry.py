@@ -1,0 +1,80 @@
+"""A new algorithm is its config class and one registry entry: the grid, `--set`,
+`platform config`, the sweep and the stored runs take it with nothing else changed."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass
+
+import pytest
+
+from stackarena.agents.config import (
+    ALGORITHM_SPECS,
+    AlgorithmSpec,
+    MADDPGConfig,
+    algorithms,
+    config_fields,
+    config_from_dict,
+)
+from stackarena.platform.errors import GridError
+from stackarena.platform.grid import parse_overrides
+
+
+@dataclass(frozen=True)
+class SlowLeaderConfig(MADDPGConfig):
+    """ST-MADDPG whose leader would update every `leader_every` steps (the learner here is
+    MADDPG's own: what is tested is the plumbing, not an algorithm)."""
+
+    algo: str = "st-slow"
+    leader_every: int = 2
+
+
+SLOW = AlgorithmSpec(
+    name="st-slow", config=SlowLeaderConfig, stackelberg=True, axes=("leader", "lam"),
+    baseline="maddpg", starts_from_pair=True, deterministic_actor=True,
+)  # fmt: skip
+
+
+@pytest.fixture
+def registered(monkeypatch):
+    monkeypatch.setitem(ALGORITHM_SPECS, "st-slow", SLOW)
+
+
+def test_the_registry_is_read_when_asked(registered) -> None:
+    assert "st-slow" in algorithms() and "leader_every" in config_fields()
+    config = SlowLeaderConfig(leader=1, leader_every=3)
+    assert config.stackelberg and config_from_dict(config.to_dict()) == config
+    assert parse_overrides(["leader_every=4"], ("maddpg", "st-slow")) == {"leader_every": 4}
+    with pytest.raises(GridError, match="does not apply to maddpg"):
+        parse_overrides(["leader_every=4"], ("maddpg",))
+    with pytest.raises(ValueError, match="st-slow needs leader 0 or 1"):
+        SlowLeaderConfig()
+
+
+def test_a_registered_algorithm_sweeps_from_the_cli(registered, tmp_path, capsys) -> None:
+    from stackarena.platform.cli import main
+
+    def cli(*argv: str) -> str:
+        with pytest.raises(SystemExit) as done:
+            main(list(argv))
+        printed = capsys.readouterr()
+        assert done.value.code == 0, printed.err
+        return printed.out
+
+    shown = cli("config", "cartpoles", "--algo", "st-slow", "--set", "leader_every=3")
+    assert any(line.split()[:3] == ["leader_every", "3", "--set"] for line in shown.splitlines())
+    root = tmp_path / "arena"
+    cli(
+        "sweep", "cartpoles", "--algo", "maddpg,st-slow", "--leader", "0", "--seeds", "1",
+        "--steps", "200", "--set", "leader_every=3", "--set", "hidden=8,8",
+        "--set", "warmup_steps=100", "--set", "update_after=50", "--set", "batch_size=16",
+        "--name", "slow", "--no-ray", "--root", str(root),
+    )  # fmt: skip
+    with sqlite3.connect(root / "arena.db") as c:
+        rows = c.execute("select setting, status, config from runs order by setting").fetchall()
+    assert [(s, status) for s, status, _ in rows] == [
+        ("maddpg", "done"), ("st-slow-leader0-lam1", "done"),
+    ]  # fmt: skip
+    stored = json.loads(rows[1][2])
+    assert stored["algo"] == "st-slow" and stored["leader_every"] == 3
