@@ -155,38 +155,48 @@ class Finding:
         return s is not None and (s.p_holm < 0.05) != (g.p_holm < 0.05)
 
 
-def _u_frame(per_game: list[UTest], per_seed: list[UTest]) -> pd.DataFrame:
-    """Both units side by side, one row per comparison."""
-    seed = {(t.a, t.b): t for t in per_seed}
+def main_findings(findings: list[Finding], baseline: str) -> list[Finding]:
+    """The comparisons an experiment is about: each setting against the baseline, and
+    leader 0 against leader 1 of otherwise equal settings, each once (from the tournament
+    with the most games of the pair). The others stay in their tournaments' tables."""
+
+    def main(f: Finding) -> bool:
+        if baseline in (f.a, f.b):
+            return True
+        return any(
+            f.a.replace(x, y) == f.b for x, y in (("leader0", "leader1"), ("leader1", "leader0"))
+        )
+
+    best: dict[tuple[str, str], Finding] = {}
+    for f in filter(main, findings):
+        games = f.per_game.n_a + f.per_game.n_b
+        kept = best.get((f.a, f.b))
+        if kept is None or games > kept.per_game.n_a + kept.per_game.n_b:
+            best[(f.a, f.b)] = f
+    return list(best.values())
+
+
+def _u_frame(tests: list[UTest], unit: str) -> pd.DataFrame:
+    """One unit's U tests, one row per comparison, under human column names."""
     rows = []
-    for g in per_game:
-        s = seed.get((g.a, g.b))
+    for t in tests:
         row = {
-            "a": g.a,
-            "b": g.b,
-            "mean_a": g.mean_a,
-            "mean_b": g.mean_b,
-            "diff": g.mean_difference,
-            "A12": g.a12,
-            "cliffs_delta": g.cliffs_delta,
-            "game: n": f"{g.n_a}/{g.n_b}",
-            "game: U": g.u,
-            "game: p": g.p,
-            "game: p_holm": g.p_holm,
-            "game: ci95": f"{num(g.ci_low)} to {num(g.ci_high)}",
-            "game: method": g.method,
+            "a": t.a,
+            "b": t.b,
+            "mean of a": t.mean_a,
+            "mean of b": t.mean_b,
+            "a − b": t.mean_difference,
+            "95% CI of a − b": f"{num(t.ci_low)} to {num(t.ci_high)}",
+            f"{unit}s (a / b)": f"{t.n_a} / {t.n_b}",
+            "U": t.u,
+            "p": t.p,
+            "p (Holm)": t.p_holm,
         }
-        if s is not None:
-            row |= {
-                "seed: n": f"{s.n_a}/{s.n_b}",
-                "seed: U": s.u,
-                "seed: p": s.p,
-                "seed: p_holm": s.p_holm,
-                "seed: ci95": f"{num(s.ci_low)} to {num(s.ci_high)}",
-                "seed: method": s.method,
-                "seed: can reach 0.05": "yes" if s.can_reach else "no",
-            }
-        rows.append(row)
+        if unit == "game":
+            row |= {"A12": t.a12, "Cliff's δ": t.cliffs_delta}
+        else:
+            row["can reach p < 0.05"] = "yes" if t.can_reach else "no"
+        rows.append(row | {"method": t.method})
     return pd.DataFrame(rows)
 
 
@@ -240,13 +250,22 @@ def tournament_section(
         paired_section(section, games, agent, pairs, t.query)
     findings = []
     if game_tests:
+        if seed_tests:
+            section.tables.append(
+                (
+                    "Per seed (each trained agent's mean score: the independent unit): "
+                    "Mann-Whitney U tests, two-sided, Holm-corrected over the table; "
+                    "bootstrap 95% CI of the mean difference",
+                    _u_frame(seed_tests, "seed"),
+                    t.query,
+                )
+            )
         section.tables.append(
             (
-                "Mann-Whitney U tests, two-sided, at both units: per game (as the paper; the "
-                "games of one agent are not independent) and per seed (each trained agent's "
-                "mean score: the independent unit). Holm over each unit's column; bootstrap "
-                "95% CI of the mean difference; A12 = P(a > b) + ½P(a = b) per game",
-                _u_frame(game_tests, seed_tests),
+                "Per game (as the paper; the games of one agent are not independent): "
+                "Mann-Whitney U tests, two-sided, Holm-corrected over the table; bootstrap "
+                "95% CI of the mean difference; A12 = P(a > b) + ½P(a = b)",
+                _u_frame(game_tests, "game"),
                 t.query,
             )
         )
@@ -500,6 +519,7 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
         tournaments.append(section)
         if kind(t.kind).headline:  # it compares the settings' final agents
             findings += found
+    findings = main_findings(findings, data.baseline)
     if not data.tournaments:
         tournaments.append(
             Section(
@@ -568,7 +588,7 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
         f"Report made {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC} by {code_version()}",
         f"Packages: {package_versions()}",
     ]
-    prov.notes += [f"Query {name}: {sql}" for name, sql in data.queries.items()]
+    prov.notes.append("Every table's rows come from a query of the store; the appendix lists them.")
     judged = [x for x in (ratings_section(data), exploit_section(data, data.baseline)) if x]
     return [headline, runs, *tournaments, *judged, prov]
 
@@ -604,6 +624,9 @@ figure,tr{break-inside:avoid} img{max-height:120mm;width:auto;max-width:100%}
 
 
 def to_html(title: str, sections: list[Section]) -> str:
+    """The page: each section's notes, tables and figures; every table names the query its
+    rows came from, and the queries are written out once, in an appendix at the end."""
+    queries: dict[str, int] = {}  # each distinct query (or source) → its number
     parts = [
         f"<!doctype html><html lang='en'><head><meta charset='utf-8'><meta name='viewport' "
         f"content='width=device-width, initial-scale=1'><title>{html.escape(title)}</title>"
@@ -621,10 +644,11 @@ def to_html(title: str, sections: list[Section]) -> str:
                 "<tr>" + "".join(f"<td>{html.escape(fmt(v))}</td>" for v in row) + "</tr>"
                 for row in frame.itertuples(index=False)
             )
+            n = queries.setdefault(sql, len(queries) + 1)
             parts.append(
                 f"<p><b>{html.escape(caption)}</b></p><div class='scroll'><table>"
                 f"<tr>{head}</tr>{body}</table></div>"
-                f"<p class='sql'>from: {html.escape(sql)}</p>"
+                f"<p class='sql'>rows: <a href='#query-{n}'>query {n}</a></p>"
             )
         for caption, fig in s.figures:
             parts.append(
@@ -632,6 +656,13 @@ def to_html(title: str, sections: list[Section]) -> str:
                 f"src='data:image/png;base64,{_png(fig)}'><figcaption>"
                 f"{html.escape(caption)}</figcaption></figure>"
             )
+        parts.append("</section>")
+    if queries:
+        parts.append("<section class='queries'><h2>Appendix: the queries</h2>")
+        parts += [
+            f"<p class='sql' id='query-{n}'>{n}. {html.escape(sql)}</p>"
+            for sql, n in queries.items()
+        ]
         parts.append("</section>")
     parts.append("</body></html>")
     return "\n".join(parts)
@@ -716,21 +747,30 @@ def make_study_report(
         engine.dispose()
     top = Section("The experiment")
     top.notes.append(
-        "Per sweep (one game each), its first tournament: scores by setting, the U tests "
-        f"against the baseline at both units (verdicts at the {unit} unit), and the score "
-        "distributions. The sweeps' own sections follow."
+        "Per sweep (one game each): the verdict of each comparison at the "
+        f"{unit} unit with the other unit beside it, and the score of each setting. The "
+        "sweeps' own sections follow, with every tournament's tables."
     )
     sections: list[Section] = [top]
     provenance: Section | None = None
     for name, data in loaded:
         built = build(data, unit)
-        first = next((s for s in built if s.title.startswith("Tournament ")), None)
-        if first is not None:
-            top.tables += [(f"{name}: {caption}", rows, sql) for caption, rows, sql in first.tables]
-            top.figures += [(f"{name}: {caption}", fig) for caption, fig in first.figures]
-        else:
-            top.notes.append(f"{name}: no tournament stored yet.")
+        headline = next(s for s in built if s.title == "Headline")
+        runs = next(s for s in built if s.title == "Runs")
+        warnings = [note for note in headline.notes if note.startswith("Warning")]
+        top.notes += [f"{name}: {note}" for note in headline.notes if note not in warnings]
+        if warnings:  # in full in the sweep's Runs section
+            top.notes.append(
+                f"Warning, {name}: {len(warnings)} warnings about its learners' health "
+                f"(critic past its return bound, Stackelberg solve truncated or inexact); "
+                f"see {name}: Runs."
+            )
+            runs.notes[:0] = warnings
+        top.tables += [(f"{name}: {caption}", rows, sql) for caption, rows, sql in headline.tables]
+        top.figures += [(f"{name}: {caption}", fig) for caption, fig in headline.figures]
         for s in built:
+            if s is headline:  # gathered above
+                continue
             if s.title == "Provenance":
                 provenance = s
                 continue

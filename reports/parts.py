@@ -51,13 +51,14 @@ class TournamentView:
 
 
 def fmt(value: object) -> str:
+    """A number at three significant digits (a whole number from 1000 on), NaN as "–"."""
     if isinstance(value, float | np.floating):
         number = float(value)
         if np.isnan(number):
             return "–"
-        if number != 0 and abs(number) < 1e-2:
-            return f"{number:.3g}"
-        return f"{number:.3f}".rstrip("0").rstrip(".")
+        if abs(number) >= 1000:
+            return f"{number:.0f}"
+        return f"{number:.3g}"
     return str(value)
 
 

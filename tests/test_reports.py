@@ -42,8 +42,8 @@ def sections_of(root: Path, unit: str = "seed"):
     return data, build(data, unit)
 
 
-def u_table_of(section):
-    (found,) = [(c, t, q) for c, t, q in section.tables if c.startswith("Mann-Whitney")]
+def u_table_of(section, unit: str = "game"):
+    (found,) = [(c, t, q) for c, t, q in section.tables if c.startswith(f"Per {unit} (")]
     return found
 
 
@@ -51,7 +51,8 @@ def test_u_table_numbers_equal_scipy_on_the_stored_rows(reported: Path) -> None:
     _, sections = sections_of(reported)
     (tournament,) = [s for s in sections if s.title.startswith("Tournament")]
     caption, table, sql = u_table_of(tournament)
-    assert "per game" in caption and "per seed" in caption and "FROM games" in sql
+    _, by_seed, _ = u_table_of(tournament, "seed")
+    assert "Mann-Whitney" in caption and "FROM games" in sql
     with sqlite3.connect(reported / "arena.db") as c:
         rows = c.execute("select setting, p0, score from games").fetchall()
     scores = {s: np.array([v for k, _, v in rows if k == s]) for s in {k for k, _, _ in rows}}
@@ -60,16 +61,17 @@ def test_u_table_numbers_equal_scipy_on_the_stored_rows(reported: Path) -> None:
         for s in scores
         for agents in [sorted({a for k, a, _ in rows if k == s})]
     }
-    for row in table.to_dict("records"):
+    for row, seed_row in zip(table.to_dict("records"), by_seed.to_dict("records"), strict=True):
         a, b = row["a"], row["b"]
         ref = stats.mannwhitneyu(scores[a], scores[b], alternative="two-sided")
-        assert ref.statistic == row["game: U"] and row["game: p"] == pytest.approx(ref.pvalue)
+        assert ref.statistic == row["U"] and row["p"] == pytest.approx(ref.pvalue)
         assert pytest.approx(ref.statistic / (len(scores[a]) * len(scores[b]))) == row["A12"]
-        assert row["game: n"] == f"{2 * 2 * 5}/{2 * 2 * 5}"
+        assert row["games (a / b)"] == f"{2 * 2 * 5} / {2 * 2 * 5}"
         # per seed: one mean per agent, 2 vs 2 without ties: scipy's exact test
+        assert (seed_row["a"], seed_row["b"]) == (a, b)
         ref = stats.mannwhitneyu(seeds[a], seeds[b], alternative="two-sided", method="exact")
-        assert ref.statistic == row["seed: U"] and row["seed: p"] == pytest.approx(ref.pvalue)
-        assert row["seed: n"] == "2/2" and row["seed: can reach 0.05"] == "no"
+        assert ref.statistic == seed_row["U"] and seed_row["p"] == pytest.approx(ref.pvalue)
+        assert seed_row["seeds (a / b)"] == "2 / 2" and seed_row["can reach p < 0.05"] == "no"
 
 
 def test_headline_comes_first_and_judges_per_seed(reported: Path) -> None:
@@ -93,8 +95,8 @@ def test_headline_comes_first_and_judges_per_seed(reported: Path) -> None:
 def test_per_seed_unit_has_one_value_per_agent_and_warns(reported: Path) -> None:
     _, sections = sections_of(reported, unit="seed")
     (tournament,) = [s for s in sections if s.title.startswith("Tournament")]
-    table = u_table_of(tournament)[1]
-    assert list(table["seed: n"]) == ["2/2"]
+    table = u_table_of(tournament, "seed")[1]
+    assert list(table["seeds (a / b)"]) == ["2 / 2"]
     assert any("cannot reach p < 0.05" in n for n in tournament.notes)
 
 
@@ -180,6 +182,11 @@ def test_report_cli_writes_html_and_pdf(reported: Path, tmp_path: Path) -> None:
     assert html.count("data:image/png;base64,") >= 3  # training, diagnostics, distributions
     assert "http://" not in html and "https://" not in html  # self-contained
     assert "Provenance" in html and "FROM games" in html and "torch " in html
+    # the SQL is written once, in the appendix; each table links to its query there
+    body, appendix = html.split("<h2>Appendix: the queries</h2>")
+    assert "FROM games" not in body and "FROM games" in appendix
+    links = set(re.findall(r"href='#(query-\d+)'", body))
+    assert links and links == set(re.findall(r"id='(query-\d+)'", appendix))
     bad = subprocess.run(
         [*PLATFORM, "report", "nosuch", "--root", str(reported), "--out", str(tmp_path / "no")],
         capture_output=True,

@@ -144,7 +144,8 @@ def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) 
     report = root / "reports" / "report-cartpoles-quick.html"
     assert report.is_file() and (root / "reports" / "report-cartpoles-quick.pdf").is_file()
     page = report.read_text()
-    assert page.index("The experiment") < page.index("cartpoles-symmetric-quick: Headline")
+    top = page[page.index("The experiment") : page.index("cartpoles-symmetric-quick: Runs")]
+    assert "cartpoles-symmetric-quick: st-maddpg" in top and "<img" in top  # verdicts, figure
     with sqlite3.connect(root / "arena.db") as c:
         counts = [c.execute(f"select count(*) from {t}").fetchone()[0] for t in
                   ("runs", "checkpoints", "metrics", "games")]  # fmt: skip
