@@ -644,11 +644,11 @@ def to_html(title: str, sections: list[Section]) -> str:
                 "<tr>" + "".join(f"<td>{html.escape(fmt(v))}</td>" for v in row) + "</tr>"
                 for row in frame.itertuples(index=False)
             )
-            n = queries.setdefault(sql, len(queries) + 1)
+            q = queries.setdefault(sql, len(queries) + 1)
             parts.append(
                 f"<p><b>{html.escape(caption)}</b></p><div class='scroll'><table>"
                 f"<tr>{head}</tr>{body}</table></div>"
-                f"<p class='sql'>rows: <a href='#query-{n}'>query {n}</a></p>"
+                f"<p class='sql'>rows: <a href='#query-{q}'>query {q}</a></p>"
             )
         for caption, fig in s.figures:
             parts.append(
@@ -660,8 +660,8 @@ def to_html(title: str, sections: list[Section]) -> str:
     if queries:
         parts.append("<section class='queries'><h2>Appendix: the queries</h2>")
         parts += [
-            f"<p class='sql' id='query-{n}'>{n}. {html.escape(sql)}</p>"
-            for sql, n in queries.items()
+            f"<p class='sql' id='query-{q}'>{q}. {html.escape(sql)}</p>"
+            for sql, q in queries.items()
         ]
         parts.append("</section>")
     parts.append("</body></html>")
