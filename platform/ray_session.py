@@ -148,8 +148,8 @@ def ray_session(address: str | None, workers: int, check: bool = False) -> Itera
         if address is None:
             reap_stale_sessions()
         try:
-            ray.init(
-                address=address,
+            ray.init(  # "local": a Ray of its own, never one `ray start` left running here
+                address=address or "local",
                 num_cpus=None if address else workers,
                 include_dashboard=False,
                 logging_level=logging.ERROR,
