@@ -1,9 +1,10 @@
 """A study's result as Markdown: per sweep (one game each) and setting, the first
 round-robin's scores (player 0's return per game) and the U tests against the
 baseline (or the sweep's first setting) at both units; each setting's critic health and
-Stackelberg diagnostics; and, where a cross-setting tournament was played, each
-setting's player 0 against the baseline's player 1 of the same seed, beside the
-baseline's own player 0 against that player 1 (paired by seed).
+Stackelberg diagnostics; where a cross-setting tournament was played, each setting's
+player 0 against the baseline's player 1 of the same seed, beside the baseline's own
+player 0 against that player 1 (paired by seed); where disturbance or heuristic
+tournaments were played, each setting's scores there (per game and per seed).
 
     python tools/study_table.py --root ROOT SWEEP [SWEEP ...]
 
@@ -96,6 +97,76 @@ def against_baseline(data: ReportData) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _tests(groups: dict[str, np.ndarray], seeds: dict[str, np.ndarray], reference: str):
+    """Each group against `reference`: the per-game and the per-seed U test."""
+    pairs = [(g, reference) for g in sorted(groups) if g != reference and reference in groups]
+    by_game = {t.a: t for t in u_table(groups, pairs)}
+    by_seed = {t.a: t for t in u_table(seeds, pairs)}
+    return by_game, by_seed
+
+
+def _p(test) -> str:
+    return f"{test.p:.3g} ({test.p_holm:.3g})" if test is not None else "—"
+
+
+def disturbance_rows(data: ReportData) -> pd.DataFrame:
+    """The largest disturbance tournament: per setting and strength, the trained player
+    0's return per trial and per seed, each setting against the baseline at that strength."""
+    t = largest(data, "disturbance")
+    if t is None or t.games.empty:
+        return pd.DataFrame()
+    games = t.games.assign(force=t.games["stats"].map(lambda x: float(x.get("max_force", 0.0))))
+    rows = []
+    for force, level in games.groupby("force"):
+        groups = {s: g["score"].to_numpy() for s, g in level.groupby("p0_setting")}
+        means = level.groupby(["p0_setting", "p0_seed"])["score"].mean()
+        seeds = {s: means[s].to_numpy() for s in groups}
+        by_game, by_seed = _tests(groups, seeds, data.baseline)
+        for setting in sorted(groups, key=lambda x: (x != data.baseline, x)):
+            x = summarize(groups[setting])
+            rows.append({
+                "force (N)": f"{force:g}", "setting": setting, "trials": x["n"],
+                "mean ± std (per trial)": f"{x['mean']:.1f} ± {x['std']:.1f}",
+                "mean ± std (per seed)": f"{seeds[setting].mean():.1f} ± "
+                f"{seeds[setting].std(ddof=1):.1f}",
+                "median": x["median"], "vs baseline: p per trial (Holm)": _p(by_game.get(setting)),
+                "p per seed (Holm)": _p(by_seed.get(setting)), "seeds": len(seeds[setting]),
+            })  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def heuristic_rows(data: ReportData) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The largest heuristic tournament, from the trained role's side: per setting its
+    score and the game's statistics (fencing: attacks) per game and per seed, each setting
+    against the baseline; and the five best agents."""
+    t = largest(data, "heuristic")
+    if t is None or t.games.empty:
+        return pd.DataFrame(), pd.DataFrame()
+    role = int(t.config.get("role", 0))
+    who = f"p{role}"
+    games = t.games.assign(score=(-1.0 if role == 1 else 1.0) * t.games["score"])
+    games = games.assign(attacks=games["stats"].map(lambda x: x.get("attacks", np.nan)))
+    groups = {s: g["score"].to_numpy() for s, g in games.groupby(f"{who}_setting")}
+    agents = games.groupby([f"{who}_setting", f"{who}_seed"])[["score", "attacks"]].mean()
+    seeds = {s: agents.loc[s, "score"].to_numpy() for s in groups}
+    by_game, by_seed = _tests(groups, seeds, data.baseline)
+    rows = []
+    for setting in sorted(groups, key=lambda x: (x != data.baseline, x)):
+        x = summarize(groups[setting])
+        rows.append({
+            "setting": setting, "games": x["n"],
+            "mean ± std (per game)": f"{x['mean']:.1f} ± {x['std']:.1f}",
+            "mean ± std (per seed)": f"{seeds[setting].mean():.1f} ± "
+            f"{seeds[setting].std(ddof=1):.1f}",
+            "attacks per game": agents.loc[setting, "attacks"].mean(),
+            "vs baseline: p per game (Holm)": _p(by_game.get(setting)),
+            "p per seed (Holm)": _p(by_seed.get(setting)), "seeds": len(seeds[setting]),
+        })  # fmt: skip
+    top = agents.reset_index().nlargest(5, "score")
+    top.columns = ["setting", "seed", "score per game", "attacks per game"]
+    return pd.DataFrame(rows), top
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("sweeps", nargs="+")
@@ -112,6 +183,13 @@ def main() -> None:
         health, _, _ = critic_health(data.metrics, data.runs, data.sweep["env_id"])
         solves, _ = solve_health(data.metrics)
         extra.append((sweep, health, solves, against_baseline(data)))
+        shocks = disturbance_rows(data)
+        if not shocks.empty:
+            markdown(f"Random disturbances, {sweep} (the trained player 0's return):", shocks)
+        versus_heuristic, top = heuristic_rows(data)
+        if not versus_heuristic.empty:
+            markdown(f"Against the scripted opponent, {sweep}:", versus_heuristic)
+            markdown(f"The five best agents against it, {sweep}:", top)
     for sweep, health, solves, versus in extra:
         if not health.empty:
             markdown(f"Critic health, {sweep}:", health)
