@@ -252,7 +252,8 @@ def describe(grid: dict[str, Any]) -> str:
 class TensorBoardMirror:
     """Every metric the driver stores, also written as TensorBoard event files:
     `<dir>/<setting>/seed<k>`, one run per seed grouped by setting, so that
-    `tensorboard --logdir ROOT/tensorboard` shows a running sweep's curves."""
+    `tensorboard --logdir ROOT/tensorboard` shows a running sweep's curves; each run's
+    resolved config is its hyperparameters (the HPARAMS tab, against its episode score)."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
@@ -264,10 +265,27 @@ class TensorBoardMirror:
 
             logdir = self.folder / run.setting / f"seed{run.seed_index}"
             self.writers[key] = SummaryWriter(log_dir=str(logdir), max_queue=1000)
+            self._hparams(self.writers[key], run)
         writer = self.writers[key]
         for step, name, value in metrics:
             writer.add_scalar(name, value, step)
         writer.flush()
+
+    @staticmethod
+    def _hparams(writer: Any, run: Run) -> None:
+        """The run's config as hyperparameters, in the run's own event file (not the
+        new folder `SummaryWriter.add_hparams` makes)."""
+        from torch.utils.tensorboard.summary import hparams
+
+        values = {
+            k: v if isinstance(v, (bool, int, float, str)) else json.dumps(v)
+            for k, v in run.config.items()
+            if v is not None
+        }
+        values |= {"setting": run.setting, "seed_index": run.seed_index}
+        file_writer = writer._get_file_writer()
+        for summary in hparams(values, {"episode/score": 0.0}):
+            file_writer.add_summary(summary)
 
     def close(self, key: str | None = None) -> None:
         for k in [key] if key is not None else list(self.writers):

@@ -151,6 +151,13 @@ def test_a_sweep_mirrors_its_stored_metrics_to_tensorboard(tmp_path: Path) -> No
     mirrored = [(e.step, e.value) for e in events.Scalars("update/residual_estimate")]
     assert len(stored) == 3 and [s for s, _ in mirrored] == [s for s, _ in stored]
     assert [v for _, v in mirrored] == pytest.approx([v for _, v in stored], rel=1e-6)  # float32
+    # the run's config as its hyperparameters, in the same event file
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    content = events.SummaryMetadata("_hparams_/session_start_info").plugin_data.content
+    start = plugin_data_pb2.HParamsPluginData.FromString(content).session_start_info.hparams
+    assert start["lam"].number_value == 1.0 and start["leader"].number_value == 0
+    assert start["setting"].string_value == "st-maddpg-leader0-lam1"
 
 
 def test_no_ray_sweep_and_tournament_from_the_cli(tmp_path: Path) -> None:
