@@ -147,6 +147,106 @@ class _Where:
         return StudyError(f"{self.path}:{self.line(table, index, key)}: {label}: {message}")
 
 
+@dataclass(frozen=True)
+class Key:
+    """One key of a study file's table: its types, its default (`_REQUIRED`: it must be
+    there) and what it means (the README's study-file reference is made from these)."""
+
+    types: type | tuple[type, ...]
+    default: Any
+    help: str
+
+
+_REQUIRED = object()
+
+# Every table of a study file and its keys, in the order the reference lists them.
+SCHEMA: dict[str, dict[str, Key]] = {
+    "study": {
+        "name": Key(str, _REQUIRED, "the study's name (its report is `report-<name>.html`)"),
+        "title": Key(str, "", "the report's title"),
+        "description": Key(str, "", "free text"),
+    },
+    "pretrain": {
+        "name": Key(str, _REQUIRED, "the pre-training's name (`platform pretrain --name`)"),
+        "game": Key(str, _REQUIRED, "a game's short name or versioned id"),
+        "rounds": Key(int, 2, "rounds of best responses, each player once a round"),
+        "steps": Key(int, 20_000, "env steps of each best response"),
+        "set": Key(dict, {}, "config values (`--set`), e.g. `{ lr = 8e-4 }`"),
+    },
+    "sweep": {
+        "name": Key(str, _REQUIRED, "the sweep's name (`platform sweep --name`)"),
+        "game": Key(str, _REQUIRED, "a game's short name or versioned id"),
+        "algos": Key(list, ["maddpg", "st-maddpg"], "algorithms (`--algo`)"),
+        "leaders": Key(list, [0, 1], "the Stackelberg algorithms' leaders (`--leader`)"),
+        "lambdas": Key(list, None, "λ values (`--lambda`; default: the game's, the paper's)"),
+        "seeds": Key(int, 3, "seeds per setting"),
+        "steps": Key(int, 100_000, "env steps per run"),
+        "set": Key(dict, {}, "config values (`--set`); a list of values is a grid axis "
+                   "(`--axis`), e.g. `{ cg_iters = [5, 20] }`"),
+        "env": Key(dict, {}, "game options (`--env-option`); a list is an axis"),
+        "init": Key(str, None, "a pre-training of this study both players start from"),
+        "pack": Key(int, None, "runs trained together as one population (`--pack`)"),
+        "paired_seeds": Key(bool, False, "seed index i the same seed in every setting "
+                            "(`--paired-seeds`), for paired tests"),
+    },
+    "tournament": {
+        "kind": Key(str, _REQUIRED, "a tournament kind (the README's kinds table)"),
+        "sweep": Key(str, _REQUIRED, "a sweep of this study"),
+    },
+    "report": {
+        "sweeps": Key(list, None, "the sweeps reported (default: all of the study's)"),
+        "unit": Key(str, "seed", "the unit of the headline's verdicts: seed or game"),
+        "format": Key(str, "html,pdf", "html, pdf or html,pdf"),
+    },
+    "scale.NAME": {
+        "steps": Key(int, None, "env steps per run, instead of each sweep's"),
+        "seeds": Key(int, None, "seeds per setting, at most each sweep's"),
+        "games": Key(int, None, "games per pairing, at most each tournament's"),
+        "trials": Key(int, None, "disturbance trials, at most each tournament's"),
+        "max_steps": Key(int, None, "steps per disturbance trial, at most each tournament's"),
+        "pretrain_steps": Key(int, None, "env steps of each pre-training stage"),
+        "set": Key(dict, {}, "config values over every sweep's and pre-training's own"),
+        "algos": Key(list, None, "the algorithms kept (of those each sweep has)"),
+    },
+}  # fmt: skip
+TOP = {
+    "study": (dict, _REQUIRED), "sweep": (list, []), "pretrain": (list, []),
+    "tournament": (list, []), "report": (dict, {}), "scale": (dict, {}),
+}  # fmt: skip
+
+
+def schema_of(table: str) -> dict[str, tuple[type | tuple[type, ...], Any]]:
+    return {k: (key.types, key.default) for k, key in SCHEMA[table].items()}
+
+
+def reference_markdown() -> str:
+    """The study-file reference: every table's keys, types, defaults and meaning, and
+    each tournament kind's own keys (the README shows this; its test checks it)."""
+    from stackarena.tournaments.kinds import KINDS, REQUIRED
+
+    def row(name: str, types: str, default: Any, meaning: str) -> str:
+        shown = "required" if default in (_REQUIRED, REQUIRED) else f"`{default!r}`"
+        return f"| `{name}` | {types} | {shown} | {meaning} |"
+
+    head = ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
+    lines = []
+    for table, keys in SCHEMA.items():
+        header = f"[{table}]" if table in ("study", "report", "scale.NAME") else f"[[{table}]]"
+        lines += [f"`{header}`", "", *head]
+        lines += [row(k, _type_names(key.types), key.default, key.help) for k, key in keys.items()]
+        lines.append("")
+        if table == "tournament":  # then each kind's own keys
+            for kind in (k for k in KINDS.values() if k.on_cli):
+                lines += [f'`[[tournament]]` with `kind = "{kind.name}"`', "", *head]
+                lines += [
+                    row(o.name, "a list" if "list" in str(o.type) else _type_names(o.type),
+                        list(o.default) if isinstance(o.default, tuple) else o.default, o.help)
+                    for o in kind.options()
+                ]  # fmt: skip
+                lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
 def _take(
     where: _Where,
     table: dict[str, Any],
@@ -174,9 +274,6 @@ def _take(
     return out
 
 
-_REQUIRED = object()
-
-
 def _type_names(types: type | tuple[type, ...]) -> str:
     names = {str: "a string", int: "an integer", float: "a number", list: "a list",
              dict: "a table", bool: "true or false"}  # fmt: skip
@@ -201,32 +298,20 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     except tomllib.TOMLDecodeError as error:
         raise StudyError(f"{path}: not valid TOML: {error}") from None
     where = _Where(path, text)
-    top = _take(where, data, "", None, {
-        "study": (dict, _REQUIRED), "sweep": (list, []), "pretrain": (list, []),
-        "tournament": (list, []), "report": (dict, {}), "scale": (dict, {}),
-    })  # fmt: skip
-    head = _take(where, top["study"], "study", None, {
-        "name": (str, _REQUIRED), "title": (str, ""), "description": (str, ""),
-    })  # fmt: skip
+    top = _take(where, data, "", None, TOP)
+    head = _take(where, top["study"], "study", None, schema_of("study"))
     scales = top["scale"]
     for name in scales:
         if name not in SCALES or name == "paper":
             raise where.error(
                 f"unknown scale (known: {', '.join(SCALES[1:])})", "scale", None, name
             )
-    shrink = _take(where, scales.get(scale, {}), f"scale.{scale}", None, {
-        "steps": (int, None), "seeds": (int, None), "games": (int, None),
-        "trials": (int, None), "max_steps": (int, None), "pretrain_steps": (int, None),
-        "set": (dict, {}), "algos": (list, None),
-    })  # fmt: skip
+    shrink = _take(where, scales.get(scale, {}), f"scale.{scale}", None, schema_of("scale.NAME"))
     suffix = "" if scale == "paper" else f"-{scale}"
     study = Study(path, _name(where, head["name"], "study", None), head["title"], scale)
 
     for i, table in enumerate(top["pretrain"]):
-        p = _take(where, table, "pretrain", i, {
-            "name": (str, _REQUIRED), "game": (str, _REQUIRED), "rounds": (int, 2),
-            "steps": (int, 20_000), "set": (dict, {}),
-        })  # fmt: skip
+        p = _take(where, table, "pretrain", i, schema_of("pretrain"))
         values = {**p["set"], **shrink["set"]}
         steps = shrink["pretrain_steps"] or p["steps"]
         _positive(where, "pretrain", i, rounds=p["rounds"], steps=steps)
@@ -238,13 +323,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     pretrains = {p.name.removesuffix(suffix) for p in study.pretrains}
 
     for i, table in enumerate(top["sweep"]):
-        s = _take(where, table, "sweep", i, {
-            "name": (str, _REQUIRED), "game": (str, _REQUIRED),
-            "algos": (list, ["maddpg", "st-maddpg"]), "leaders": (list, [0, 1]),
-            "lambdas": (list, None), "seeds": (int, 3),
-            "steps": (int, 100_000), "set": (dict, {}), "env": (dict, {}), "init": (str, None),
-            "pack": (int, None), "paired_seeds": (bool, False),
-        })  # fmt: skip
+        s = _take(where, table, "sweep", i, schema_of("sweep"))
         game = _game(where, s["game"], "sweep", i)
         if shrink["algos"] is not None:  # the scale's algorithms, where the sweep has them
             s["algos"] = [a for a in s["algos"] if a in shrink["algos"]] or s["algos"]
@@ -273,7 +352,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     for i, table in enumerate(top["tournament"]):
         kind_name = table.get("kind")
         t = _take(where, {k: v for k, v in table.items() if k in ("kind", "sweep")}, "tournament",
-                  i, {"kind": (str, _REQUIRED), "sweep": (str, _REQUIRED)})  # fmt: skip
+                  i, schema_of("tournament"))  # fmt: skip
         if t["sweep"] not in sweeps:
             raise where.error(
                 f"no sweep named {t['sweep']!r} in this study", "tournament", i, "sweep"
@@ -282,9 +361,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
         options = _check_tournament(where, i, str(kind_name), options, shrink)
         study.tournaments.append(TournamentStep(t["kind"], t["sweep"] + suffix, options))
 
-    report = _take(where, top["report"], "report", None, {
-        "sweeps": (list, None), "unit": (str, "seed"), "format": (str, "html,pdf"),
-    })  # fmt: skip
+    report = _take(where, top["report"], "report", None, schema_of("report"))
     if report["unit"] not in ("seed", "game"):
         raise where.error("must be seed or game", "report", None, "unit")
     formats = [f.strip() for f in report["format"].split(",")]

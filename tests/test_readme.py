@@ -199,3 +199,11 @@ def test_the_readme_lists_every_tournament_kind_as_the_registry_has_it() -> None
     table = text.split("<!-- kinds:")[1].split("<!-- /kinds -->")[0]
     rows = [line for line in table.splitlines() if line.startswith("| `")]
     assert rows == [f"| `{k.name}` | {k.help} |" for k in KINDS.values()]
+
+
+def test_the_readme_study_file_reference_is_the_schemas() -> None:
+    from stackarena.platform.study import reference_markdown
+
+    text = README.read_text()
+    shown = text.split("<!-- study-reference:")[1].split("-->", 1)[1]
+    assert shown.split("<!-- /study-reference -->")[0].strip() == reference_markdown().strip()
