@@ -209,7 +209,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "algos": Key(list, None, "the algorithms kept (of those each sweep has)"),
     },
 }  # fmt: skip
-TOP = {
+TOP: dict[str, tuple[type | tuple[type, ...], Any]] = {
     "study": (dict, _REQUIRED), "sweep": (list, []), "pretrain": (list, []),
     "tournament": (list, []), "report": (dict, {}), "scale": (dict, {}),
 }  # fmt: skip
