@@ -350,16 +350,22 @@ def ratings_section(data: ReportData) -> Section | None:
             else "Both roles share one scale (a symmetric game)."
         )
     )
+    final = table[table["final"].fillna(False).astype(bool)]
+    if len(final) < table["setting"].notna().sum():
+        section.notes.append(
+            "The settings' mean ratings are over their runs' final agents; earlier "
+            "checkpoints (a ladder's) are rated on the same scale, in the full table."
+        )
     per_setting = (
-        table.dropna(subset=["setting"])
+        final.dropna(subset=["setting"])
         .groupby(["pool", "setting"] if pooled else ["setting"], as_index=False)["rating"]
         .agg(["count", "mean", "min", "max"])
     )
     section.tables.append(
         ("Mean rating of each setting's agents", per_setting, data.queries["ratings"])
     )
-    shown = table[["agent", *(["pool"] if pooled else []), "games", "rating", "ci95_low",
-                   "ci95_high"]]  # fmt: skip
+    shown = table[["agent", *(["pool"] if pooled else []), "final", "games", "rating",
+                   "ci95_low", "ci95_high"]]  # fmt: skip
     section.tables.append(("Every agent's rating", shown, data.queries["ratings"]))
     section.figures.append(
         ("Ratings per setting", figures.ratings_plot(table, "Ratings of the trained agents"))

@@ -261,7 +261,8 @@ def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str
     """Every game of the sweep's tournaments that rates agents (`Kind.rated`: not
     disturbance trials, whose opponent is a force, nor best responses), as `first`
     (player 0's agent), `second`, `score`; each agent's pool (its role where roles
-    differ); and who each agent is (setting, seed_index, role, step; none if scripted)."""
+    differ); and who each agent is (setting, seed_index, role, step, and whether it is
+    its run's final agent; none if scripted)."""
     from stackarena.envs import spec
 
     with engine.connect() as c:
@@ -289,6 +290,10 @@ def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str
         [{"agent": a, **w} for a, w in who.items()],
         columns=["agent", "setting", "seed", "role", "step"],
     )
+    # a run's final agent: its last checkpoint among those rated (the others are a
+    # ladder's earlier checkpoints)
+    last = agents.groupby(["setting", "seed", "role"])["step"].transform("max")
+    agents["final"] = agents["setting"].notna() & (agents["step"] == last)
     return frame, pools, agents
 
 

@@ -118,6 +118,9 @@ def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path
     )
     rows = json.loads(ratings_out.stdout)
     assert {r["step"] for r in rows} == {"200", "400", "600"} and all(r["games"] > 0 for r in rows)
+    # each run's final agent apart from its ladder's earlier checkpoints
+    assert {r["step"] for r in rows if r["final"]} == {"600"}
+    assert "final agents; earlier checkpoints (a ladder" in ratings
     # a report over two sweeps of one game (an ablation) draws the ladder of each
     grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (), (), 1, 400,
                 tiny_runs(checkpoint_every=200), {})  # fmt: skip
