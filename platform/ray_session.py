@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from stackarena.platform.version import code_fingerprint
+
 # Local clusters this platform started, one file per driver: {driver pid, session dir}.
 SESSIONS = Path(tempfile.gettempdir()) / "stackarena-ray"
 
@@ -59,24 +61,6 @@ class Placement:
         return out
 
 
-def code_fingerprint() -> tuple[str, str]:
-    """This node's StackArena version and a sha256 of its code and game files."""
-    import hashlib
-    import importlib.util
-    from importlib.metadata import version
-
-    digest = hashlib.sha256()
-    for sub in ("agents", "envs", "platform", "reports", "tournaments"):
-        spec = importlib.util.find_spec(f"stackarena.{sub}")
-        folders = list(spec.submodule_search_locations or []) if spec else []
-        for folder in folders:
-            for path in sorted(Path(folder).rglob("*")):
-                if path.suffix in (".py", ".xml") and "__pycache__" not in path.parts:
-                    digest.update(f"{sub}/{path.relative_to(folder)}".encode())
-                    digest.update(path.read_bytes())
-    return version("stackarena"), digest.hexdigest()
-
-
 def check_cluster(need_gpu: bool = False, expected: tuple[str, str] | None = None) -> None:
     """On a joined cluster: refuse nodes that run other StackArena code than the driver
     (`expected`, default: this process's `code_fingerprint()`), and `--device cuda`
@@ -87,7 +71,7 @@ def check_cluster(need_gpu: bool = False, expected: tuple[str, str] | None = Non
     if need_gpu and ray.cluster_resources().get("GPU", 0) <= 0:
         raise RayStartError("--device cuda: no GPU is visible to the Ray cluster")
     mine = expected or code_fingerprint()
-    probe = ray.remote(num_cpus=0)(code_fingerprint)
+    probe = ray.remote(num_cpus=0)(code_fingerprint.__wrapped__)  # each node's own
     nodes = [n for n in ray.nodes() if n.get("Alive")]
     refs = [
         probe.options(

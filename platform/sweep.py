@@ -185,7 +185,7 @@ def _reporters(
 
 def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]) -> Sweep:
     """The sweep row with its runs; refuse a name reused with another grid."""
-    from importlib.metadata import version
+    from stackarena.platform.version import code_version
 
     grid_json = request.grid.to_json()
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.name))
@@ -195,7 +195,7 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
             env_id=request.grid.env_id,
             grid=grid_json,
             command=request.command,
-            code_version=version("stackarena"),
+            code_version=code_version(),
         )
         session.add(sweep)
         session.flush()

@@ -12,7 +12,6 @@ import contextlib
 import datetime as dt
 import html
 import io
-import subprocess
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -24,6 +23,7 @@ from matplotlib.figure import Figure
 from stackarena.agents.solvers import DIAGNOSTICS
 from stackarena.platform.queries import reason_of
 from stackarena.platform.store import open_store
+from stackarena.platform.version import code_version
 from stackarena.reports import figures
 from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, load_many, with_agents
 from stackarena.reports.health import OUTSIDE, critic_health, solve_health, with_current_names
@@ -64,20 +64,6 @@ def _kinds(rated: bool) -> str:
     names = [name for name, k in KINDS.items() if k.rated == rated]
     last = " and " if rated else " or "
     return ", ".join(names[:-1]) + last + names[-1] if len(names) > 1 else names[0]
-
-
-def code_version() -> str:
-    here = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
-    return f"stackarena {version('stackarena')}" + (f" (git {commit})" if commit else "")
 
 
 def package_versions() -> str:

@@ -182,6 +182,9 @@ def test_report_cli_writes_html_and_pdf(reported: Path, tmp_path: Path) -> None:
     assert html.count("data:image/png;base64,") >= 3  # training, diagnostics, distributions
     assert "http://" not in html and "https://" not in html  # self-contained
     assert "Provenance" in html and "FROM games" in html and "torch " in html
+    # which code trained and reported, wherever it was installed from: its own hash
+    assert re.search(r"trained with stackarena \S+ code [0-9a-f]{12}", html)
+    assert re.search(r"UTC by stackarena \S+ code [0-9a-f]{12}", html)
     # the SQL is written once, in the appendix; each table links to its query there
     body, appendix = html.split("<h2>Appendix: the queries</h2>")
     assert "FROM games" not in body and "FROM games" in appendix
