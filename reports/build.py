@@ -434,11 +434,22 @@ def exploit_section(data: ReportData, baseline: str) -> Section | None:
 
 
 def build(data: ReportData, unit: str = "seed") -> list[Section]:
-    """The report's sections: headline, runs and diagnostics, tournaments, provenance.
+    """The report's sections: headline, runs and diagnostics, tournaments, provenance,
+    and the judging sections (ratings, exploitability) where their games are stored.
 
     `unit` is the unit of the headline's verdict (seed: the independent unit; game:
     the paper's). Every U table shows both."""
-    headline = Section("Headline")
+    runs, warnings, diagnostics = runs_section(data)
+    tournaments, findings = tournament_sections(data)
+    headline = headline_section(data, findings, unit, warnings, diagnostics)
+    judged = [x for x in (ratings_section(data), exploit_section(data, data.baseline)) if x]
+    return [headline, runs, *tournaments, *judged, provenance_section(data)]
+
+
+def runs_section(data: ReportData) -> tuple[Section, list[str], pd.DataFrame]:
+    """The runs by status, the training curves, the failed runs named, the critics' and
+    the Stackelberg solves' health; with the health warnings and the solve diagnostics
+    (for the headline)."""
     runs = Section("Runs")
     status = data.runs.groupby(["setting", "status"]).size().unstack(fill_value=0).reset_index()
     runs.tables.append(("Runs by setting and status", status, data.queries["runs"]))
@@ -504,6 +515,11 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
                 data.queries["metrics"],
             )
         )
+    return runs, warnings, diagnostics
+
+
+def tournament_sections(data: ReportData) -> tuple[list[Section], list[Finding]]:
+    """A section per tournament, and the comparisons the headline reports."""
     tournaments: list[Section] = []
     findings: list[Finding] = []
     for t in data.tournaments:
@@ -522,6 +538,19 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
                 ],
             )
         )
+    return tournaments, findings
+
+
+def headline_section(
+    data: ReportData,
+    findings: list[Finding],
+    unit: str,
+    warnings: list[str],
+    diagnostics: pd.DataFrame,
+) -> Section:
+    """The first screen: a verdict per comparison, the score by setting, the learners'
+    health."""
+    headline = Section("Headline")
     unit_word = "per seed (each trained agent's mean score)" if unit == "seed" else "per game"
     if findings:
         headline.notes += [f.verdict() for f in findings]
@@ -565,6 +594,11 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
             f"Stackelberg solve passed a threshold ({limits})."
         )
 
+    return headline
+
+
+def provenance_section(data: ReportData) -> Section:
+    """What ran, with which code and packages, and how the report was made."""
     sweep = data.sweep
     grid = sweep["grid"]
     prov = Section("Provenance")
@@ -581,8 +615,7 @@ def build(data: ReportData, unit: str = "seed") -> list[Section]:
         f"Packages: {package_versions()}",
     ]
     prov.notes.append("Every table's rows come from a query of the store; the appendix lists them.")
-    judged = [x for x in (ratings_section(data), exploit_section(data, data.baseline)) if x]
-    return [headline, runs, *tournaments, *judged, prov]
+    return prov
 
 
 # Rendering ----------------------------------------------------------------------------
