@@ -253,22 +253,9 @@ def sweep(
     from stackarena.platform.sweep import SweepRequest, run_sweep
 
     try:
-        env_spec = spec(env)
-        algos = tuple(a.strip() for a in algo.split(","))
-        for a in algos:
-            if a not in algorithms():
-                raise GridError(
-                    f"--algo: unknown algorithm {a!r}; known: {', '.join(algorithms())}"
-                )
-        leaders = tuple(int(x) for x in parse_number_list(leader, "--leader", integer=True))
-        if any(x not in (0, 1) for x in leaders):
-            raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")
-        default_lams = ",".join(f"{x:g}" for x in env_spec.lambdas)
-        lams = tuple(parse_number_list(default_lams if lambdas is None else lambdas, "--lambda"))
-        if seeds < 1:
-            raise GridError(f"--seeds must be ≥ 1, got {seeds}")
-        if steps < 1:
-            raise GridError(f"--steps must be ≥ 1, got {steps}")
+        grid = grid_of(env, algo, leader, lambdas, seeds, steps, set_, env_option, axis,
+                       paired_seeds)  # fmt: skip
+        env_spec = spec(grid.env_id)
         if workers < 1:
             raise GridError(f"--workers must be ≥ 1, got {workers}")
         if pack is not None and pack < 1:
@@ -277,27 +264,17 @@ def sweep(
             raise GridError(f"--checkpoint-minutes must be ≥ 0, got {checkpoint_minutes}")
         check_device(device, None if no_ray else address)
         placement = placement_from(gpus_per_task, task_resource, device)
-        overrides = parse_overrides(set_ or [], algos)
-        options = parse_env_options(env_option or [])
-        axes = parse_axes(axis or [], algos)
-        for key in axes:
-            if key in overrides or key.removeprefix("env.") in options:
-                raise GridError(f"--axis {key}: also given a single value (--set/--env-option)")
-        check_game_options(env_spec.id, options, axes)
         check_cluster_first(address, device, no_ray)
         url = None
-        if init is not None and not all(algorithm(a).starts_from_pair for a in algos):
+        if init is not None and not all(algorithm(a).starts_from_pair for a in grid.algos):
             raise GridError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
         if init is not None:  # the pair every run starts from, with no random warm-up
             from stackarena.platform.pretrain import pretrained_pair
 
             url = _existing_store(root, db)
             path, sha = pretrained_pair(url, init, env_spec.id)
-            overrides = {"warmup_steps": 0, **overrides, "init": path, "init_sha256": sha}
-        scheme = "paired" if paired_seeds else "setting"
-        grid = Grid(
-            env_spec.id, algos, leaders, lams, seeds, steps, overrides, options, axes, scheme
-        )
+            overrides = {"warmup_steps": 0, **grid.overrides, "init": path, "init_sha256": sha}
+            grid = dataclasses.replace(grid, overrides=overrides)
         sweep_name = check_name(name if name is not None else env_spec.short_name)
         specs = runs(grid, sweep_name, device)
         if dry_run:
@@ -343,6 +320,46 @@ def sweep(
         typer.echo(f"  run {key[:12]} failed: {reason}", err=True)
     if outcome.failed:
         raise typer.Exit(1)
+
+
+def grid_of(
+    env: str,
+    algo: str,
+    leader: str,
+    lambdas: str | None,
+    seeds: int,
+    steps: int,
+    sets: list[str] | None,
+    env_options: list[str] | None,
+    axes: list[str] | None,
+    paired_seeds: bool = False,
+) -> Grid:
+    """The grid `platform sweep`'s options describe, every value checked (GridError or
+    UnknownEnvError, in one line naming the option)."""
+    env_spec = spec(env)
+    algos = tuple(a.strip() for a in algo.split(","))
+    for a in algos:
+        if a not in algorithms():
+            raise GridError(f"--algo: unknown algorithm {a!r}; known: {', '.join(algorithms())}")
+    leaders = tuple(int(x) for x in parse_number_list(leader, "--leader", integer=True))
+    if any(x not in (0, 1) for x in leaders):
+        raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")
+    default_lams = ",".join(f"{x:g}" for x in env_spec.lambdas)
+    lams = tuple(parse_number_list(default_lams if lambdas is None else lambdas, "--lambda"))
+    if seeds < 1:
+        raise GridError(f"--seeds must be ≥ 1, got {seeds}")
+    if steps < 1:
+        raise GridError(f"--steps must be ≥ 1, got {steps}")
+    overrides = parse_overrides(sets or [], algos)
+    options = parse_env_options(env_options or [])
+    spanned = parse_axes(axes or [], algos)
+    for key in spanned:
+        if key in overrides or key.removeprefix("env.") in options:
+            raise GridError(f"--axis {key}: also given a single value (--set/--env-option)")
+    check_game_options(env_spec.id, options, spanned)
+    scheme = "paired" if paired_seeds else "setting"
+    return Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options, spanned,
+                scheme)  # fmt: skip
 
 
 def check_grid(url: str, name: str, grid: Grid) -> Grid:
