@@ -57,8 +57,10 @@ def fmt(value: object) -> str:
         if np.isnan(number):
             return "–"
         if abs(number) >= 1000:
-            return f"{number:.0f}"
-        return f"{number:.3g}"
+            text = f"{number:.0f}"
+        else:
+            text = f"{number:.3g}"
+        return "0" if text == "-0" else text  # a tiny negative, rounded, is no sign
     return str(value)
 
 

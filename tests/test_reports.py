@@ -338,3 +338,10 @@ def test_no_table_overflows_its_pdf_page(reported: Path) -> None:
     assert _overflow(to_html("wide", [Section("Headline", [], [("wide", wide, "q")])])) <= 0.5
     _, sections = sections_of(reported)
     assert _overflow(to_html("report", sections)) <= 0.5
+
+
+def test_numbers_are_shown_at_three_significant_digits() -> None:
+    from stackarena.reports.parts import fmt
+
+    shown = [fmt(x) for x in (12.397, 0.00056, 1.68e-21, 883711.0, -0.0, float("nan"), 0.5391)]
+    assert shown == ["12.4", "0.00056", "1.68e-21", "883711", "0", "–", "0.539"]
