@@ -40,6 +40,8 @@ class EnvSpec:
     lambdas: tuple[float, ...] = (1.0,)  # the paper's λ grid: `platform sweep`'s default
     opponents: tuple[str, ...] = ()  # scripted players of this game (beside random, zero)
     episode_stats: tuple[str, ...] = ()  # per-game numbers its last infos report
+    # what each of them measures, for reports (default: "<name> per game")
+    stat_labels: dict[str, str] = field(default_factory=dict)
     # |r| ≤ reward_bound for every per-step reward of either player (None: unbounded), so
     # that every discounted return lies in ±reward_bound/(1−γ): a critic's sanity bound
     reward_bound: float | None = None
@@ -81,6 +83,7 @@ REGISTRY: dict[str, EnvSpec] = {
             lambdas=(50.0, 500.0, 1000.0),
             opponents=("heuristic-protector", "straight-in-attacker"),
             episode_stats=("attacks",),
+            stat_labels={"attacks": "aggressiveness: attacks per game"},  # the paper's word
             # a hit (+1) or a parry (−10), plus 10 while the protector camps: |r| ≤ 11
             reward_bound=11.0,
         ),

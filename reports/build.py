@@ -187,7 +187,7 @@ def _u_frame(tests: list[UTest], unit: str) -> pd.DataFrame:
 
 
 def tournament_section(
-    t: TournamentData, baseline: str, paired: bool = False
+    t: TournamentData, baseline: str, paired: bool = False, env_id: str = ""
 ) -> tuple[Section, list[Finding]]:
     """A tournament's section: its scores by group and its U tests at both units, with
     what its kind adds (`Kind.layout` before them, `Kind.report` after)."""
@@ -212,7 +212,7 @@ def tournament_section(
     who = "player 1's" if role == 1 else "player 0's"
     section.notes.append(f"Scores are the trained agents' ({who} return per game; zero-sum).")
     agent = f"p{role}"
-    view = TournamentView(t.id, title, params, games, agent, section, t.query)
+    view = TournamentView(t.id, title, params, games, agent, section, t.query, env_id)
     k.layout(view)
     summary = pd.DataFrame(
         [{"setting": s, **summarize(g["score"].to_numpy())} for s, g in games.groupby("setting")]
@@ -523,7 +523,9 @@ def tournament_sections(data: ReportData) -> tuple[list[Section], list[Finding]]
     tournaments: list[Section] = []
     findings: list[Finding] = []
     for t in data.tournaments:
-        section, found = tournament_section(t, data.baseline, data.paired_seeds)
+        section, found = tournament_section(
+            t, data.baseline, data.paired_seeds, data.sweep["env_id"]
+        )
         tournaments.append(section)
         if kind(t.kind).headline:  # it compares the settings' final agents
             findings += found

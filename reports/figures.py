@@ -71,17 +71,20 @@ def headline(games: pd.DataFrame, resamples: int = 2000) -> Figure:
     return fig
 
 
-def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
-    """Each trained agent's average score against its average attacks per game, per
-    setting, agent ids printed and the `top` best highlighted (the paper's fencing figure)."""
+def score_against(
+    per_agent: pd.DataFrame, stat: str, label: str, title: str, top: int = 5
+) -> Figure:
+    """Each trained agent's average score against its average of a game statistic
+    (`stat`, a column; `label`: what it measures), per setting, agent ids printed and the
+    `top` best highlighted (with fencing's attacks: the paper's aggressiveness figure)."""
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     best = set(per_agent.nlargest(top, "score")["agent"])
     for setting, frame in per_agent.groupby("setting"):
-        ax.scatter(frame["attacks"], frame["score"], label=setting, s=28)
+        ax.scatter(frame[stat], frame["score"], label=setting, s=28)
         for row in frame.itertuples():
             ax.annotate(
                 f"#{row.seed_index}",
-                (row.attacks, row.score),
+                (getattr(row, stat), row.score),
                 fontsize=7,
                 xytext=(3, 3),
                 textcoords="offset points",
@@ -89,7 +92,7 @@ def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
             )
     tops = per_agent[per_agent["agent"].isin(best)]
     ax.scatter(
-        tops["attacks"],
+        tops[stat],
         tops["score"],
         s=140,
         facecolors="none",
@@ -97,7 +100,7 @@ def aggressiveness(per_agent: pd.DataFrame, title: str, top: int = 5) -> Figure:
         label=f"top {top}",
     )
     ax.axhline(0, color="grey", lw=0.6)
-    ax.set_xlabel("aggressiveness: attacks per game")
+    ax.set_xlabel(label)
     ax.set_ylabel("average score against the opponent (return per game)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)

@@ -39,6 +39,7 @@ class TournamentView:
     trained: str  # "p0" or "p1": the columns of the trained agent
     section: Section
     query: str  # the SQL the games came from
+    env_id: str  # the game the tournament was played on (its EnvSpec)
 
     def table(self, caption: str, frame: pd.DataFrame) -> None:
         self.section.tables.append((caption, frame, self.query))
@@ -56,10 +57,7 @@ def fmt(value: object) -> str:
         number = float(value)
         if np.isnan(number):
             return "–"
-        if abs(number) >= 1000:
-            text = f"{number:.0f}"
-        else:
-            text = f"{number:.3g}"
+        text = f"{number:.0f}" if abs(number) >= 1000 else f"{number:.3g}"
         return "0" if text == "-0" else text  # a tiny negative, rounded, is no sign
     return str(value)
 

@@ -226,27 +226,33 @@ class Heuristic(Kind):
         return int(params.role)
 
     def report(self, view):
-        """Where the game counts attacks (fencing): score against aggressiveness."""
+        """Where the game reports statistics of a game (its EnvSpec's `episode_stats`;
+        fencing: attacks), each agent's score against each of them."""
+        from stackarena.envs import spec
         from stackarena.reports import figures
 
-        games = view.games
-        attacks = games["stats"].map(lambda s: s.get("attacks"))
-        if not attacks.notna().all():
-            return
-        agent = view.trained
-        per_agent = (
-            games.assign(attacks=attacks.astype(float), agent=games[agent])
-            .groupby(["setting", "agent"], as_index=False)[["score", "attacks"]]
-            .mean()
-        )
-        seeds = games.drop_duplicates(agent).set_index(agent)[f"{agent}_seed"]
-        per_agent["seed_index"] = per_agent["agent"].map(seeds).fillna(-1).astype(int)
-        top = per_agent.nlargest(5, "score")[["setting", "seed_index", "score", "attacks"]]
-        view.table("The five best agents: average score and attacks per game", top)
-        view.figure(
-            f"Score against aggressiveness, tournament {view.id}",
-            figures.aggressiveness(per_agent, f"{view.title}: each agent's average over its games"),
-        )
+        game = spec(view.env_id)
+        games, agent = view.games, view.trained
+        for stat in game.episode_stats:
+            values = games["stats"].map(lambda s, stat=stat: s.get(stat))
+            if not values.notna().all():
+                continue
+            label = game.stat_labels.get(stat, f"{stat} per game")
+            per_agent = (
+                games.assign(**{stat: values.astype(float)}, agent=games[agent])
+                .groupby(["setting", "agent"], as_index=False)[["score", stat]]
+                .mean()
+            )
+            seeds = games.drop_duplicates(agent).set_index(agent)[f"{agent}_seed"]
+            per_agent["seed_index"] = per_agent["agent"].map(seeds).fillna(-1).astype(int)
+            top = per_agent.nlargest(5, "score")[["setting", "seed_index", "score", stat]]
+            view.table(f"The five best agents: average score and {stat} per game", top)
+            view.figure(
+                f"Score against {label.split(':')[0]}, tournament {view.id}",
+                figures.score_against(
+                    per_agent, stat, label, f"{view.title}: each agent's average over its games"
+                ),
+            )
 
 
 def _strength(games: pd.DataFrame) -> pd.Series:
