@@ -32,6 +32,11 @@ from stackarena.agents.stackelberg import (
     reference_game_gradients,
 )
 
+# Every this many updates, the actors' objective J = E[Q(s, μ0(o0), μ1(o1))] on the batch
+# is logged (`update/actor_objective`: player 0's actor maximizes it, player 1's minimizes
+# it; their losses are −J and J); one critic pass, a tenth of the updates
+OBJECTIVE_EVERY = 10
+
 
 @dataclass(frozen=True)
 class GameSpec:
@@ -157,6 +162,10 @@ class MADDPG:
         metrics = self._update_critic(batch)
         state, obs = batch["state"], (batch["obs0"], batch["obs1"])
         actors = (self.actors[0], self.actors[1])
+        if self.updates % OBJECTIVE_EVERY == 0:  # the actors' objective, before their step
+            with torch.no_grad():
+                played = self.critic(state, actors[0](obs[0]), actors[1](obs[1]))
+            metrics["actor_objective"] = played.mean(-1)
         if c.stackelberg:
             assert c.leader is not None
             # the hand-written passes, or autograd's double backward (the reference)

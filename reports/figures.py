@@ -112,6 +112,7 @@ def score_against(
 QUANTITIES = {
     "episode/score": ("player 0's episode return", "return per episode"),
     "update/critic_loss": ("critic TD loss", "mean squared TD error"),
+    "update/actor_objective": ("the actors' objective J = Q(s, μ0, μ1)", "Q at their actions"),
     "update/implicit_ratio": ("implicit / direct part", "norm ratio"),
     "update/q_min": ("smallest Q of a batch", "Q (the interval's minimum)"),
     "update/q_max": ("largest Q of a batch", "Q (the interval's maximum)"),

@@ -43,6 +43,8 @@ def test_a_few_thousand_steps_train_with_finite_losses(algo: str, tmp_path: Path
     assert len(updates) >= 7
     for m in updates:
         assert all(math.isfinite(v) for v in m.values())
+    # the actors' objective (their losses: −J for player 0, J for player 1) is logged
+    assert all(math.isfinite(m["update/actor_objective"]) for m in updates)
     if algo == "st-maddpg":
         assert all(m["update/solver_iterations"] > 0 for m in updates)
         assert any(m["update/implicit_norm"] > 0 for m in updates)
