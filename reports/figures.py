@@ -12,6 +12,10 @@ from matplotlib.figure import Figure
 
 from stackarena.agents.solvers import DIAGNOSTICS
 
+# A study's report holds dozens of figures at once, every one closed once written
+# (`build.write_report`): not the leak pyplot's warning guards against.
+matplotlib.rcParams["figure.max_open_warning"] = 0
+
 
 def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> Figure:
     """Player scores per setting, as the paper's cartpoles figure: every game as a dot,
