@@ -145,7 +145,8 @@ def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) 
     assert report.is_file() and (root / "reports" / "report-cartpoles-quick.pdf").is_file()
     page = report.read_text()
     top = page[page.index("The experiment") : page.index("cartpoles-symmetric-quick: Runs")]
-    assert "cartpoles-symmetric-quick: st-maddpg" in top and "<img" in top  # verdicts, figure
+    assert "cartpoles-symmetric-quick: Tournament 1 (round-robin): " in top  # verdicts,
+    assert "scores higher than" in top and "<img" in top  # and the score by setting
     with sqlite3.connect(root / "arena.db") as c:
         counts = [c.execute(f"select count(*) from {t}").fetchone()[0] for t in
                   ("runs", "checkpoints", "metrics", "games")]  # fmt: skip
