@@ -142,12 +142,14 @@ class Finding:
 
 
 def main_findings(findings: list[Finding], baseline: str) -> list[Finding]:
-    """The comparisons an experiment is about: each setting against the baseline, and
-    leader 0 against leader 1 of otherwise equal settings, each once (from the tournament
-    with the most games of the pair). The others stay in their tournaments' tables."""
+    """The comparisons an experiment is about: each setting against the baseline (at the
+    same level, where a tournament groups by one: `maddpg @ 10 N`), and leader 0 against
+    leader 1 of otherwise equal settings, each once (from the tournament with the most
+    games of the pair). The others stay in their tournaments' tables."""
 
     def main(f: Finding) -> bool:
-        if baseline in (f.a, f.b):
+        (a, _, level_a), (b, _, level_b) = f.a.partition(" @ "), f.b.partition(" @ ")
+        if baseline in (a, b) and level_a == level_b:
             return True
         return any(
             f.a.replace(x, y) == f.b for x, y in (("leader0", "leader1"), ("leader1", "leader0"))

@@ -345,3 +345,19 @@ def test_numbers_are_shown_at_three_significant_digits() -> None:
 
     shown = [fmt(x) for x in (12.397, 0.00056, 1.68e-21, 883711.0, -0.0, float("nan"), 0.5391)]
     assert shown == ["12.4", "0.00056", "1.68e-21", "883711", "0", "–", "0.539"]
+
+
+def test_the_headline_compares_each_setting_with_the_baseline_at_each_level(tmp_path) -> None:
+    """A disturbance tournament's groups are `setting @ F N`: the headline holds each
+    setting against the baseline at the same strength (the paper's hopper table)."""
+
+    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / "hopper" / "arena.db"
+    shutil.copy(committed, tmp_path / "arena.db")
+    engine = open_store(default_url(tmp_path), create=False)
+    data = load(engine, "hopper-machine")
+    engine.dispose()
+    (headline, *_) = build(data)
+    verdicts = [n for n in headline.notes if n.startswith("Tournament ")]
+    for force in ("0", "0.1", "10"):
+        assert sum(f"maddpg @ {force} N" in v for v in verdicts) == 1, verdicts
+    assert len(verdicts) == 4  # and the round-robin against the trained adversaries
