@@ -101,9 +101,8 @@ def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
 def _field_types() -> dict[str, Any]:
     """Each config field's type, over every registered algorithm's config class."""
     configs = dict.fromkeys(s.config for s in ALGORITHM_SPECS.values())
-    return {
-        k: t for c in configs for k, t in typing.get_type_hints(c).items() if k in config_fields()
-    }
+    known = config_fields()
+    return {k: t for c in configs for k, t in typing.get_type_hints(c).items() if k in known}
 
 
 def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -112,14 +111,15 @@ def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, 
     With `algos`, a key that none of their configs has is refused, not dropped."""
     types = _field_types()
     fields_of = {a: {f.name for f in dataclasses.fields(config_class(a))} for a in algos}
-    settable = set().union(*fields_of.values()) - MANAGED if algos else config_fields() - MANAGED
+    known = config_fields()
+    settable = set().union(*fields_of.values()) - MANAGED if algos else known - MANAGED
     out: dict[str, Any] = {}
     for key, raw in parse_assignments(pairs, "--set").items():
         if key in ("init", "init_sha256"):
             raise GridError(
                 "--set init: a starting pair is chosen with --init NAME (a pre-training)"
             )
-        if key in config_fields() and key not in MANAGED and key not in settable:
+        if key in known and key not in MANAGED and key not in settable:
             raise GridError(
                 f"--set: {key!r} does not apply to {', '.join(algos)}; settable: "
                 f"{', '.join(sorted(settable))}"
