@@ -13,7 +13,7 @@ from typing import Any
 import torch
 
 from stackarena.agents.failpoints import failpoint
-from stackarena.platform.errors import NoSpaceError
+from stackarena.platform.core.errors import NoSpaceError
 
 FORMAT = 1
 

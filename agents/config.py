@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -230,8 +231,19 @@ class AlgorithmSpec:
     # config fields its learner never reads: a grid axis over one does not multiply its
     # settings (MADDPG has no Stackelberg solve)
     ignores: tuple[str, ...] = ()
+    # the paper's values of its config fields on each game (by env id), over the config
+    # class's defaults: what `default_config` resolves and `platform config` calls "game"
+    on_games: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
 
+# The paper's MADDPG and ST-MADDPG hyperparameters per game (SPEC §1): λ is the value a
+# config takes alone (a sweep's default λ grid is the game's `lambdas`); fencing's are
+# its co-evolution's.
+MADDPG_ON_GAMES: dict[str, dict[str, Any]] = {
+    "CompetitiveCartpoles-v0": {"lr": 1e-3, "lam": 1.0},
+    "HopperAdversary-v0": {"lr": 8e-5, "lam": 5000.0},
+    "Fencing-v0": {"lr": 8e-5, "batch_size": 1024, "lam": 500.0},
+}
 # the fields of the leader's Stackelberg solve (`lam` is a grid axis of its own)
 STACKELBERG_SOLVE = ("solver", "cg_iters", "cg_tol", "residual_every", "stackelberg_backend")
 PPO_PARTS: dict[str, Any] = {
@@ -244,10 +256,12 @@ ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
         AlgorithmSpec(
             name="maddpg", config=MADDPGConfig, stackelberg=False, axes=(), baseline="maddpg",
             starts_from_pair=True, deterministic_actor=True, ignores=STACKELBERG_SOLVE,
+            on_games=MADDPG_ON_GAMES,
         ),
         AlgorithmSpec(
             name="st-maddpg", config=MADDPGConfig, stackelberg=True, axes=("leader", "lam"),
             baseline="maddpg", starts_from_pair=True, deterministic_actor=True,
+            on_games=MADDPG_ON_GAMES,
         ),
         AlgorithmSpec(
             name="ppo", config=PPOConfig, stackelberg=False, axes=(), baseline="ppo",
@@ -331,8 +345,8 @@ KEY_NEUTRAL = {
 
 
 def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:
-    """The paper's config of `algo` on `env_id` (the game's defaults for the algorithm's
-    family, from its EnvSpec), with `overrides` applied.
+    """The paper's config of `algo` on `env_id` (its registry entry's `on_games` values
+    for that game over the config class's defaults), with `overrides` applied.
 
     `overrides` may name fields of either config class; each config takes its own.
     """
@@ -340,7 +354,7 @@ def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:
 
     a = algorithm(algo)
     own = {f.name for f in fields(a.config)}
-    values: dict[str, Any] = {"algo": algo, **env_spec(env_id).defaults.get(a.baseline, {})}
+    values: dict[str, Any] = {"algo": algo, **a.on_games.get(env_spec(env_id).id, {})}
     if a.stackelberg:
         values["leader"] = 0
     values.update({k: v for k, v in overrides.items() if k in own})
@@ -358,14 +372,15 @@ def config_sources(
 ) -> list[tuple[str, Any, str]]:
     """Every field of `algo`'s config on `env_id` as a sweep would resolve it, with
     where its value comes from: "default" (the config class), "game" (the paper's values
-    in the game's EnvSpec) or the name of each of `layers` ((source, values), applied in
-    order: a study's `set`, then `--set`). The result is checked as a config is."""
+    on this game: the registry entry's `on_games`) or the name of each of `layers`
+    ((source, values), applied in order: a study's `set`, then `--set`). The result is
+    checked as a config is."""
     from stackarena.envs import spec as env_spec
 
     a = algorithm(algo)
     source = {f.name: "default" for f in fields(a.config)}
     values: dict[str, Any] = {}
-    for name in env_spec(env_id).defaults.get(a.baseline, {}):
+    for name in a.on_games.get(env_spec(env_id).id, {}):
         source[name] = "game"
     for label, given in layers:
         for name, value in given.items():

@@ -15,7 +15,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ import torch.nn.functional as F
 
 from stackarena.agents.config import MADDPGConfig, population_key
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic, per_member
+from stackarena.agents.protocols import GameSpec, Learner, StartsFromPair
 from stackarena.agents.solvers import solver
 from stackarena.agents.stackelberg import (
     LeaderSolve,
@@ -36,47 +37,6 @@ from stackarena.agents.stackelberg import (
 # is logged (`update/actor_objective`: player 0's actor maximizes it, player 1's minimizes
 # it; their losses are −J and J); one critic pass, a tenth of the updates
 OBJECTIVE_EVERY = 10
-
-
-@dataclass(frozen=True)
-class GameSpec:
-    """The dimensions a learner needs from a two-player game."""
-
-    agents: tuple[str, str]
-    obs_dims: tuple[int, int]
-    act_dims: tuple[int, int]
-    act_limits: tuple[float, float]
-    state_dim: int
-    reward_bound: float | None = None  # |per-step reward| ≤ this (the game's EnvSpec)
-
-    @classmethod
-    def from_env(cls, env) -> GameSpec:
-        agents = tuple(env.possible_agents)
-        if len(agents) != 2:
-            raise ValueError(f"a two-player game is needed, got agents {agents}")
-        obs = [env.observation_space(a) for a in agents]
-        act = [env.action_space(a) for a in agents]
-        for a, space in zip(agents, act, strict=True):
-            if not np.allclose(space.low, -space.high):
-                raise ValueError(f"{a}'s action space must be symmetric about 0")
-        return cls(
-            agents=(agents[0], agents[1]),
-            obs_dims=(obs[0].shape[0], obs[1].shape[0]),
-            act_dims=(act[0].shape[0], act[1].shape[0]),
-            act_limits=(float(act[0].high.max()), float(act[1].high.max())),
-            state_dim=env.state_space.shape[0],
-            reward_bound=_reward_bound(env),
-        )
-
-
-def _reward_bound(env) -> float | None:
-    """The game's declared per-step reward bound (its EnvSpec's), None where unknown."""
-    from stackarena.envs import UnknownEnvError, spec
-
-    try:
-        return spec(str(getattr(env, "metadata", {}).get("name", ""))).reward_bound
-    except UnknownEnvError:
-        return None
 
 
 class MADDPG:
@@ -323,3 +283,8 @@ def load_optim(optim: torch.optim.Optimizer, members: Sequence[dict]) -> None:
         for index, entry in first["state"].items()
     }
     optim.load_state_dict({"state": state, "param_groups": first["param_groups"]})
+
+
+if TYPE_CHECKING:  # mypy: MADDPG keeps the protocols the training loop relies on
+    _LEARNER: type[Learner] = MADDPG
+    _PAIR: type[StartsFromPair] = MADDPG

@@ -16,13 +16,14 @@ member's gradients and steps are those it would take alone.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from stackarena.agents.config import PPOConfig
 from stackarena.agents.networks import Actor, StackedActor, StackedMLP, mlp, per_member
+from stackarena.agents.protocols import Learner
 
 
 def gae(
@@ -212,3 +213,7 @@ class PPO:
             load_optim(self.pi_optims[i], [s["pi_optims"][i] for s in states])
             load_optim(self.v_optims[i], [s["v_optims"][i] for s in states])
         self.policy_steps = list(steps.pop())
+
+
+if TYPE_CHECKING:  # mypy: PPO keeps the learner protocol the training loop relies on
+    _LEARNER: type[Learner] = PPO

@@ -6,18 +6,61 @@ learner its batches (a replay buffer for MADDPG, on-policy rollouts for PPO). Th
 only calls what these protocols declare; what a collector asks of its own learner (an
 action, a value) is between the two. A registry entry (`agents.config.AlgorithmSpec`)
 names both by "module:Class"; mypy checks that the shipped classes keep the protocols
-(the assignments at the end of this module).
+(an assignment under TYPE_CHECKING at the end of each of their modules). `GameSpec` is
+what a learner sees of its game.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
 
 if TYPE_CHECKING:
     import torch
 
-    from stackarena.agents.maddpg import GameSpec
+
+@dataclass(frozen=True)
+class GameSpec:
+    """The dimensions a learner needs from a two-player game."""
+
+    agents: tuple[str, str]
+    obs_dims: tuple[int, int]
+    act_dims: tuple[int, int]
+    act_limits: tuple[float, float]
+    state_dim: int
+    reward_bound: float | None = None  # |per-step reward| ≤ this (the game's EnvSpec)
+
+    @classmethod
+    def from_env(cls, env) -> GameSpec:
+        agents = tuple(env.possible_agents)
+        if len(agents) != 2:
+            raise ValueError(f"a two-player game is needed, got agents {agents}")
+        obs = [env.observation_space(a) for a in agents]
+        act = [env.action_space(a) for a in agents]
+        for a, space in zip(agents, act, strict=True):
+            if not np.allclose(space.low, -space.high):
+                raise ValueError(f"{a}'s action space must be symmetric about 0")
+        return cls(
+            agents=(agents[0], agents[1]),
+            obs_dims=(obs[0].shape[0], obs[1].shape[0]),
+            act_dims=(act[0].shape[0], act[1].shape[0]),
+            act_limits=(float(act[0].high.max()), float(act[1].high.max())),
+            state_dim=env.state_space.shape[0],
+            reward_bound=_reward_bound(env),
+        )
+
+
+def _reward_bound(env) -> float | None:
+    """The game's declared per-step reward bound (its EnvSpec's), None where unknown."""
+    from stackarena.envs import UnknownEnvError, spec
+
+    try:
+        return spec(str(getattr(env, "metadata", {}).get("name", ""))).reward_bound
+    except UnknownEnvError:
+        return None
 
 
 class Learner(Protocol):
@@ -97,14 +140,3 @@ class CollectorClass(Protocol):
         episodes: Sequence[Any],
         rngs: Sequence[Any],
     ) -> Collector: ...
-
-
-if TYPE_CHECKING:  # mypy: the shipped learners and collectors keep the protocols
-    from stackarena.agents.maddpg import MADDPG
-    from stackarena.agents.ppo import PPO
-    from stackarena.agents.train import ReplayCollector, RolloutCollector
-
-    _MADDPG: type[Learner] = MADDPG
-    _PPO: type[Learner] = PPO
-    _PAIR: type[StartsFromPair] = MADDPG
-    _COLLECTORS: tuple[CollectorClass, ...] = (ReplayCollector, RolloutCollector)

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -35,9 +35,9 @@ from stackarena.agents.config import (
     learner_class,
 )
 from stackarena.agents.failpoints import fires
-from stackarena.agents.maddpg import MADDPG, GameSpec
+from stackarena.agents.maddpg import MADDPG
 from stackarena.agents.ppo import PPO, PPOConfig, gae
-from stackarena.agents.protocols import StartsFromPair
+from stackarena.agents.protocols import CollectorClass, GameSpec, StartsFromPair
 from stackarena.agents.replay import ReplayBuffer
 
 MetricsCallback = Callable[[int, dict[str, float]], None]
@@ -665,3 +665,7 @@ def train_population(
             TrainResult(collector.step, ep.count, seconds, last_checkpoint[k], final, failed.get(k))
         )
     return results
+
+
+if TYPE_CHECKING:  # mypy: the shipped collectors keep the protocol the loop relies on
+    _COLLECTORS: tuple[CollectorClass, ...] = (ReplayCollector, RolloutCollector)

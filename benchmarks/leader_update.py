@@ -19,7 +19,8 @@ import time
 import torch
 
 from stackarena.agents.config import default_config
-from stackarena.agents.maddpg import MADDPG, GameSpec
+from stackarena.agents.maddpg import MADDPG
+from stackarena.agents.protocols import GameSpec
 from stackarena.agents.solvers import SOLVERS, solver
 from stackarena.agents.stackelberg import LeaderSolve, critic_game_gradients
 from stackarena.envs import make

@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 
 
 def sweep_seconds(root: Path, workers: int, steps: int) -> float:

@@ -34,9 +34,6 @@ class EnvSpec:
     demo_players: tuple[str, str]  # scripted players of `platform demo` (agents.scripted)
     disturbance: str | None = None  # the argument bounding a random disturbance, if any
     symmetric_roles: bool = False  # whether both players play the same part (one rating pool)
-    # The paper's hyperparameters per algorithm family ("maddpg", "ppo"); the rest are
-    # the config's defaults.
-    defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
     lambdas: tuple[float, ...] = (1.0,)  # the paper's λ grid: `platform sweep`'s default
     opponents: tuple[str, ...] = ()  # scripted players of this game (beside random, zero)
     episode_stats: tuple[str, ...] = ()  # per-game numbers its last infos report
@@ -57,7 +54,6 @@ REGISTRY: dict[str, EnvSpec] = {
             "two cartpoles joined by a spring",
             ("random", "balancer"),
             symmetric_roles=True,
-            defaults={"maddpg": {"lr": 1e-3, "lam": 1.0}},
             lambdas=(1.0,),
             opponents=("balancer",),
             reward_bound=1.0,  # ±1 a step while exactly one cartpole is down
@@ -69,7 +65,6 @@ REGISTRY: dict[str, EnvSpec] = {
             "Gymnasium's hopper against an adversarial force on its foot",
             ("zero", "random"),
             disturbance="max_force",
-            defaults={"maddpg": {"lr": 8e-5, "lam": 5000.0}},
             lambdas=(5000.0,),
         ),
         EnvSpec(
@@ -78,8 +73,6 @@ REGISTRY: dict[str, EnvSpec] = {
             "stackarena.envs.fencing:FencingEnv",
             "two 7-DoF arms with bats around a target sphere",
             ("heuristic-protector", "straight-in-attacker"),
-            # co-evolution settings
-            defaults={"maddpg": {"lr": 8e-5, "batch_size": 1024, "lam": 500.0}},
             lambdas=(50.0, 500.0, 1000.0),
             opponents=("heuristic-protector", "straight-in-attacker"),
             episode_stats=("attacks",),

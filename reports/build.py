@@ -21,9 +21,9 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from stackarena.agents.solvers import DIAGNOSTICS
-from stackarena.platform.queries import reason_of
-from stackarena.platform.store import open_store
-from stackarena.platform.version import code_version
+from stackarena.platform.core.queries import reason_of
+from stackarena.platform.core.store import open_store
+from stackarena.platform.core.version import code_version
 from stackarena.reports import figures
 from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, load_many, with_agents
 from stackarena.reports.health import OUTSIDE, critic_health, solve_health, with_current_names
@@ -210,7 +210,7 @@ def tournament_section(
         )
     sign = -1.0 if role == 1 else 1.0  # scores of the trained player
     games = t.games.assign(score=sign * t.games["score"])
-    games["setting"], levels = k.groups(games, params)
+    games["setting"], levels = k.groups(games, params, env_id)
     who = "player 1's" if role == 1 else "player 0's"
     section.notes.append(f"Scores are the trained agents' ({who} return per game; zero-sum).")
     agent = f"p{role}"

@@ -9,7 +9,7 @@ import pandas as pd
 from sqlalchemy import text
 from sqlalchemy.engine import Engine
 
-from stackarena.platform.errors import GridError
+from stackarena.platform.core.errors import GridError
 from stackarena.reports.health import metric_names
 from stackarena.reports.parts import json_dict
 from stackarena.tournaments.kinds import KINDS, SelfPlay
@@ -299,7 +299,7 @@ def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str
 
 def sweep_ratings(url: str, sweep: str, resamples: int = 200) -> pd.DataFrame:
     """Bradley–Terry ratings of every agent in the sweep's stored games."""
-    from stackarena.platform.store import open_store
+    from stackarena.platform.core.store import open_store
     from stackarena.reports.ratings import ratings
 
     engine = open_store(url, create=False)

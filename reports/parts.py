@@ -1,7 +1,8 @@
 """What a report is made of, below the report itself: its sections, the number format, and
-the view of one tournament that its kind's report hooks (`tournaments.kinds`) fill in.
+the view of one tournament that its kind's report hooks (`tournaments.kinds`) fill in
+(`tournaments.view.ReportView`, which this view keeps).
 
-It knows nothing of the store or of the kinds, so both the kinds and the report build on it.
+It knows nothing of the store or of the kinds.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+
+from stackarena.reports import figures as draw
 
 
 @dataclass
@@ -49,6 +52,20 @@ class TournamentView:
 
     def note(self, text: str) -> None:
         self.section.notes.append(text)
+
+    # What a kind's hooks draw with (`tournaments.view.ReportView`) -------------------
+    def matrix(
+        self, caption: str, values: pd.DataFrame, title: str, xlabel: str, ylabel: str, label: str
+    ) -> None:
+        self.figure(caption, draw.matrix(values, title, xlabel, ylabel, label))
+
+    def score_against(
+        self, caption: str, per_agent: pd.DataFrame, stat: str, label: str, title: str
+    ) -> None:
+        self.figure(caption, draw.score_against(per_agent, stat, label, title))
+
+    def num(self, value: float | None) -> str:
+        return num(value)
 
 
 def fmt(value: object) -> str:

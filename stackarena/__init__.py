@@ -25,7 +25,7 @@ from typing import Any
 # installed from a wheel they lie inside it. Let the import system find them either way.
 if not (Path(__file__).parent / "platform").is_dir():
     _repository = Path(__file__).resolve().parent.parent
-    if (_repository / "platform" / "cli.py").is_file():
+    if (_repository / "platform" / "cli" / "main.py").is_file():
         __path__.append(str(_repository))
 
 try:

@@ -1,5 +1,5 @@
 """`python -m stackarena …` is the `platform` command."""
 
-from stackarena.platform.cli import main
+from stackarena.platform.cli.main import main
 
 main()

@@ -18,8 +18,8 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.policies import ActorPolicy, Policy
 from stackarena.envs import make, spec
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import Checkpoint, Run, Sweep, confined, default_url, open_store
+from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.store import Checkpoint, Run, Sweep, confined, default_url, open_store
 from stackarena.tournaments.play import play_chunk
 from stackarena.tournaments.schedule import AgentRef, Match, match_seed
 

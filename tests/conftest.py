@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from stackarena.platform.grid import Grid
-from stackarena.platform.store import default_url
-from stackarena.platform.sweep import SweepRequest, run_sweep
+from stackarena.platform.core.store import default_url
+from stackarena.platform.experiments.grid import Grid
+from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
 
 
 def tiny_runs(**changes: object) -> dict[str, object]:

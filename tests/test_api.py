@@ -13,7 +13,7 @@ import pytest
 
 import stackarena
 from stackarena.envs import make
-from stackarena.platform.errors import GridError
+from stackarena.platform.core.errors import GridError
 
 
 def test_version_and_python_dash_m() -> None:

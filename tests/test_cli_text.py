@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import re
 
-from stackarena.platform.cli import _register, aligned, app, unwrap
+from stackarena.platform.cli.common import aligned, unwrap
+from stackarena.platform.cli.main import _register, app
 
 
 def test_a_paragraph_becomes_one_line_and_list_items_and_examples_keep_theirs() -> None:

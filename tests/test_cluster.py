@@ -27,7 +27,7 @@ from conftest import TINY_SET, TINY_SWEEP, end_processes_of
 
 pytestmark = pytest.mark.ray  # every test here starts a `ray start` head
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 RAY = str(Path(sys.executable).with_name("ray"))
 TINY, SWEEP = TINY_SET, TINY_SWEEP
 PG_URL = os.environ.get("STACKARENA_TEST_PG_URL")
@@ -145,7 +145,7 @@ def test_a_cluster_whose_worker_cannot_see_the_root(cluster, tmp_path: Path) -> 
 
 @pytest.mark.slow
 def test_a_node_with_other_code_is_refused(cluster, tmp_path: Path) -> None:
-    from stackarena.platform.ray_session import RayStartError, code_fingerprint, probe_cluster
+    from stackarena.platform.core.ray_session import RayStartError, code_fingerprint, probe_cluster
 
     root, address = cluster
     probe_cluster(address)  # the same code everywhere: accepted
@@ -189,7 +189,7 @@ def test_two_drivers_write_one_postgresql_store_at_once(tmp_path: Path) -> None:
     ]
     outputs = [d.communicate(timeout=600) for d in drivers]
     assert [d.returncode for d in drivers] == [0, 0], outputs
-    from stackarena.platform.store import open_store
+    from stackarena.platform.core.store import open_store
 
     engine = open_store(PG_URL)
     with engine.connect() as c:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from stackarena.platform.cli import main
+from stackarena.platform.cli.main import main
 
 STUDIES = Path(__file__).resolve().parent.parent / "studies"
 

@@ -8,7 +8,8 @@ import torch
 import torch.nn.functional as F
 
 from stackarena.agents.config import default_config
-from stackarena.agents.maddpg import MADDPG, GameSpec, clip_member_grads
+from stackarena.agents.maddpg import MADDPG, clip_member_grads
+from stackarena.agents.protocols import GameSpec
 from stackarena.envs import REGISTRY, make
 
 SMALL = {"hidden": (8, 8), "batch_size": 16}

@@ -71,7 +71,7 @@ def test_winning_has_one_definition_the_scores_sign() -> None:
 
 @pytest.mark.parametrize("env_id", sorted(REGISTRY))
 def test_the_demo_names_the_winner_the_score_gives(env_id: str, capsys) -> None:
-    from stackarena.platform.cli import main
+    from stackarena.platform.cli.main import main
 
     with pytest.raises(SystemExit) as finished:
         main(["demo", env_id, "--games", "2"])

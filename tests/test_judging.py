@@ -15,15 +15,15 @@ import pytest
 import torch
 from conftest import tiny_runs
 
-from stackarena.platform.grid import Grid
-from stackarena.platform.store import default_url, open_store
-from stackarena.platform.sweep import SweepRequest, run_sweep
+from stackarena.platform.core.store import default_url, open_store
+from stackarena.platform.experiments.grid import Grid
+from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
 from stackarena.reports.build import exploit_section
 from stackarena.reports.data import load
 from stackarena.reports.ratings import ELO, ratings
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 
 
 def simulate(theta: np.ndarray, nu: float, games: int, seed: int) -> pd.DataFrame:
@@ -132,7 +132,7 @@ def test_the_report_draws_ladders_and_ratings(checkpointed: Path, tmp_path: Path
     (both,) = make_report(url, ["lad", "lad2"], tmp_path / "both", ("html",))
     assert both.read_text().count("<figcaption>Ladder matrix") >= 2  # one per sweep at least
     # ... and rates the agents of both sweeps in one pool, each named with its sweep
-    from stackarena.platform.store import open_store
+    from stackarena.platform.core.store import open_store
     from stackarena.reports.data import load_many
 
     data = load_many(open_store(url, create=False), ["lad", "lad2"])
@@ -163,8 +163,8 @@ def _zero_the_actor(root: Path, player: int) -> None:
 
 @pytest.mark.slow
 def test_a_best_response_beats_a_frozen_zero_action_player(tmp_path: Path) -> None:
-    from stackarena.platform.cli_exploit import exploitability_table
-    from stackarena.platform.exploit import train_best_responses
+    from stackarena.platform.cli.exploit import exploitability_table
+    from stackarena.platform.experiments.exploit import train_best_responses
 
     grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (), (), 1, 300,
                 tiny_runs(checkpoint_every=300), {})  # fmt: skip

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from stackarena.agents.config import default_config
-from stackarena.agents.maddpg import MADDPG, GameSpec
+from stackarena.agents.maddpg import MADDPG
+from stackarena.agents.protocols import GameSpec
 from stackarena.agents.solvers import STAT_NAMES
 from stackarena.agents.train import Member, train, train_population
 from stackarena.envs import make

@@ -10,11 +10,12 @@ import torch
 
 from stackarena.agents.checkpoint import load_checkpoint
 from stackarena.agents.config import default_config
-from stackarena.agents.maddpg import MADDPG, GameSpec
+from stackarena.agents.maddpg import MADDPG
+from stackarena.agents.protocols import GameSpec
 from stackarena.agents.train import seed_everything, train
 from stackarena.envs import make
-from stackarena.platform.pretrain import PretrainRequest, run_pretrain, stage_specs
-from stackarena.platform.store import default_url
+from stackarena.platform.core.store import default_url
+from stackarena.platform.experiments.pretrain import PretrainRequest, run_pretrain, stage_specs
 
 SMALL = (
     ("warmup_steps", 100),
@@ -24,7 +25,7 @@ SMALL = (
     ("checkpoint_every", 200),
     ("buffer_size", 5000),
 )
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 
 
 def actors(path: Path) -> list[dict[str, torch.Tensor]]:

@@ -11,9 +11,10 @@ import torch
 from torch.func import functional_call, hessian
 
 from stackarena.agents.config import default_config
-from stackarena.agents.maddpg import MADDPG, GameSpec
+from stackarena.agents.maddpg import MADDPG
 from stackarena.agents.networks import Actor
 from stackarena.agents.probe import dense_system, probe
+from stackarena.agents.protocols import GameSpec
 from stackarena.envs import make
 from tests.test_studies import cli
 

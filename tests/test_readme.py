@@ -70,7 +70,7 @@ def readme_python() -> list[str]:
 
 def help_examples() -> list[str]:
     """Each command's `Example: platform ...` lines, from its help text."""
-    from stackarena.platform.cli import _register, app
+    from stackarena.platform.cli.main import _register, app
 
     _register()
     docs = [c.callback.__doc__ or "" for c in app.registered_commands]
@@ -126,7 +126,7 @@ def run_cli(argv: list[str], cwd: Path) -> tuple[int, str]:
     """`platform ARGV` from `cwd` through the console script's function, `main(argv)`,
     in this process (what a subprocess would run, without importing everything again
     for each of a hundred lines): its exit code and stderr."""
-    from stackarena.platform.cli import main
+    from stackarena.platform.cli.main import main
 
     err, here = io.StringIO(), os.getcwd()
     os.chdir(cwd)
@@ -202,7 +202,7 @@ def test_the_readme_lists_every_tournament_kind_as_the_registry_has_it() -> None
 
 
 def test_the_readme_study_file_reference_is_the_schemas() -> None:
-    from stackarena.platform.study import reference_markdown
+    from stackarena.platform.studies.study import reference_markdown
 
     text = README.read_text()
     shown = text.split("<!-- study-reference:")[1].split("-->", 1)[1]

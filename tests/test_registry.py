@@ -17,8 +17,8 @@ from stackarena.agents.config import (
     config_fields,
     config_from_dict,
 )
-from stackarena.platform.errors import GridError
-from stackarena.platform.grid import parse_overrides
+from stackarena.platform.core.errors import GridError
+from stackarena.platform.experiments.grid import parse_overrides
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ def test_the_registry_is_read_when_asked(registered) -> None:
 
 
 def test_a_registered_algorithm_sweeps_from_the_cli(registered, tmp_path, capsys) -> None:
-    from stackarena.platform.cli import main
+    from stackarena.platform.cli.main import main
 
     def cli(*argv: str) -> str:
         with pytest.raises(SystemExit) as done:

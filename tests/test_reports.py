@@ -16,12 +16,12 @@ import pytest
 from conftest import tiny_runs
 from scipy import stats
 
-from stackarena.platform.store import default_url, open_store
+from stackarena.platform.core.store import default_url, open_store
 from stackarena.reports.build import build, make_report
 from stackarena.reports.data import load
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PDFTOPPM = shutil.which("pdftoppm")
 
@@ -265,8 +265,8 @@ def test_pdf_report_turns_into_png_pages(reported: Path, tmp_path: Path) -> None
 
 
 def test_fencing_heuristic_report_has_the_aggressiveness_figure(tmp_path: Path) -> None:
-    from stackarena.platform.grid import Grid
-    from stackarena.platform.sweep import SweepRequest, run_sweep
+    from stackarena.platform.experiments.grid import Grid
+    from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
 
     root = tmp_path / "arena"
     grid = Grid(

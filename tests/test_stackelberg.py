@@ -314,7 +314,8 @@ def test_the_fast_path_refuses_networks_it_does_not_model() -> None:
     from torch import nn
 
     from stackarena.agents.config import default_config
-    from stackarena.agents.maddpg import MADDPG, GameSpec
+    from stackarena.agents.maddpg import MADDPG
+    from stackarena.agents.protocols import GameSpec
     from stackarena.agents.stackelberg import UnsupportedNetworkError, check_fast_path
 
     _, actors, _, _ = tiny_game()

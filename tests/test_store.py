@@ -7,7 +7,7 @@ import shutil
 import sqlite3
 from pathlib import Path
 
-from stackarena.platform.store import SCHEMA_VERSION, default_url, open_store
+from stackarena.platform.core.store import SCHEMA_VERSION, default_url, open_store
 
 
 def release_2(url: str) -> None:
@@ -16,7 +16,7 @@ def release_2(url: str) -> None:
     import sqlalchemy as sa
     from alembic import command
 
-    from stackarena.platform.store import _alembic
+    from stackarena.platform.core.store import _alembic
 
     engine = sa.create_engine(url)
     with engine.begin() as c:
@@ -62,7 +62,7 @@ def test_a_version_2_store_is_upgraded_with_its_rows_kept(trained: Path, tmp_pat
 def test_a_newer_store_is_refused(trained: Path, tmp_path: Path) -> None:
     import pytest
 
-    from stackarena.platform.store import StoreError
+    from stackarena.platform.core.store import StoreError
 
     root = Path(shutil.copytree(trained, tmp_path / "new"))
     with sqlite3.connect(root / "arena.db") as c:
@@ -77,7 +77,7 @@ def test_the_migrations_build_the_schema_the_models_describe(tmp_path: Path) -> 
     from alembic.autogenerate import compare_metadata
     from alembic.migration import MigrationContext
 
-    from stackarena.platform.store import Base
+    from stackarena.platform.core.store import Base
 
     url = f"sqlite:///{tmp_path / 'old.db'}"
     open_store(url).dispose()

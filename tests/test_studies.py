@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from stackarena.platform.cli import main
-from stackarena.platform.study import StudyError, commands, load_study
+from stackarena.platform.cli.main import main
+from stackarena.platform.studies.study import StudyError, commands, load_study
 
 STUDIES = Path(__file__).resolve().parent.parent / "studies"
 
@@ -216,7 +216,7 @@ def test_an_axis_spans_config_keys_and_game_options(tmp_path, capsys) -> None:
 
 def test_an_earlier_releases_sweep_keeps_its_seeds(tmp_path) -> None:
     """A stored grid without a seed scheme (release 3) derives seeds from its name."""
-    from stackarena.platform.grid import Grid, derive_seed, merge_grids, runs
+    from stackarena.platform.experiments.grid import Grid, derive_seed, merge_grids, runs
 
     grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (0,), (1.0,), 2, 100, {}, {})
     stored = {k: v for k, v in grid.to_json().items() if k not in ("axes", "seed_scheme")}
@@ -257,7 +257,7 @@ def test_the_machine_scale_is_the_issues_size(name) -> None:
 
 
 def test_a_dry_run_estimates_the_training_time_from_a_measured_probe(capsys) -> None:
-    from stackarena.platform.estimate import _makespan, estimate_sweep
+    from stackarena.platform.studies.estimate import _makespan, estimate_sweep
 
     assert _makespan([5.0, 3.0, 3.0, 1.0], 2) == 6.0 and _makespan([4.0], 3) == 4.0
     study = load_study(STUDIES / "cartpoles.toml", "quick")

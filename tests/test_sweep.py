@@ -19,10 +19,10 @@ from conftest import end_processes_of, tiny_runs
 from typer.testing import CliRunner
 
 from stackarena.agents.solvers import STAT_NAMES
-from stackarena.platform.cli import app, main
-from stackarena.platform.grid import Grid, runs
-from stackarena.platform.store import default_url
-from stackarena.platform.sweep import SweepRequest, run_sweep
+from stackarena.platform.cli.main import app, main
+from stackarena.platform.core.store import default_url
+from stackarena.platform.experiments.grid import Grid, runs
+from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
 
 TINY = [
     "--set",
@@ -38,7 +38,7 @@ TINY = [
     "--set",
     "buffer_size=5000",
 ]
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 
 
 def counts(db: Path) -> dict[str, int]:
@@ -288,7 +288,7 @@ def test_store_on_postgresql(tmp_path: Path) -> None:
     first = run_sweep(request, use_ray=False)
     again = run_sweep(request, use_ray=False)
     assert (first.done, again.done, again.skipped) == (2, 0, 2)
-    from stackarena.platform.store import open_store
+    from stackarena.platform.core.store import open_store
 
     engine = open_store(PG_URL)
     with engine.connect() as c:
@@ -360,7 +360,7 @@ def test_sweep_joins_a_running_ray_cluster(tmp_path: Path) -> None:
 
 
 def test_progress_shows_no_rate_before_any_run_has_reported_a_step() -> None:
-    from stackarena.platform.progress import Progress
+    from stackarena.platform.core.progress import Progress
 
     progress = Progress(quiet=True)
     progress.begin(total=2, done=0, steps_per_run=100, keys=["a", "b"])

@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 from conftest import tiny_runs
 
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import default_url
+from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.store import default_url
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.kinds import KINDS, Kind, Params, option
 from stackarena.tournaments.play import checkpoint_loader, play_chunk
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 
 
 def agents(n_settings: int = 2, seeds: int = 4) -> list[sched.TrainedAgent]:
@@ -186,8 +186,8 @@ def test_bad_input_one_line_exit_2_nothing_written(copy_trained, tmp_path, args,
 
 
 def test_disturbance_evaluation_on_the_hopper(tmp_path: Path) -> None:
-    from stackarena.platform.grid import Grid
-    from stackarena.platform.sweep import SweepRequest, run_sweep
+    from stackarena.platform.experiments.grid import Grid
+    from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
 
     root = tmp_path / "arena"
     grid = Grid(
@@ -220,7 +220,7 @@ def test_disturbance_evaluation_on_the_hopper(tmp_path: Path) -> None:
     assert {json.loads(s)["max_force"] for _, s, _ in rows} == {0.0, 10.0}
     again = run_tournament(request, use_ray=False)
     assert again.played == 0
-    from stackarena.platform.store import open_store
+    from stackarena.platform.core.store import open_store
     from stackarena.reports.build import build
     from stackarena.reports.data import load
 
@@ -266,8 +266,8 @@ def test_a_new_kind_is_one_class_and_one_entry(copy_trained, monkeypatch, tmp_pa
     import typer
     from typer.testing import CliRunner
 
-    from stackarena.platform.cli_tournament import kind_command
-    from stackarena.platform.study import commands, load_study
+    from stackarena.platform.cli.tournament import kind_command
+    from stackarena.platform.studies.study import commands, load_study
     from stackarena.reports.build import make_report
 
     monkeypatch.setitem(KINDS, "gauntlet", Gauntlet())

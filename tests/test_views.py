@@ -15,10 +15,10 @@ import pytest
 from conftest import tiny_runs
 
 from stackarena.envs import REGISTRY, make
-from stackarena.platform.store import default_url
+from stackarena.platform.core.store import default_url
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 
 
 def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -81,7 +81,7 @@ def test_replay_video_retraces_the_stored_game(played: Path, tmp_path: Path) -> 
     # A trajectory whose actions were changed no longer replays: the check catches it.
     game = load_game(default_url(played), played, game_id)
     game.arrays["act0"][:] = -game.arrays["act0"]
-    from stackarena.platform.grid import GridError
+    from stackarena.platform.experiments.grid import GridError
 
     with pytest.raises(GridError, match="does not replay"):
         list(replay_frames(game, 64, 48))
@@ -135,8 +135,8 @@ def test_runs_lists_ids_scores_actors_and_failure_reasons(played: Path, tmp_path
 def test_a_sweep_mirrors_its_stored_metrics_to_tensorboard(tmp_path: Path) -> None:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from stackarena.platform.grid import Grid
-    from stackarena.platform.sweep import SweepRequest, run_sweep
+    from stackarena.platform.experiments.grid import Grid
+    from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
 
     root = tmp_path / "arena"
     grid = Grid("CompetitiveCartpoles-v0", ("st-maddpg",), (0,), (1.0,), 1, 300,
@@ -193,7 +193,7 @@ def test_the_cli_answers_help_without_torch_ray_or_mujoco() -> None:
     """`platform --help` and every command's help stay fast: nothing heavy is imported."""
     probe = (
         "import sys\n"
-        "from stackarena.platform.cli import main\n"
+        "from stackarena.platform.cli.main import main\n"
         "for argv in (['--help'], ['sweep', '--help'], ['tournament', 'ladder', '--help']):\n"
         "    try:\n"
         "        main(argv)\n"

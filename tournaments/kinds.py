@@ -18,14 +18,15 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from sqlalchemy.orm import Session
 
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import Sweep
+from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.store import Sweep
 from stackarena.tournaments import schedule as sched
+from stackarena.tournaments.schedule import agent_name
 
 if TYPE_CHECKING:
     import pandas as pd
 
-    from stackarena.reports.parts import TournamentView
+    from stackarena.tournaments.view import ReportView
 
 Files = dict[str, tuple[str, str]]  # agent label → (path under the root, sha256)
 REQUIRED: Any = dataclasses.MISSING  # an option the command line must give
@@ -64,7 +65,7 @@ def _settings(values: list[str] | None) -> tuple[str, ...]:
 
 
 def _forces(text: str | list[float]) -> tuple[float, ...]:
-    from stackarena.platform.grid import parse_number_list
+    from stackarena.platform.core.values import parse_number_list
 
     if isinstance(text, list | tuple):
         return tuple(float(x) for x in text)
@@ -171,16 +172,19 @@ class Kind:
         """The player whose scores the report shows (the other is the opponent)."""
         return 0
 
-    def groups(self, games: pd.DataFrame, params: Any) -> tuple[pd.Series, dict[str, float]]:
+    def groups(
+        self, games: pd.DataFrame, params: Any, env_id: str
+    ) -> tuple[pd.Series, dict[str, float]]:
         """Each game's group (the settings the report compares), and, where groups are
-        compared only at the same level (a disturbance strength), each group's level."""
+        compared only at the same level (a disturbance strength), each group's level;
+        `env_id` is the game the tournament was played on."""
         trained = f"p{self.trained_role(params)}_setting"
         return games[trained].fillna(games["setting"]), {}
 
-    def layout(self, view: TournamentView) -> None:
+    def layout(self, view: ReportView) -> None:
         """Tables shown before the report's own (a paper's layout of the scores)."""
 
-    def report(self, view: TournamentView) -> None:
+    def report(self, view: ReportView) -> None:
         """Notes, tables and figures after the report's own tests."""
 
 
@@ -229,7 +233,6 @@ class Heuristic(Kind):
         """Where the game reports statistics of a game (its EnvSpec's `episode_stats`;
         fencing: attacks), each agent's score against each of them."""
         from stackarena.envs import spec
-        from stackarena.reports import figures
 
         game = spec(view.env_id)
         games, agent = view.games, view.trained
@@ -247,17 +250,28 @@ class Heuristic(Kind):
             per_agent["seed_index"] = per_agent["agent"].map(seeds).fillna(-1).astype(int)
             top = per_agent.nlargest(5, "score")[["setting", "seed_index", "score", stat]]
             view.table(f"The five best agents: average score and {stat} per game", top)
-            view.figure(
+            view.score_against(
                 f"Score against {label.split(':')[0]}, tournament {view.id}",
-                figures.score_against(
-                    per_agent, stat, label, f"{view.title}: each agent's average over its games"
-                ),
-            )
+                per_agent, stat, label, f"{view.title}: each agent's average over its games",
+            )  # fmt: skip
 
 
-def _strength(games: pd.DataFrame) -> pd.Series:
-    """Each disturbance trial's strength F, from the game arguments stored with it."""
-    return games["stats"].map(lambda s: float(s.get("max_force", 0.0)))
+def _strength(games: pd.DataFrame, env_id: str) -> pd.Series:
+    """Each disturbance trial's strength F, from the game arguments stored with it (the
+    argument its EnvSpec names as its `disturbance`)."""
+    from stackarena.envs import spec
+
+    option = spec(env_id).disturbance or ""
+    return games["stats"].map(lambda s: float(s.get(option, 0.0)))
+
+
+@dataclass(frozen=True)
+class Disturbed:
+    """What plays a disturbance tournament: the trained agents, and the game argument
+    that sets the force's strength."""
+
+    agents: list[sched.TrainedAgent]
+    option: str
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -292,19 +306,28 @@ class Disturbance(Kind):
         if params.max_steps < 1:
             raise GridError(f"--max-steps must be ≥ 1, got {params.max_steps}")
         env_options = dict(sweep.grid.get("env_options", {}))
+        option = spec(sweep.env_id).disturbance or ""
         for force in params.forces:  # every game the schedule will make, made once here
             try:
-                make(sweep.env_id, **env_options, max_force=force, max_steps=params.max_steps)
+                make(sweep.env_id, **{**env_options, option: force}, max_steps=params.max_steps)
             except ValueError as error:
                 raise GridError(f"--forces: {error}") from None
 
-    def schedule(self, name, params, players):
-        return sched.disturbance(name, players, params.forces, params.games, params.max_steps)
+    def players(self, params, session, sweep, agents, files):
+        from stackarena.envs import spec
 
-    def groups(self, games, params):
+        chosen, files, identities = super().players(params, session, sweep, agents, files)
+        return Disturbed(chosen, spec(sweep.env_id).disturbance or ""), files, identities
+
+    def schedule(self, name, params, players):
+        return sched.disturbance(
+            name, players.agents, players.option, params.forces, params.games, params.max_steps
+        )
+
+    def groups(self, games, params, env_id):
         """One group per setting and strength, compared at the same strength only."""
-        setting, _ = super().groups(games, params)
-        force = _strength(games)
+        setting, _ = super().groups(games, params, env_id)
+        force = _strength(games, env_id)
         group = setting + force.map(lambda f: f" @ {f:g} N")
         return group, dict(zip(group, force, strict=True))
 
@@ -317,7 +340,7 @@ class Disturbance(Kind):
         frame = pd.DataFrame(
             {
                 "setting": games["p0_setting"].fillna(""),
-                "force": _strength(games),
+                "force": _strength(games, view.env_id),
                 "score": games["score"],
             }
         )
@@ -352,7 +375,7 @@ class CrossSetting(Kind):
     def schedule(self, name, params, players):
         return sched.cross_setting_matrix(name, players, params.games)
 
-    def groups(self, games, params):
+    def groups(self, games, params, env_id):
         return _pairings(games), {}
 
 
@@ -366,29 +389,24 @@ class AllPairs(Kind):
     def schedule(self, name, params, players):
         return sched.all_pairs(name, players, params.games)
 
-    def groups(self, games, params):
+    def groups(self, games, params, env_id):
         return _pairings(games), {}
 
     def report(self, view):
         """The cross-play matrix: player 0's mean score for every pair of agents."""
-        from stackarena.reports import figures
-        from stackarena.reports.parts import agent_name
-
         g = view.games
         g = g.assign(
             row=[agent_name(*x) for x in zip(g["p0_setting"], g["p0_seed"], g["p0"], strict=True)],
             col=[agent_name(*x) for x in zip(g["p1_setting"], g["p1_seed"], g["p1"], strict=True)],
         )
         table = g.pivot_table(index="row", columns="col", values="score", aggfunc="mean")
-        view.figure(
+        view.matrix(
             f"Cross-play matrix, tournament {view.id}",
-            figures.matrix(
-                table,
-                f"Tournament {view.id}, all pairs: player 0's mean score",
-                "player 1 (setting #seed)",
-                "player 0 (setting #seed)",
-                "player 0's mean score per game",
-            ),
+            table,
+            f"Tournament {view.id}, all pairs: player 0's mean score",
+            "player 1 (setting #seed)",
+            "player 0 (setting #seed)",
+            "player 0's mean score per game",
         )
 
 
@@ -413,7 +431,7 @@ class Ladder(Kind):
             raise GridError(f"--every must be ≥ 0, got {params.every}")
 
     def players(self, params, session, sweep, agents, files):
-        from stackarena.tournaments.run import run_checkpoints
+        from stackarena.tournaments.entrants import run_checkpoints
 
         ladders, files = run_checkpoints(session, sweep, params.every)
         ladders = [r for r in ladders if not params.settings or r[0].setting in params.settings]
@@ -427,23 +445,18 @@ class Ladder(Kind):
         of player 0 beat earlier ones of player 1 (Spearman ρ of score against i − j)."""
         from scipy import stats
 
-        from stackarena.reports import figures
-        from stackarena.reports.parts import num
-
         g = view.games.dropna(subset=["p0_step", "p1_step"])
         g = g.assign(i=g["p0_step"].astype(int), j=g["p1_step"].astype(int))
         for setting, part in g.groupby("setting"):
             cells = part.groupby(["i", "j"], as_index=False)["score"].mean()
             table = cells.pivot(index="i", columns="j", values="score")
-            view.figure(
+            view.matrix(
                 f"Ladder matrix, tournament {view.id}",
-                figures.matrix(
-                    table,
-                    f"Tournament {view.id}, ladder of {setting}\n(mean over its runs)",
-                    "player 1's checkpoint (env steps)",
-                    "player 0's checkpoint (env steps)",
-                    "player 0's mean score per game",
-                ),
+                table,
+                f"Tournament {view.id}, ladder of {setting}\n(mean over its runs)",
+                "player 1's checkpoint (env steps)",
+                "player 0's checkpoint (env steps)",
+                "player 0's mean score per game",
             )
             gap = cells["i"] - cells["j"]
             if gap.nunique() < 3:
@@ -457,8 +470,8 @@ class Ladder(Kind):
             else:
                 verdict = "no trend with training time (the curriculum cycles or stalls)"
             view.note(
-                f"Ladder, {setting}: Spearman ρ = {rho:.2f} (p = {num(float(p))}) between player "
-                f"0's score and its lead in training steps (i − j): {verdict}."
+                f"Ladder, {setting}: Spearman ρ = {rho:.2f} (p = {view.num(float(p))}) between "
+                f"player 0's score and its lead in training steps (i − j): {verdict}."
             )
 
 

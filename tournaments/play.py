@@ -174,3 +174,41 @@ def play_chunk(
 
 def _safe(label: str) -> str:
     return label.replace(":", "-").replace("/", "-")
+
+
+def play_job(job: dict[str, Any]) -> list[dict[str, Any]]:
+    """Play one chunk (on a worker or in-process); return its games as plain dicts.
+
+    The actors come in the job as bytes and trajectories go back as bytes: a worker on
+    any node plays without seeing the root."""
+    import torch
+
+    torch.set_num_threads(1)
+    results = play_chunk(
+        job["env_id"],
+        job["env_options"],
+        job["matches"],
+        checkpoint_loader(job["files"], job["device"], job["actors"]),
+        job["record"],
+        Path(job["trajectory_dir"]),
+    )
+    return [_result_dict(r) for r in results]
+
+
+def _result_dict(r: GameResult) -> dict[str, Any]:
+    m = r.match
+    return {
+        "p0": m.p0.label,
+        "p1": m.p1_label,
+        "setting": m.setting,
+        "game_index": m.game_index,
+        "seed": m.seed,
+        "score": r.score,
+        "length": r.length,
+        "outcome": r.outcome,
+        "returns": r.returns,
+        "stats": r.stats,
+        "trajectory": r.trajectory,
+        "sha256": r.sha256,
+        "data": r.data,
+    }

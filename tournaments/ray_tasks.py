@@ -6,7 +6,7 @@ from typing import Any
 
 import ray
 
-from stackarena.tournaments.run import play_job
+from stackarena.tournaments.play import play_job
 
 
 @ray.remote(num_cpus=1, max_retries=0)

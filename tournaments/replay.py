@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from stackarena.platform.errors import ArtifactError, GridError
-from stackarena.platform.store import Game, confined, open_store
+from stackarena.platform.core.errors import ArtifactError, GridError
+from stackarena.platform.core.store import Game, confined, open_store
 
 PICTURES = (".png", ".pdf", ".svg")
 VIDEOS = (".mp4", ".gif")

@@ -22,11 +22,10 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
-from stackarena.platform.errors import ArtifactError, GridError
-from stackarena.platform.lease import lease
-from stackarena.platform.ray_session import Placement, ray_session
-from stackarena.platform.store import (
-    Checkpoint,
+from stackarena.platform.core.driver import Workers, holding, run_tasks
+from stackarena.platform.core.errors import ArtifactError, GridError
+from stackarena.platform.core.ray_session import Placement
+from stackarena.platform.core.store import (
     Game,
     Run,
     Sweep,
@@ -35,8 +34,9 @@ from stackarena.platform.store import (
     open_store,
 )
 from stackarena.tournaments import schedule as sched
+from stackarena.tournaments.entrants import trained_agents
 from stackarena.tournaments.kinds import Params, kind
-from stackarena.tournaments.play import GameResult, checkpoint_loader, play_chunk
+from stackarena.tournaments.play import play_job
 
 
 @dataclass(frozen=True)
@@ -99,50 +99,6 @@ def _record_flags(matches: list[sched.Match], trajectories: str) -> list[bool]:
     if trajectories == "none":
         return [False] * len(matches)
     return [m.game_index < int(trajectories) for m in matches]
-
-
-def trained_agents(session: Session, sweep: Sweep) -> tuple[list[sched.TrainedAgent], dict]:
-    """The final checkpoint of every finished run, and {label: (path, sha256)}."""
-    agents, files = [], {}
-    for run in session.scalars(select(Run).where(Run.sweep_id == sweep.id, Run.status == "done")):
-        last = session.scalar(
-            select(Checkpoint)
-            .where(Checkpoint.run_id == run.id)
-            .order_by(Checkpoint.step.desc())
-            .limit(1)
-        )
-        if last is None:
-            continue
-        agent = sched.TrainedAgent(last.id, run.setting, run.seed_index, f"{run.key}@{last.step}")
-        agents.append(agent)
-        files[agent.ref().label] = (last.path, last.sha256)
-    return agents, files
-
-
-def run_checkpoints(
-    session: Session, sweep: Sweep, every: int
-) -> tuple[list[list[sched.TrainedAgent]], dict]:
-    """For each finished run, its checkpoints in step order (those at multiples of
-    `every`, 0: all, and always the last), and {label: (path, sha256)}."""
-    runs, files = [], {}
-    for run in session.scalars(
-        select(Run).where(Run.sweep_id == sweep.id, Run.status == "done").order_by(Run.id)
-    ):
-        rows = session.scalars(
-            select(Checkpoint).where(Checkpoint.run_id == run.id).order_by(Checkpoint.step)
-        ).all()
-        chosen = [
-            c for i, c in enumerate(rows) if i == len(rows) - 1 or not every or c.step % every == 0
-        ]
-        agents = [
-            sched.TrainedAgent(c.id, run.setting, run.seed_index, f"{run.key}@{c.step}")
-            for c in chosen
-        ]
-        for agent, c in zip(agents, chosen, strict=True):
-            files[agent.ref().label] = (c.path, c.sha256)
-        if agents:
-            runs.append(agents)
-    return runs, files
 
 
 def plan(
@@ -211,44 +167,6 @@ def chunks(matches: list[sched.Match], max_games: int = 320) -> list[list[sched.
     return out
 
 
-def play_job(job: dict[str, Any]) -> list[dict[str, Any]]:
-    """Play one chunk (on a worker or in-process); return its games as plain dicts.
-
-    The actors come in the job as bytes and trajectories go back as bytes: a worker on
-    any node plays without seeing the root."""
-    import torch
-
-    torch.set_num_threads(1)
-    results = play_chunk(
-        job["env_id"],
-        job["env_options"],
-        job["matches"],
-        checkpoint_loader(job["files"], job["device"], job["actors"]),
-        job["record"],
-        Path(job["trajectory_dir"]),
-    )
-    return [_result_dict(r) for r in results]
-
-
-def _result_dict(r: GameResult) -> dict[str, Any]:
-    m = r.match
-    return {
-        "p0": m.p0.label,
-        "p1": m.p1_label,
-        "setting": m.setting,
-        "game_index": m.game_index,
-        "seed": m.seed,
-        "score": r.score,
-        "length": r.length,
-        "outcome": r.outcome,
-        "returns": r.returns,
-        "stats": r.stats,
-        "trajectory": r.trajectory,
-        "sha256": r.sha256,
-        "data": r.data,
-    }
-
-
 def read_files(
     root: Path, files: dict[str, tuple[str, str]]
 ) -> tuple[dict[str, bytes], dict[str, str]]:
@@ -278,14 +196,14 @@ def run_tournament(
     request: TournamentRequest, progress: Any = None, use_ray: bool = True
 ) -> TournamentOutcome:
     """Play the tournament's games not stored yet, holding its lease."""
-    engine = open_store(request.db_url)
-    try:
+
+    def named(engine: Engine) -> tuple[str, str]:
         with Session(engine) as session:
             name = plan(request, session)[1]
-        with lease(engine, f"tournament:{name}", f"tournament {name!r}"):
-            return _drive_tournament(request, engine, progress, use_ray)
-    finally:
-        engine.dispose()
+        return f"tournament:{name}", f"tournament {name!r}"
+
+    with holding(request.db_url, named) as engine:
+        return _drive_tournament(request, engine, progress, use_ray)
 
 
 def _drive_tournament(
@@ -387,16 +305,13 @@ def _drive_tournament(
             f"{lines[0] if lines else ''}"
         )
 
-    if use_ray and jobs:
-        _play_on_ray(jobs, store, failed, request)
-    else:
-        for job in jobs:
-            try:
-                rows = play_job(job)
-            except Exception as error:
-                failed(job, error)
-                continue
-            store(rows)
+    def ray_task() -> Any:
+        from stackarena.tournaments.ray_tasks import play_task
+
+        return play_task
+
+    where = Workers(request.workers, request.address, request.placement, use_ray)
+    run_tasks(jobs, play_job, ray_task, where, lambda job, rows: store(rows), failed)
     if progress is not None:
         progress.end()
     if tournament_id is None:  # nothing was left to play and nothing stored: an empty plan
@@ -411,30 +326,6 @@ def _drive_tournament(
         problems,
         int(unfinished or 0),
     )
-
-
-def _play_on_ray(jobs: list[dict], store: Any, failed: Any, request: TournamentRequest) -> None:
-    import ray
-
-    from stackarena.tournaments.ray_tasks import play_task
-
-    task = play_task.options(**request.placement.options())
-    with ray_session(request.address, request.workers, check=True):
-        waiting: list[dict] = list(jobs)
-        running: dict[Any, dict] = {}
-        while waiting or running:
-            while waiting and len(running) < request.workers:
-                job = waiting.pop(0)
-                running[task.remote(job)] = job
-            ready, _ = ray.wait(list(running), num_returns=1)
-            for ref in ready:
-                job = running.pop(ref)
-                try:
-                    rows = ray.get(ref)
-                except Exception as error:  # the chunk raised, or its worker died
-                    failed(job, getattr(error, "cause", None) or error)
-                    continue
-                store(rows)
 
 
 def tournament_table(url: str) -> list[dict[str, Any]]:

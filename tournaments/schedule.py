@@ -56,6 +56,7 @@ class Match:
     seed: int
     setting: str  # the setting the match belongs to (for reports)
     env_options: tuple[tuple[str, Any], ...] = ()  # game arguments of this match alone
+    p1_suffix: str = ""  # added to player 1's label: a disturbance's strength ("@10N")
 
     @property
     def key(self) -> tuple[str, str, int]:
@@ -64,8 +65,7 @@ class Match:
 
     @property
     def p1_label(self) -> str:
-        force = dict(self.env_options).get("max_force")
-        return self.p1.label if force is None else f"{self.p1.label}@{force:g}N"
+        return self.p1.label + self.p1_suffix
 
 
 def match_seed(tournament: str, p0: AgentRef, p1: AgentRef, game_index: int) -> int:
@@ -110,20 +110,22 @@ def heuristic_opponent(
 def disturbance(
     tournament: str,
     agents: Sequence[TrainedAgent],
+    option: str,
     forces: Sequence[float],
     trials: int,
     max_steps: int,
 ) -> list[Match]:
-    """Every trained player 0 against i.i.d. uniform random forces of each strength."""
+    """Every trained player 0 against i.i.d. uniform random forces of each strength, the
+    game's argument `option` (its EnvSpec's `disturbance`) set to the strength."""
     scripted = AgentRef("scripted", "random")
     out: list[Match] = []
     for force in forces:
-        options = (("max_force", float(force)), ("max_steps", int(max_steps)))
+        options = ((option, float(force)), ("max_steps", int(max_steps)))
         for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
             ref = agent.ref()
             for g in range(trials):
                 seed = match_seed(f"{tournament}/{force:g}", ref, scripted, g)
-                out.append(Match(ref, scripted, g, seed, agent.setting, options))
+                out.append(Match(ref, scripted, g, seed, agent.setting, options, f"@{force:g}N"))
     return out
 
 
@@ -170,3 +172,11 @@ def self_play(tournament: str, agents: Sequence[TrainedAgent], games: int) -> li
     for agent in sorted(agents, key=lambda a: (a.setting, a.seed_index)):
         out += pairing(tournament, agent.ref(), agent.ref(), games, agent.setting)
     return out
+
+
+def agent_name(setting: object, seed: object, label: str, step: object = None) -> str:
+    """`setting #seed` (`@step` with a step) for a trained agent, the opponent's name for a
+    scripted one."""
+    if isinstance(setting, str) and setting:
+        return f"{setting} #{int(seed)}" + (f" @{int(step)}" if step is not None else "")  # type: ignore[call-overload]
+    return label.removeprefix("scripted:")

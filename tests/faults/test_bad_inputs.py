@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from stackarena.platform.cli import main
-from stackarena.platform.store import default_url
+from stackarena.platform.cli.main import main
+from stackarena.platform.core.store import default_url
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
 S = ["sweep", "cartpoles", "--dry-run"]  # a sweep that would only print, if accepted

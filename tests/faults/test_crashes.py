@@ -24,7 +24,7 @@ import pytest
 import torch
 from conftest import TINY_SET, TINY_SWEEP
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 TINY, SWEEP = TINY_SET, TINY_SWEEP
 
 
@@ -158,7 +158,7 @@ def _content(run_dir: Path) -> str | None:
 
 
 def _still_running(processes: list[list[int]]) -> list[int]:
-    from stackarena.platform.ray_session import _alive
+    from stackarena.platform.core.ray_session import _alive
 
     return [pid for pid, started in processes if _alive(pid, started)]
 
@@ -183,7 +183,7 @@ def test_a_killed_ray_driver_leaves_no_cluster_behind(reference: dict, tmp_path:
     """Ray's agents outlive a killed driver until a later command of the root: any
     command (here one that starts no Ray: a rerun with nothing to train never would),
     and the rerun that trains what is left ends with the uninterrupted numbers."""
-    from stackarena.platform.ray_session import SESSIONS
+    from stackarena.platform.core.ray_session import SESSIONS
 
     before = set(SESSIONS.glob("*.json")) if SESSIONS.is_dir() else set()
     killed = cli(SWEEP, tmp_path, failpoint="sweep:committed@1")

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stackarena.platform.store import default_url
+from stackarena.platform.core.store import default_url
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
-PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli import main; main()"]
+PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]
 
 
 def cli(*args: str) -> subprocess.CompletedProcess:

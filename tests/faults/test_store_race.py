@@ -6,7 +6,7 @@ import multiprocessing
 import sqlite3
 from pathlib import Path
 
-from stackarena.platform.store import default_url, open_store
+from stackarena.platform.core.store import default_url, open_store
 
 
 def _open(url: str, barrier, results) -> None:
@@ -40,7 +40,7 @@ def test_two_openers_of_a_fresh_store_never_race_on_the_schema(tmp_path: Path) -
 def test_a_file_that_is_not_a_store_is_refused_in_one_line(tmp_path: Path) -> None:
     import pytest
 
-    from stackarena.platform.store import StoreError
+    from stackarena.platform.core.store import StoreError
 
     (tmp_path / "arena.db").write_bytes(b"this is not SQLite" * 100)
     for create in (True, False):

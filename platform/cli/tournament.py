@@ -11,15 +11,15 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.platform.cli_sweep import (
+from stackarena.platform.cli.sweep import (
     DbOption,
     GpusOption,
     RootOption,
     TaskResourceOption,
     _existing_store,
 )
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import StoreError
+from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.store import StoreError
 
 tournament_app = typer.Typer(
     help="Play tournaments of a sweep's agents into the store.", no_args_is_help=True
@@ -48,10 +48,10 @@ def register(app: typer.Typer) -> None:
 
 
 def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **options) -> None:
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.cli_sweep import check_cluster_first, check_device, placement_from
-    from stackarena.platform.progress import CountProgress
-    from stackarena.platform.ray_session import RayStartError
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.cli.sweep import check_cluster_first, check_device, placement_from
+    from stackarena.platform.core.progress import CountProgress
+    from stackarena.platform.core.ray_session import RayStartError
     from stackarena.tournaments.run import TournamentRequest, parse_trajectories, run_tournament
 
     try:
@@ -137,7 +137,7 @@ def kind_command(k: Any) -> Any:
     params += [Parameter(n, arg, default=d, annotation=a) for n, a, d in common]
 
     def command(**values: Any) -> None:
-        from stackarena.platform.cli import UsageError
+        from stackarena.platform.cli.common import UsageError
 
         sweep, root, db = values.pop("sweep"), values.pop("root"), values.pop("db")
         no_ray = values.pop("no_ray")
@@ -173,7 +173,7 @@ def list_tournaments(
     db: DbOption = None,
 ) -> None:
     """Tournaments with their kind, settings, games expected and stored, space used."""
-    from stackarena.platform.cli import UsageError
+    from stackarena.platform.cli.common import UsageError
     from stackarena.tournaments.run import tournament_table
 
     try:
@@ -186,7 +186,7 @@ def list_tournaments(
     if not rows:
         typer.echo("no tournaments yet (platform tournament round-robin SWEEP)")
         return
-    from stackarena.platform.cli import aligned
+    from stackarena.platform.cli.common import aligned
 
     header = ["id", "kind", "sweep", "games", "trajectories", "settings"]
     cells = [
@@ -209,7 +209,7 @@ def list_games(
 ) -> None:
     """A tournament's games: id, pairing, setting, score, length, outcome, and whether a
     trajectory is stored (those can be replayed: platform replay GAME --out game.mp4)."""
-    from stackarena.platform.cli import UsageError
+    from stackarena.platform.cli.common import UsageError
     from stackarena.tournaments.run import game_table
 
     try:
@@ -222,7 +222,7 @@ def list_games(
     if as_json:
         typer.echo(json.dumps(shown, indent=2))
         return
-    from stackarena.platform.cli import aligned
+    from stackarena.platform.cli.common import aligned
 
     header = ["game", "player 0", "player 1", "setting", "#", "score", "length", "outcome",
               "trajectory"]  # fmt: skip
@@ -255,7 +255,7 @@ def replay(
 ) -> None:
     """Replay one stored game: a video of the scene, re-played in MuJoCo from the game's
     seed and stored actions, or a picture of its state over time and player 0's score."""
-    from stackarena.platform.cli import UsageError
+    from stackarena.platform.cli.common import UsageError
     from stackarena.tournaments.replay import replay as replay_game
 
     try:

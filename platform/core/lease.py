@@ -23,7 +23,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from stackarena.platform.store import Lease, StoreError, utcnow
+from stackarena.platform.core.store import Lease, StoreError, utcnow
 
 HEARTBEAT = 10.0  # seconds between heartbeats
 STALE_AFTER = 60.0  # a lease without a heartbeat for this long is taken over

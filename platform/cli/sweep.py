@@ -14,28 +14,27 @@ import typer
 
 from stackarena.agents.config import algorithm, algorithms, config_fields
 from stackarena.envs import UnknownEnvError, spec
-from stackarena.platform.grid import (
-    MANAGED,
-    Grid,
-    GridError,
-    check_game_options,
-    check_name,
-    parse_assignments,
-    parse_axes,
-    parse_env_options,
-    parse_number_list,
-    parse_overrides,
-    runs,
-)
-from stackarena.platform.progress import Progress
-from stackarena.platform.ray_session import RayStartError, reap_stale_sessions
-from stackarena.platform.store import (
+from stackarena.platform.core.progress import Progress
+from stackarena.platform.core.ray_session import RayStartError, reap_stale_sessions
+from stackarena.platform.core.store import (
     ROOT_LAYOUT,
     StoreError,
     can_create_in,
     check_url,
     confined,
     default_url,
+)
+from stackarena.platform.core.values import check_name, parse_number_list
+from stackarena.platform.experiments.grid import (
+    MANAGED,
+    Grid,
+    GridError,
+    check_game_options,
+    parse_assignments,
+    parse_axes,
+    parse_env_options,
+    parse_overrides,
+    runs,
 )
 
 RootOption = Annotated[
@@ -74,7 +73,7 @@ def placement_from(gpus: float | None, resources: list[str] | None, device: str)
     """What each task asks Ray for, checked."""
     import math
 
-    from stackarena.platform.ray_session import Placement
+    from stackarena.platform.core.ray_session import Placement
 
     share = (1.0 if device.startswith("cuda") else 0.0) if gpus is None else gpus
     if not math.isfinite(share) or share < 0:
@@ -100,7 +99,7 @@ SET_HELP = (
 def check_cluster_first(address: str | None, device: str, no_ray: bool) -> None:
     """Before anything is written: a cluster that can be reached, runs this code on every
     node and, for --device cuda, has a GPU."""
-    from stackarena.platform.ray_session import check_address, probe_cluster
+    from stackarena.platform.core.ray_session import check_address, probe_cluster
 
     if no_ray:
         return
@@ -249,8 +248,8 @@ def sweep(
 
     Example: platform sweep cartpoles --seeds 8 --pack 8 --steps 2000 --name packed
     """
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.sweep import SweepRequest, run_sweep
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
 
     try:
         grid = grid_of(env, algo, leader, lambdas, seeds, steps, set_, env_option, axis,
@@ -269,7 +268,7 @@ def sweep(
         if init is not None and not all(algorithm(a).starts_from_pair for a in grid.algos):
             raise GridError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
         if init is not None:  # the pair every run starts from, with no random warm-up
-            from stackarena.platform.pretrain import pretrained_pair
+            from stackarena.platform.experiments.pretrain import pretrained_pair
 
             url = _existing_store(root, db)
             path, sha = pretrained_pair(url, init, env_spec.id)
@@ -369,10 +368,10 @@ def check_grid(url: str, name: str, grid: Grid) -> Grid:
     from sqlalchemy import inspect, select
     from sqlalchemy.orm import Session
 
-    from stackarena.platform.grid import merge_grids
-    from stackarena.platform.lease import check_free
-    from stackarena.platform.store import NoStoreError, Sweep, open_store
-    from stackarena.platform.sweep import grid_conflict
+    from stackarena.platform.core.lease import check_free
+    from stackarena.platform.core.store import NoStoreError, Sweep, open_store
+    from stackarena.platform.experiments.grid import merge_grids
+    from stackarena.platform.experiments.sweep import grid_conflict
 
     try:
         engine = open_store(url, create=False)
@@ -421,8 +420,8 @@ def list_runs(
 ) -> None:
     """List runs: id, setting, seed, status, steps reported, the mean score of the last
     10 training episodes, and the final actors file (done) or the failure reason."""
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.queries import flat_rows, run_table
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.core.queries import flat_rows, run_table
 
     try:
         if export is not None and export.suffix not in (".csv", ".parquet"):
@@ -451,7 +450,7 @@ def _print_runs(rows: list[dict[str, Any]]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from stackarena.platform.queries import SCORE_EPISODES
+    from stackarena.platform.core.queries import SCORE_EPISODES
 
     table = Table(show_edge=False)
     score = f"score_last{SCORE_EPISODES}"
@@ -515,8 +514,8 @@ def pretrain(
     Resumable; feed it to a sweep with `platform sweep ENV --init NAME`."""
     from dataclasses import replace
 
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.pretrain import PretrainRequest, run_pretrain, stage_specs
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.experiments.pretrain import PretrainRequest, run_pretrain, stage_specs
 
     try:
         env_spec = spec(env)

@@ -28,8 +28,8 @@ def demo(
     attacker. Example: platform demo cartpoles --games 2 --env-option force_ratio=0.3
     """
     from stackarena.agents.scripted import make_scripted  # imports torch: not for --help
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.grid import GridError, parse_env_options
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.experiments.grid import GridError, parse_env_options
 
     try:
         env_spec = spec(env)

@@ -33,7 +33,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
-from stackarena.platform.errors import ArtifactError, NoStoreError, StoreError
+from stackarena.platform.core.errors import ArtifactError, NoStoreError, StoreError
 
 # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
 # 3: + checkpoints.state_sha256, leases; 4: + games.p0_checkpoint_id, p1_checkpoint_id;
@@ -359,7 +359,7 @@ def _check_version(bind: Any) -> None:
         )
 
 
-# The Alembic revision of each schema version (platform/migrations/versions).
+# The Alembic revision of each schema version (platform/core/migrations/versions).
 REVISIONS = {2: "v2", 3: "v3", 4: "v4", 5: "v5"}
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 

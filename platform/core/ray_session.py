@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from stackarena.platform.version import code_fingerprint
+from stackarena.platform.core.version import code_fingerprint
 
 # Local clusters this platform started, one file per driver: {driver pid, session dir}.
 SESSIONS = Path(tempfile.gettempdir()) / "stackarena-ray"

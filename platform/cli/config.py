@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.platform.errors import GridError
+from stackarena.platform.core.errors import GridError
 
 
 def register(app: typer.Typer) -> None:
@@ -42,8 +42,8 @@ def config(
     """
     from stackarena.agents.config import algorithms, config_sources
     from stackarena.envs import UnknownEnvError, spec
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.grid import parse_overrides
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.experiments.grid import parse_overrides
 
     try:
         env_id = spec(game).id
@@ -71,7 +71,7 @@ def _study_layer(
     path: Path, scale: str, name: str | None, env_id: str, algo: str
 ) -> tuple[str, dict[str, Any]]:
     from stackarena.envs import spec
-    from stackarena.platform.study import load_study
+    from stackarena.platform.studies.study import load_study
 
     loaded = load_study(path, scale)
     for step in loaded.sweeps:

@@ -7,8 +7,8 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import Checkpoint, Metric, Sweep, open_store
+from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.store import Checkpoint, Metric, Sweep, open_store
 
 SCORE_EPISODES = 10  # `runs` shows the mean score of each run's last this many episodes
 
@@ -107,7 +107,7 @@ def flat_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def probe_target(url: str, sweep_name: str, run_id: int, step: int | None) -> dict[str, Any]:
     """What `platform probe` reads of a run: its config, game and the checkpoint at
     `step` (None: its last) whose resumable state is kept (path relative to the root)."""
-    from stackarena.platform.store import Run
+    from stackarena.platform.core.store import Run
 
     engine = open_store(url, create=False)
     try:

@@ -56,8 +56,8 @@ def _probe_rate(config: Any, env_id: str, members: int) -> float:
 
 def estimate_sweep(step: Any, workers: int) -> SweepEstimate:
     """The training time of one study sweep (`study.SweepStep`) with `workers` tasks."""
-    from stackarena.platform.study import _sweep_runs
-    from stackarena.platform.sweep import AUTO_PACK, packs_well
+    from stackarena.platform.experiments.sweep import AUTO_PACK, packs_well
+    from stackarena.platform.studies.study import _sweep_runs
 
     specs = _sweep_runs(step)
     auto = min(AUTO_PACK, max(1, -(-len(specs) // workers)))

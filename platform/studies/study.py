@@ -55,7 +55,7 @@ from typing import Any
 
 import tomllib
 
-from stackarena.platform.errors import GridError
+from stackarena.platform.core.errors import GridError
 
 SCALES = ("paper", "quick", "machine")
 
@@ -377,7 +377,7 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
 
 
 def _name(where: _Where, value: str, table: str, index: int | None) -> str:
-    from stackarena.platform.grid import check_name
+    from stackarena.platform.core.values import check_name
 
     try:
         return check_name(value)
@@ -403,7 +403,7 @@ def _positive(where: _Where, table: str, index: int, **values: int) -> None:
 def _split_axes(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, tuple[Any, ...]]]:
     """Values and axes: a list is an axis, except a list of numbers for a tuple-valued
     key (hidden = [64, 64]), whose axis is a list of lists."""
-    from stackarena.platform.grid import tuple_keys
+    from stackarena.platform.experiments.grid import tuple_keys
 
     single, axes = {}, {}
     for key, value in values.items():
@@ -441,7 +441,7 @@ def _check_values(
 ) -> None:
     """Each `set` value and axis as the CLI parses it, one key at a time, so that an
     error is reported at the key's own line."""
-    from stackarena.platform.grid import parse_axes, parse_overrides
+    from stackarena.platform.experiments.grid import parse_axes, parse_overrides
 
     for key, value in values.items():
         try:
@@ -463,7 +463,7 @@ def _check_sweep(
     """The sweep's values as the CLI checks them (the same parsers), before anything runs."""
     from stackarena.agents.config import algorithms
     from stackarena.envs import spec
-    from stackarena.platform.grid import check_game_options, parse_axes, parse_overrides
+    from stackarena.platform.experiments.grid import check_game_options, parse_axes, parse_overrides
 
     for algo in step.algos:
         if algo not in algorithms():
@@ -591,7 +591,7 @@ def study_status(study: Study, url: str | None, root: Path) -> list[dict[str, An
     from sqlalchemy import select
     from sqlalchemy.orm import Session
 
-    from stackarena.platform.store import NoStoreError, Run, Sweep, open_store
+    from stackarena.platform.core.store import NoStoreError, Run, Sweep, open_store
 
     engine = None
     if url is not None:
@@ -646,7 +646,7 @@ def _sweep_runs(step: SweepStep) -> list[Any]:
     """The runs `platform sweep` makes of this step (a run is known here by its setting
     and seed index: its seed scheme and starting pair are the store's)."""
     from stackarena.envs import spec
-    from stackarena.platform.grid import Grid, parse_axes, parse_overrides, runs
+    from stackarena.platform.experiments.grid import Grid, parse_axes, parse_overrides, runs
 
     lambdas = step.lambdas if step.lambdas is not None else spec(step.game).lambdas
     overrides = parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()],

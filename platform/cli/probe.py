@@ -8,9 +8,9 @@ from typing import Annotated
 
 import typer
 
-from stackarena.platform.cli_sweep import DbOption, RootOption
-from stackarena.platform.errors import GridError
-from stackarena.platform.store import StoreError, confined
+from stackarena.platform.cli.sweep import DbOption, RootOption
+from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.store import StoreError, confined
 
 
 def register(app: typer.Typer) -> None:
@@ -44,13 +44,15 @@ def probe(
     """
     from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
     from stackarena.agents.config import config_from_dict
-    from stackarena.agents.maddpg import MADDPG, GameSpec
+    from stackarena.agents.maddpg import MADDPG
     from stackarena.agents.probe import probe as dense_probe
     from stackarena.agents.probe import sample_batches
+    from stackarena.agents.protocols import GameSpec
     from stackarena.envs import make
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.cli_sweep import _existing_store, check_name
-    from stackarena.platform.queries import probe_target
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.cli.sweep import _existing_store
+    from stackarena.platform.core.queries import probe_target
+    from stackarena.platform.core.values import check_name
     from stackarena.reports.figures import probe_figure
 
     try:

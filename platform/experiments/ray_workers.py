@@ -9,7 +9,7 @@ from typing import Any
 
 import ray
 
-from stackarena.platform.sweep import execute_pack
+from stackarena.platform.experiments.worker import execute_pack
 
 
 @ray.remote(num_cpus=0)

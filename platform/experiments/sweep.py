@@ -10,7 +10,6 @@ disagree about what was done.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 import traceback
 from collections.abc import Callable
@@ -23,19 +22,19 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from stackarena.agents.failpoints import failpoint
-from stackarena.platform.grid import Grid, GridError, RunSpec, merge_grids, runs
-from stackarena.platform.lease import lease
-from stackarena.platform.progress import Progress
-from stackarena.platform.ray_session import Placement, ray_session
-from stackarena.platform.store import (
+from stackarena.platform.core.driver import Workers, holding, run_tasks
+from stackarena.platform.core.progress import Progress
+from stackarena.platform.core.ray_session import Placement
+from stackarena.platform.core.store import (
     Checkpoint,
     Metric,
     Run,
     Sweep,
     confined,
-    open_store,
     utcnow,
 )
+from stackarena.platform.experiments.grid import Grid, GridError, RunSpec, merge_grids, runs
+from stackarena.platform.experiments.worker import execute_pack
 
 
 @dataclass(frozen=True)
@@ -74,118 +73,9 @@ def run_dir_of(root: Path, sweep: str, run_key: str) -> Path:
     return confined(root, run_folder(sweep, run_key))
 
 
-Report = Callable[[str, dict[str, Any]], "int | None"]
-
-
-def execute_run(job: dict[str, Any], report: Report) -> dict:
-    """Train one run (a pack of one; see `execute_pack`); raise where it failed."""
-    (result,) = execute_pack([job], report)
-    if "error" in result:
-        raise FloatingPointError(result["error"])
-    return result
-
-
-def execute_pack(jobs: list[dict[str, Any]], report: Report) -> list[dict]:
-    """Train the runs of one setting together as a population (on a worker or
-    in-process); send each run's records through `report`, under its own key.
-
-    The runs train in a scratch folder of their node: nothing here reads or writes the
-    driver's root. The state each resumes from (all from the same step) and the actors
-    it starts from come in its job as bytes; each checkpoint's files go back as bytes
-    in its record, and the driver writes them under the root. A checkpoint report
-    returns the last checkpoint step the store has confirmed: the run keeps every state
-    from that step on. Returns one result per job: its steps and seconds, or the
-    `error` that failed it alone (a diverged member; the others went on).
-    """
-    import tempfile
-
-    import torch
-
-    from stackarena.agents.config import config_from_dict
-    from stackarena.agents.train import Member, train_population
-    from stackarena.envs import make
-
-    torch.set_num_threads(1)
-    resume_steps = {job["resume_step"] for job in jobs}
-    if len(resume_steps) != 1:
-        raise ValueError("the runs of a pack resume from one step")
-    resume_step = resume_steps.pop()
-    scratch = Path(tempfile.mkdtemp(prefix="stackarena-run-"))
-    members = []
-    try:
-        for job in jobs:
-            config = config_from_dict(job["config"])
-            run_dir = scratch / "runs" / job["key"][:16]
-            run_dir.mkdir(parents=True)
-            if resume_step is not None:
-                (run_dir / f"state-{resume_step:09d}.pt").write_bytes(job["resume_bytes"])
-            if job.get("init_bytes") is not None:
-                (scratch / config.init).parent.mkdir(parents=True, exist_ok=True)
-                (scratch / config.init).write_bytes(job["init_bytes"])
-            env = make(job["env_id"], **config.env_options)
-            on_metrics, on_checkpoint = _reporters(job, env, run_dir, resume_step, report)
-            members.append(
-                Member(config, env, run_dir, on_metrics, on_checkpoint, job.get("resume_sha256"))
-            )
-        results = train_population(
-            members,
-            resume=resume_step,
-            init_root=scratch,
-            checkpoint_seconds=jobs[0].get("checkpoint_seconds"),
-        )
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-    return [
-        {"key": job["key"], "steps": r.steps, "seconds": r.seconds}
-        if r.error is None
-        else {"key": job["key"], "error": r.error}
-        for job, r in zip(jobs, results, strict=True)
-    ]
-
-
-def _reporters(
-    job: dict[str, Any], env: Any, run_dir: Path, resume_step: int | None, report: Report
-) -> tuple[Callable[[int, dict[str, float]], None], Callable[[int, Path, str, str], int]]:
-    """A run's metric and checkpoint callbacks: metrics wait for the next checkpoint's
-    record (progress goes now and then); a checkpoint sends its files as bytes."""
-    pending: list[tuple[int, str, float]] = []
-    last_progress = [0.0]
-    last_checkpoint = [time.perf_counter()]  # wall time is stored per checkpoint
-    stored_dir = Path(job["run_dir"])  # where the driver keeps the files, under its root
-
-    def on_metrics(step: int, metrics: dict[str, float]) -> None:
-        failpoint("train:metrics")
-        pending.extend((step, name, float(value)) for name, value in metrics.items())
-        now = time.monotonic()
-        if now - last_progress[0] > 1.0:
-            last_progress[0] = now
-            report("progress", {"key": job["key"], "step": step})
-
-    def on_checkpoint(step: int, path: Path, sha256: str, state_sha256: str) -> int:
-        state = run_dir / f"state-{step:09d}.pt"
-        record = {
-            "key": job["key"],
-            "step": step,
-            "path": str(stored_dir / path.name),
-            "sha256": sha256,
-            "state_sha256": state_sha256,
-            "actors_bytes": path.read_bytes(),
-            "state_bytes": state.read_bytes(),
-            "metrics": list(pending),
-            "roles": list(env.possible_agents),
-            "seconds": time.perf_counter() - last_checkpoint[0],
-        }
-        last_checkpoint[0] = time.perf_counter()
-        pending.clear()
-        confirmed = report("checkpoint", record)
-        return (resume_step or 0) if confirmed is None else confirmed
-
-    return on_metrics, on_checkpoint
-
-
 def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]) -> Sweep:
     """The sweep row with its runs; refuse a name reused with another grid."""
-    from stackarena.platform.version import code_version
+    from stackarena.platform.core.version import code_version
 
     grid_json = request.grid.to_json()
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.name))
@@ -506,15 +396,16 @@ def run_sweep(
     """Train every run of the grid not done yet; resume the interrupted ones."""
     specs = runs(request.grid, request.name, request.device)
     request.root.mkdir(parents=True, exist_ok=True)
-    engine = open_store(request.db_url)
-    try:
-        with lease(engine, f"sweep:{request.name}", f"sweep {request.name!r}"):
-            return _drive_sweep(request, engine, specs, progress, use_ray)
-    finally:
-        engine.dispose()
+    with holding(request.db_url, sweep_lease(request.name)) as engine:
+        return drive_sweep(request, engine, specs, progress, use_ray)
 
 
-def _drive_sweep(
+def sweep_lease(name: str, what: str = "sweep") -> Callable[[Engine], tuple[str, str]]:
+    """The lease a sweep's driver holds (pre-trainings and best responses are sweeps)."""
+    return lambda engine: (f"sweep:{name}", f"{what} {name!r}")
+
+
+def drive_sweep(
     request: SweepRequest,
     engine: Engine,
     specs: list[RunSpec],
@@ -578,19 +469,33 @@ def _drive_sweep(
         return list(by_step.values())
 
     packs = plan_packs(engine, ids, request.pack, request.workers)
-    if use_ray:
-        _run_on_ray(packs, jobs_of, driver, request, failures)
-    else:
-        for pack in packs:
-            for jobs in jobs_of(pack):
-                try:
-                    results = execute_pack(jobs, driver.handle)
-                except Exception as error:
-                    for job in jobs:
-                        failures[job["key"]] = _one_line(error)
-                        driver.finish(job["key"], None, traceback.format_exc())
-                    continue
-                _finish_pack(driver, results, failures)
+
+    def failed(jobs: list[dict[str, Any]], error: BaseException) -> None:
+        for job in jobs:
+            failures[job["key"]] = _one_line(error)
+            driver.finish(job["key"], None, "".join(traceback.format_exception(error)))
+
+    def ray_task() -> Any:
+        from stackarena.platform.experiments.ray_workers import train_task
+
+        return train_task
+
+    def board() -> tuple[Any]:
+        from stackarena.platform.experiments.ray_workers import make_board
+
+        return (make_board(),)
+
+    if packs:  # (the jobs below are lazy: each pack is prepared when it can start)
+        run_tasks(
+            (jobs for pack in packs for jobs in jobs_of(pack)),
+            lambda jobs: execute_pack(jobs, driver.handle),
+            ray_task,
+            Workers(request.workers, request.address, request.placement, use_ray),
+            lambda jobs, results: _finish_pack(driver, results, failures),
+            failed,
+            extra=board,
+            between=lambda board: drain(board, driver),
+        )
     progress.end()
     mirror.close()
     failpoint("sweep:end")
@@ -666,45 +571,6 @@ def _finish_pack(driver: Driver, results: list[dict], failures: dict[str, str]) 
             driver.finish(result["key"], None, result["error"])
         else:
             driver.finish(result["key"], result, None)
-
-
-def _run_on_ray(
-    packs: list[list[int]],
-    jobs_of: Callable[[list[int]], list[list[dict[str, Any]]]],
-    driver: Driver,
-    request: SweepRequest,
-    failures: dict,
-) -> None:
-    import ray
-
-    from stackarena.platform.ray_workers import make_board, train_task
-
-    if not packs:
-        return
-    task = train_task.options(**request.placement.options())
-    with ray_session(request.address, request.workers, check=True):
-        board = make_board()
-        waiting = list(packs)
-        running: dict[Any, list[dict]] = {}
-        while waiting or running:
-            while waiting and len(running) < request.workers:
-                for jobs in jobs_of(waiting.pop(0)):
-                    running[task.remote(jobs, board)] = jobs
-            ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
-            drain(board, driver)
-            for ref in ready:
-                jobs = running.pop(ref)
-                try:
-                    results = ray.get(ref)
-                except Exception as error:  # the task raised, or its worker died
-                    cause = getattr(error, "cause", None) or error
-                    drain(board, driver)
-                    for job in jobs:
-                        failures[job["key"]] = _one_line(cause)
-                        driver.finish(job["key"], None, "".join(traceback.format_exception(cause)))
-                    continue
-                drain(board, driver)
-                _finish_pack(driver, results, failures)
 
 
 def drain(board: Any, driver: Driver) -> None:

@@ -7,9 +7,9 @@ from typing import Annotated
 
 import typer
 
-from stackarena.platform.cli_sweep import DbOption, RootOption
-from stackarena.platform.errors import ArtifactError, GridError
-from stackarena.platform.store import StoreError, confined
+from stackarena.platform.cli.sweep import DbOption, RootOption
+from stackarena.platform.core.errors import ArtifactError, GridError
+from stackarena.platform.core.store import StoreError, confined
 
 
 def register(app: typer.Typer) -> None:
@@ -54,8 +54,9 @@ def report(
 
     Example: platform report demo --format html
     """
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.cli_sweep import _existing_store, check_name
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.cli.sweep import _existing_store
+    from stackarena.platform.core.values import check_name
     from stackarena.reports.build import make_report, make_study_report
 
     try:

@@ -1,4 +1,5 @@
-"""The `platform` command: one Typer app, one module per command group.
+"""The `platform` command: one Typer app, one module per command group (this module
+assembles them; `common` holds what they share).
 
 Commands are thin: they parse and check the input, build a typed config and call one
 library function. Bad input ends in one line on stderr and exit code 2 (`UsageError`),
@@ -14,6 +15,8 @@ from typing import Annotated
 
 import typer
 
+from stackarena.platform.cli.common import UsageError, unwrap
+
 app = typer.Typer(
     name="platform",
     help="StackArena: Stackelberg learning for competitive multi-agent RL "
@@ -22,10 +25,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-
-class UsageError(Exception):
-    """Bad input: reported as one line on stderr with exit code 2."""
 
 
 def _version(value: bool) -> None:
@@ -51,58 +50,28 @@ def _register() -> None:
     if _registered:  # main() may run many times in one process (the tests do)
         return
     _registered.append(True)
-    from stackarena.platform import (
-        cli_config,
-        cli_demo,
-        cli_exploit,
-        cli_probe,
-        cli_report,
-        cli_study,
-        cli_sweep,
-        cli_tournament,
+    # the command modules, imported when the command line is first read: each imports its
+    # own libraries lazily, so that `platform --help` starts in a fraction of a second
+    from stackarena.platform.cli import (
+        config,
+        demo,
+        exploit,
+        probe,
+        report,
+        study,
+        sweep,
+        tournament,
     )
 
-    cli_demo.register(app)
-    cli_config.register(app)
-    cli_study.register(app)
-    cli_exploit.register(app)
-    cli_report.register(app)
-    cli_probe.register(app)
-    cli_sweep.register(app)
-    cli_tournament.register(app)
+    demo.register(app)
+    config.register(app)
+    study.register(app, run_step=main)  # a study's steps run as this command's lines
+    exploit.register(app)
+    report.register(app)
+    probe.register(app)
+    sweep.register(app)
+    tournament.register(app)
     _unwrap_helps(app)
-
-
-def aligned(header: list[str], rows: list[list[str]], right: frozenset[int]) -> list[str]:
-    """A plain-text table: each column as wide as its widest cell (`right`: the columns,
-    by index, aligned right); the last column is not padded."""
-    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
-
-    def line(row: list[str]) -> str:
-        cells = [
-            cell.rjust(w) if i in right else (cell if i == len(row) - 1 else cell.ljust(w))
-            for i, (cell, w) in enumerate(zip(row, widths, strict=True))
-        ]
-        return "  ".join(cells).rstrip()
-
-    return [line(header), *map(line, rows)]
-
-
-def unwrap(text: str) -> str:
-    """A docstring's paragraphs as single lines (Rich wraps them to the terminal; the
-    source's own line breaks would break each line a second time). A line that starts
-    a list item or is indented keeps its break."""
-    paragraphs = []
-    for paragraph in inspect.cleandoc(text).split("\n\n"):
-        lines = paragraph.splitlines()
-        out = lines[:1]
-        for line in lines[1:]:
-            if line.startswith(("- ", "  ", "Example")):
-                out.append(line)
-            else:
-                out[-1] += " " + line.strip()
-        paragraphs.append("\n".join(out))
-    return "\n\n".join(paragraphs)
 
 
 def _unwrap_helps(group: typer.Typer) -> None:
@@ -123,8 +92,8 @@ def main(argv: list[str] | None = None) -> None:
     except ImportError:  # pragma: no cover - older Typer on the real Click
         from click import exceptions as click_errors  # type: ignore[no-redef]
 
-    from stackarena.platform.errors import ArtifactError, GridError, NoSpaceError, StoreError
-    from stackarena.platform.ray_session import RayStartError
+    from stackarena.platform.core.errors import ArtifactError, GridError, NoSpaceError, StoreError
+    from stackarena.platform.core.ray_session import RayStartError
 
     try:
         code = app(args=argv, standalone_mode=False)

@@ -20,18 +20,25 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.config import default_config
 from stackarena.envs import make
-from stackarena.platform.grid import GridError, RunSpec, Setting, derive_seed, single_grid_json
-from stackarena.platform.lease import lease
-from stackarena.platform.progress import Progress
-from stackarena.platform.store import Checkpoint, Run, Sweep, open_store
-from stackarena.platform.sweep import (
+from stackarena.platform.core.driver import holding
+from stackarena.platform.core.progress import Progress
+from stackarena.platform.core.store import Checkpoint, Run, Sweep, open_store
+from stackarena.platform.experiments.grid import (
+    GridError,
+    RunSpec,
+    Setting,
+    derive_seed,
+    single_grid_json,
+)
+from stackarena.platform.experiments.sweep import (
     Driver,
     attach_files,
-    execute_run,
     register_sweep,
     run_dir_of,
     run_folder,
+    sweep_lease,
 )
+from stackarena.platform.experiments.worker import execute_run
 
 BEST_RESPONSE = {"lr": 8e-4, "batch_size": 100, "warmup_steps": 10_000}
 
@@ -101,18 +108,14 @@ def run_pretrain(request: PretrainRequest, progress: Progress | None = None) -> 
     """Train the stages not done yet; return the final pair's (path, sha256)."""
     specs = stage_specs(request)
     request.root.mkdir(parents=True, exist_ok=True)
-    engine = open_store(request.db_url)
-    try:
-        with lease(engine, f"sweep:{request.name}", f"pre-training {request.name!r}"):
-            return _drive_pretrain(request, engine, specs, progress)
-    finally:
-        engine.dispose()
+    with holding(request.db_url, sweep_lease(request.name, "pre-training")) as engine:
+        return _drive_pretrain(request, engine, specs, progress)
 
 
 def _drive_pretrain(
     request: PretrainRequest, engine: Engine, specs: list[RunSpec], progress: Progress | None
 ) -> tuple[str, str]:
-    from stackarena.platform.sweep import SweepRequest
+    from stackarena.platform.experiments.sweep import SweepRequest
 
     as_sweep = SweepRequest(
         request.grid(),

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import shlex
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-from stackarena.platform.cli_sweep import DbOption, RootOption
+from stackarena.platform.cli.sweep import DbOption, RootOption
 
 study_app = typer.Typer(
     help="The paper's experiments as study files (studies/*.toml): one resumable command each.",
@@ -24,13 +25,19 @@ Scale = Annotated[
 ]
 
 
-def register(app: typer.Typer) -> None:
+# How a step runs: `platform`'s own entry point, given by the app that registers this
+# group (a command line in, SystemExit out), so that this module does not import it.
+_run_step: list[Callable[[list[str]], None]] = []
+
+
+def register(app: typer.Typer, run_step: Callable[[list[str]], None]) -> None:
     app.add_typer(study_app, name="study")
+    _run_step[:] = [run_step]
 
 
 def _load(file: Path, scale: str):
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.study import StudyError, load_study
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.studies.study import StudyError, load_study
 
     try:
         return load_study(file, scale)
@@ -66,8 +73,7 @@ def run(
 
     Example: platform study run studies/cartpoles.toml --scale quick --no-ray
     """
-    from stackarena.platform.cli import main
-    from stackarena.platform.study import commands
+    from stackarena.platform.studies.study import commands
 
     study = _load(file, scale)
     lines = commands(study, workers, no_ray)
@@ -77,7 +83,7 @@ def run(
         if dry_run:
             continue
         try:
-            main([*line, *where])
+            _run_step[0]([*line, *where])
             code = 0
         except SystemExit as exit_:
             code = exit_.code if isinstance(exit_.code, int) else 1
@@ -98,7 +104,7 @@ def _print_estimate(study: Any, workers: int | None) -> None:
     """The study's training time on this machine, sweep by sweep (a measured probe)."""
     import os
 
-    from stackarena.platform.estimate import (
+    from stackarena.platform.studies.estimate import (
         _duration,
         describe,
         estimate_pretrain,
@@ -134,9 +140,9 @@ def status(
     from rich.console import Console
     from rich.table import Table
 
-    from stackarena.platform.cli import UsageError
-    from stackarena.platform.store import StoreError, default_url
-    from stackarena.platform.study import study_status
+    from stackarena.platform.cli.common import UsageError
+    from stackarena.platform.core.store import StoreError, default_url
+    from stackarena.platform.studies.study import study_status
 
     study = _load(file, scale)
     url = db if db is not None else (default_url(root) if (root / "arena.db").exists() else None)
@@ -154,7 +160,7 @@ def status(
 
 def _point_to_other_scales(file: Path, scale: str, url: str, root: Path) -> None:
     """Nothing of SCALE is stored: name the scales of this study that are."""
-    from stackarena.platform.study import SCALES, study_status
+    from stackarena.platform.studies.study import SCALES, study_status
 
     stored = [
         other
@@ -177,7 +183,7 @@ def check(file: StudyFile, scale: Scale = "paper") -> None:
 
     Example: platform study check studies/hopper.toml
     """
-    from stackarena.platform.study import SCALES, commands
+    from stackarena.platform.studies.study import SCALES, commands
 
     for other in SCALES:  # a mistake in any scale's table is a mistake in the file
         _load(file, other)

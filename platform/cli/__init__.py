@@ -1,0 +1,1 @@
+"""The `platform` command line (top layer): `main` assembles one module per command group."""
