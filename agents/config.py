@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from stackarena.agents.solvers import SOLVERS
+from stackarena.platform.core.errors import ConfigError
 
 if TYPE_CHECKING:
     from stackarena.agents.protocols import CollectorClass, Learner
@@ -22,7 +23,9 @@ CRITIC_LOSSES = ("mse", "huber")  # the critic's TD losses
 
 def _check_activation(name: str, value: object) -> None:
     if value not in ACTIVATION_NAMES:
-        raise ValueError(f"{name} must be one of {', '.join(ACTIVATION_NAMES)}, got {value!r}")
+        raise ConfigError(
+            f"{name} must be one of {', '.join(ACTIVATION_NAMES)}, got {value!r}", field=name
+        )
 
 
 class AlgorithmConfig:
@@ -68,12 +71,16 @@ def _check_algo(config: AlgorithmConfig, family: type) -> None:
     known = [n for n, s in ALGORITHM_SPECS.items() if issubclass(s.config, family)]
     spec = ALGORITHM_SPECS.get(config.algo)
     if spec is None or not isinstance(config, spec.config):
-        raise ValueError(f"unknown algo {config.algo!r}; known: {', '.join(known)}")
+        raise ConfigError(f"unknown algo {config.algo!r}; known: {', '.join(known)}", field="algo")
     if spec.stackelberg and config.leader not in (0, 1):
-        raise ValueError(f"{config.algo} needs leader 0 or 1, got {config.leader!r}")
+        raise ConfigError(
+            f"{config.algo} needs leader 0 or 1, got {config.leader!r}", field="leader"
+        )
     if not spec.stackelberg and config.leader is not None:
         leading = [n for n in known if ALGORITHM_SPECS[n].stackelberg]
-        raise ValueError(f"{config.algo} has no leader; use algo {' or '.join(leading)}")
+        raise ConfigError(
+            f"{config.algo} has no leader; use algo {' or '.join(leading)}", field="leader"
+        )
 
 
 @dataclass(frozen=True)
@@ -105,14 +112,16 @@ class PPOConfig(AlgorithmConfig):
         for name in ["steps", "rollout_steps", "pi_iters", "v_iters", "k"]:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer ≥ 1, got {value!r}")
+                raise ConfigError(f"{name} must be an integer ≥ 1, got {value!r}", field=name)
         for name in ["lr", "v_lr", "gamma", "lam_gae", "clip"]:
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+                raise ConfigError(f"{name} must be a finite number ≥ 0, got {value!r}", field=name)
         _check_activation("activation", self.activation)
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
-            raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
+            raise ConfigError(
+                f"hidden must be positive layer sizes, got {self.hidden!r}", field="hidden"
+            )
 
     def policy_iters(self) -> tuple[int, int]:
         """Policy steps per batch of player 0 and player 1."""
@@ -169,7 +178,7 @@ class MADDPGConfig(AlgorithmConfig):
 
 
 def check_config(c: MADDPGConfig) -> None:
-    """Raise ValueError with one clear sentence for the first bad field."""
+    """Raise ConfigError (a ValueError) with one clear sentence for the first bad field."""
     _check_algo(c, MADDPGConfig)
     positive_ints = ["steps", "batch_size", "buffer_size", "log_every"]
     non_negative_ints = [
@@ -179,35 +188,45 @@ def check_config(c: MADDPGConfig) -> None:
         value = getattr(c, name)
         low = 1 if name in positive_ints else 0
         if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+            raise ConfigError(f"{name} must be an integer ≥ {low}, got {value!r}", field=name)
     for name in ["lam", "cg_tol", "lr", "gamma", "tau", "noise", "critic_grad_clip"]:
         value = getattr(c, name)
         if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-            raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+            raise ConfigError(f"{name} must be a finite number ≥ 0, got {value!r}", field=name)
     if c.train_only not in (None, 0, 1):
-        raise ValueError(f"train_only must be 0, 1 or None, got {c.train_only!r}")
+        raise ConfigError(
+            f"train_only must be 0, 1 or None, got {c.train_only!r}", field="train_only"
+        )
     if c.critic_lr is not None and (not math.isfinite(c.critic_lr) or c.critic_lr < 0):
-        raise ValueError(f"critic_lr must be a finite number ≥ 0, got {c.critic_lr!r}")
+        raise ConfigError(
+            f"critic_lr must be a finite number ≥ 0, got {c.critic_lr!r}", field="critic_lr"
+        )
     if not 0 < c.tau <= 1 or not 0 <= c.gamma <= 1:
-        raise ValueError("tau must lie in (0, 1] and gamma in [0, 1]")
+        raise ConfigError("tau must lie in (0, 1] and gamma in [0, 1]", field="tau")
     if not c.hidden or any(not isinstance(h, int) or h < 1 for h in c.hidden):
-        raise ValueError(f"hidden must be positive layer sizes, got {c.hidden!r}")
+        raise ConfigError(f"hidden must be positive layer sizes, got {c.hidden!r}", field="hidden")
     _check_activation("activation", c.activation)
     _check_activation("critic_activation", c.critic_activation)
     if c.stackelberg_backend not in ("fast", "reference"):
-        raise ValueError(
-            f"stackelberg_backend must be fast or reference, got {c.stackelberg_backend!r}"
+        raise ConfigError(
+            f"stackelberg_backend must be fast or reference, got {c.stackelberg_backend!r}",
+            field="stackelberg_backend",
         )
     if c.solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {c.solver!r}")
+        raise ConfigError(
+            f"solver must be one of {', '.join(SOLVERS)}, got {c.solver!r}", field="solver"
+        )
     if c.critic_loss not in CRITIC_LOSSES:
-        raise ValueError(
-            f"critic_loss must be one of {', '.join(CRITIC_LOSSES)}, got {c.critic_loss!r}"
+        raise ConfigError(
+            f"critic_loss must be one of {', '.join(CRITIC_LOSSES)}, got {c.critic_loss!r}",
+            field="critic_loss",
         )
     if not isinstance(c.target_clip, bool):
-        raise ValueError(f"target_clip must be true or false, got {c.target_clip!r}")
+        raise ConfigError(
+            f"target_clip must be true or false, got {c.target_clip!r}", field="target_clip"
+        )
     if c.init and (Path(c.init).is_absolute() or ".." in Path(c.init).parts):
-        raise ValueError(f"init must be a file under the run root, got {c.init!r}")
+        raise ConfigError(f"init must be a file under the run root, got {c.init!r}", field="init")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -297,7 +316,9 @@ def algorithm(name: str) -> AlgorithmSpec:
     try:
         return ALGORITHM_SPECS[name]
     except KeyError:
-        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(algorithms())}") from None
+        raise ConfigError(
+            f"unknown algorithm {name!r}; known: {', '.join(algorithms())}", field="algo"
+        ) from None
 
 
 def _imported(path: str) -> Any:

@@ -37,7 +37,7 @@ from stackarena.agents.config import (
 from stackarena.agents.failpoints import fires
 from stackarena.agents.maddpg import MADDPG
 from stackarena.agents.ppo import PPO, PPOConfig, gae
-from stackarena.agents.protocols import CollectorClass, GameSpec, StartsFromPair
+from stackarena.agents.protocols import CollectorClass, GameSpec, Learner, StartsFromPair
 from stackarena.agents.replay import ReplayBuffer
 
 MetricsCallback = Callable[[int, dict[str, float]], None]
@@ -587,33 +587,18 @@ def train_population(
 
     episodes = [Episodes(emitter(k)) for k in range(len(members))]
     rngs = [seed_everything(m.seed) for m in configs]
-    entry = algorithm(c.algo)  # the registry says which learner and which collector
     learner = learner_class(c.algo).for_game(configs, spec)  # seeds torch per member
-    if entry.starts_from_pair and init_root is not None:  # a pre-trained pair (`--init`)
-        assert isinstance(learner, StartsFromPair), f"{c.algo}'s learner has no load_actors"
-        for k, member in enumerate(configs):
-            init, sha = getattr(member, "init", ""), getattr(member, "init_sha256", "")
-            if init:
-                saved_init = load_checkpoint(init_root / init, sha)
-                learner.load_actors(k, saved_init["learner"]["actors"])
+    if algorithm(c.algo).starts_from_pair and init_root is not None:
+        _start_from_pairs(learner, configs, init_root)
     envs = [m.env for m in members]
     collector = collector_class(c.algo)(configs, envs, learner, spec, episodes, rngs)
     logs = [MetricLog(collector.log_every, emitter(k)) for k in range(len(members))]
     checkpointer = Checkpointer(c.checkpoint_every, checkpoint_seconds)
-    last_checkpoint: list[Path | None] = [None] * len(members)
-    step_from = _common_resume(members, resume)
-    saved = None
-    if step_from is not None:
-        saved = []
-        for k, m in enumerate(members):
-            path = _state_to_resume(m.run_dir, step_from)
-            assert path is not None and m.run_dir is not None
-            saved.append(load_checkpoint(path, m.resume_sha256))
-            last_checkpoint[k] = m.run_dir / saved[k]["actors_file"]
-        learner.load_member_states([s["learner"] for s in saved])
-        for k, s in enumerate(saved):
-            episodes[k].load(s)
-            logs[k].load(s)
+    saved = _resume(members, _common_resume(members, resume), learner, episodes, logs)
+    last_checkpoint: list[Path | None] = [
+        m.run_dir / s["actors_file"] if m.run_dir is not None else None
+        for m, s in zip(members, saved, strict=True)
+    ] if saved is not None else [None] * len(members)  # fmt: skip
     collector.start(saved)
     checkpointer.start(collector.step)
     arch = actor_arch(c, spec)
@@ -622,17 +607,7 @@ def train_population(
     while collector.step < c.steps:
         batch = collector.collect()
         if batch is not None:
-            if fires("train:nan"):  # fault injection (tests): the last member diverges
-                learner.corrupt_member(len(members) - 1)
-            for k, metrics in enumerate(learner.update(batch)):
-                if k not in failed:
-                    logs[k].add(metrics)
-                    if not all(math.isfinite(v) for v in metrics.values()):
-                        bad = sorted(n for n, v in metrics.items() if not math.isfinite(v))
-                        failed[k] = (
-                            f"diverged at env step {collector.step}: non-finite {', '.join(bad)}"
-                        )
-                        collector.drop(k)
+            _update(learner, batch, collector, logs, failed)
         step = collector.step
         rate = (step - start_step) / max(time.perf_counter() - start, 1e-9)
         for k, log in enumerate(logs):
@@ -640,20 +615,9 @@ def train_population(
                 log.flush(step, step == c.steps, rate)
         if saving and checkpointer.due(step, c.steps):
             for k, m in enumerate(members):
-                if k in failed:
-                    continue
-                assert m.run_dir is not None
-                state = {**episodes[k].state(), **collector.state(k), **logs[k].state()}
-                last_checkpoint[k] = _write_checkpoint(
-                    m.run_dir,
-                    step,
-                    configs[k],
-                    arch,
-                    learner.member_actors(k),
-                    learner.member_state(k),
-                    state,
-                    m.on_checkpoint,
-                )
+                if k not in failed:
+                    state = {**episodes[k].state(), **collector.state(k), **logs[k].state()}
+                    last_checkpoint[k] = _checkpoint(m, step, arch, learner, k, state)
             checkpointer.saved(step)
     seconds = time.perf_counter() - start
     results = []
@@ -665,6 +629,74 @@ def train_population(
             TrainResult(collector.step, ep.count, seconds, last_checkpoint[k], final, failed.get(k))
         )
     return results
+
+
+def _start_from_pairs(learner: Learner, configs: Sequence[Any], init_root: Path) -> None:
+    """Each fresh member with an `init` starts both actors from that stored pair (a
+    pre-training's, `--init`), its file checked against `init_sha256`."""
+    assert isinstance(learner, StartsFromPair), "this learner has no load_actors"
+    for k, member in enumerate(configs):
+        init, sha = getattr(member, "init", ""), getattr(member, "init_sha256", "")
+        if init:
+            saved = load_checkpoint(init_root / init, sha)
+            learner.load_actors(k, saved["learner"]["actors"])
+
+
+def _resume(
+    members: Sequence[Member],
+    step: int | None,
+    learner: Learner,
+    episodes: list[Episodes],
+    logs: list[MetricLog],
+) -> list[dict[str, Any]] | None:
+    """Every member's state at `step` (None: a fresh start) loaded into the learner, its
+    episodes and its metric log; the states, for the collector."""
+    if step is None:
+        return None
+    saved = []
+    for m in members:
+        path = _state_to_resume(m.run_dir, step)
+        assert path is not None and m.run_dir is not None
+        saved.append(load_checkpoint(path, m.resume_sha256))
+    learner.load_member_states([s["learner"] for s in saved])
+    for k, s in enumerate(saved):
+        episodes[k].load(s)
+        logs[k].load(s)
+    return saved
+
+
+def _update(
+    learner: Learner, batch: Any, collector: Any, logs: list[MetricLog], failed: dict[int, str]
+) -> None:
+    """One update of every member; a member whose metrics are not finite is failed and
+    its games stopped (the others go on: the members share no parameter)."""
+    if fires("train:nan"):  # fault injection (tests): the last member diverges
+        learner.corrupt_member(len(logs) - 1)
+    for k, metrics in enumerate(learner.update(batch)):
+        if k in failed:
+            continue
+        logs[k].add(metrics)
+        if not all(math.isfinite(v) for v in metrics.values()):
+            bad = sorted(n for n, v in metrics.items() if not math.isfinite(v))
+            failed[k] = f"diverged at env step {collector.step}: non-finite {', '.join(bad)}"
+            collector.drop(k)
+
+
+def _checkpoint(
+    member: Member, step: int, arch: Any, learner: Learner, k: int, state: dict[str, Any]
+) -> Path:
+    """Member k's checkpoint at `step`, written as a single run's: its actors file."""
+    assert member.run_dir is not None
+    return _write_checkpoint(
+        member.run_dir,
+        step,
+        member.config,
+        arch,
+        learner.member_actors(k),
+        learner.member_state(k),
+        state,
+        member.on_checkpoint,
+    )
 
 
 if TYPE_CHECKING:  # mypy: the shipped collectors keep the protocol the loop relies on

@@ -9,7 +9,7 @@ import pandas as pd
 from sqlalchemy import text
 from sqlalchemy.engine import Engine
 
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.reports.health import metric_names
 from stackarena.reports.parts import json_dict
 from stackarena.tournaments.kinds import KINDS, SelfPlay
@@ -85,7 +85,7 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
     with engine.connect() as c:
         row = c.execute(text(SWEEP_SQL), {"sweep": sweep}).mappings().first()
         if row is None:
-            raise GridError(f"no sweep named {sweep!r}")
+            raise ConfigError(f"no sweep named {sweep!r}")
         sweep_row = {**row, "grid": _json(row["grid"])}
         params = {"sweep_id": sweep_row["id"]}
         runs = pd.read_sql(text(RUNS_SQL), c, params=params)
@@ -110,7 +110,7 @@ def load(engine: Engine, sweep: str, tournament_ids: list[int] | None = None) ->
             )
         missing = set(tournament_ids or []) - {t.id for t in tournaments}
         if missing:
-            raise GridError(f"--tournament: no tournament {sorted(missing)} of sweep {sweep!r}")
+            raise ConfigError(f"--tournament: no tournament {sorted(missing)} of sweep {sweep!r}")
     queries = {
         "sweep": SWEEP_SQL,
         "runs": RUNS_SQL,
@@ -139,22 +139,22 @@ def load_many(
         data.baseline = baseline_of(set(data.runs["setting"]))
         return data
     if len(set(sweeps)) != len(sweeps):
-        raise GridError(f"a sweep is named twice in {', '.join(sweeps)}")
+        raise ConfigError(f"a sweep is named twice in {', '.join(sweeps)}")
     parts = []
     for name in sweeps:
         try:
             parts.append(load(engine, name, None))
-        except GridError:
-            raise GridError(f"no sweep named {name!r}") from None
+        except ConfigError:
+            raise ConfigError(f"no sweep named {name!r}") from None
     games = {p.sweep["env_id"] for p in parts}
     if len(games) > 1:
-        raise GridError(
+        raise ConfigError(
             f"sweeps of different games cannot share a report: {', '.join(sorted(games))}"
         )
     known = {t.id for p in parts for t in p.tournaments}
     missing = set(tournament_ids or []) - known
     if missing:
-        raise GridError(f"--tournament: no tournament {sorted(missing)} of these sweeps")
+        raise ConfigError(f"--tournament: no tournament {sorted(missing)} of these sweeps")
     first = parts[0]
     for p in parts:
         prefix = p.sweep["name"] + ":"
@@ -245,7 +245,7 @@ SWEEP_GAMES_SQL = (
 def _sweep_id(c, sweep: str) -> tuple[int, str]:
     row = c.execute(text("SELECT id, env_id FROM sweeps WHERE name = :n"), {"n": sweep}).first()
     if row is None:
-        raise GridError(f"no sweep named {sweep!r}")
+        raise ConfigError(f"no sweep named {sweep!r}")
     return int(row[0]), str(row[1])
 
 
@@ -308,7 +308,7 @@ def sweep_ratings(url: str, sweep: str, resamples: int = 200) -> pd.DataFrame:
     finally:
         engine.dispose()
     if games.empty:
-        raise GridError(f"sweep {sweep!r} has no rated games yet (play a tournament first)")
+        raise ConfigError(f"sweep {sweep!r} has no rated games yet (play a tournament first)")
     return with_agents(ratings(games, pools, resamples=resamples), agents)
 
 

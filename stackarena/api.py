@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.policies import ActorPolicy, Policy
 from stackarena.envs import make, spec
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import Checkpoint, Run, Sweep, confined, default_url, open_store
 from stackarena.tournaments.play import play_chunk
 from stackarena.tournaments.schedule import AgentRef, Match, match_seed
@@ -37,7 +37,7 @@ def load_policy(
 ) -> ActorPolicy:
     """The stored actor of `role` (a player index, or the game's agent name) of the run
     of `setting` with seed index `seed` in `sweep`, at checkpoint `step` ("final": the
-    last checkpoint of a finished run). Raises GridError, in one line, for anything not
+    last checkpoint of a finished run). Raises ConfigError, in one line, for anything not
     stored."""
     root = Path(root)
     engine = open_store(db or default_url(root), create=False)
@@ -46,7 +46,7 @@ def load_policy(
             found = session.scalar(select(Sweep).where(Sweep.name == sweep))
             if found is None:
                 names = ", ".join(session.scalars(select(Sweep.name)).all()) or "none"
-                raise GridError(f"no sweep named {sweep!r} (stored: {names})")
+                raise ConfigError(f"no sweep named {sweep!r} (stored: {names})")
             run = session.scalar(
                 select(Run).where(
                     Run.sweep_id == found.id, Run.setting == setting, Run.seed_index == seed
@@ -54,7 +54,7 @@ def load_policy(
             )
             if run is None:
                 settings = sorted({r.setting for r in found.runs})
-                raise GridError(
+                raise ConfigError(
                     f"no run of setting {setting!r} with seed index {seed} in {sweep!r} "
                     f"(settings: {', '.join(settings)})"
                 )
@@ -63,7 +63,7 @@ def load_policy(
             query = select(Checkpoint).where(Checkpoint.run_id == run.id)
             if step == "final":
                 if run.status != "done":
-                    raise GridError(
+                    raise ConfigError(
                         f"run {run.id} ({setting}, seed {seed}) is {run.status}: give a step"
                     )
                 checkpoint = session.scalar(query.order_by(Checkpoint.step.desc()).limit(1))
@@ -71,7 +71,9 @@ def load_policy(
                 checkpoint = session.scalar(query.where(Checkpoint.step == int(step)))
             if checkpoint is None:
                 steps = [c.step for c in run.checkpoints]
-                raise GridError(f"run {run.id} has no checkpoint at step {step} (stored: {steps})")
+                raise ConfigError(
+                    f"run {run.id} has no checkpoint at step {step} (stored: {steps})"
+                )
             path, sha256 = confined(root, checkpoint.path), checkpoint.sha256
             name = f"{sweep}/{setting}/seed{seed}@{checkpoint.step}:{agents[player]}"
     finally:
@@ -86,7 +88,7 @@ def _player(role: int | str, agents: list[str]) -> int:
         return agents.index(role)
     if isinstance(role, int) and not isinstance(role, bool) and 0 <= role < len(agents):
         return role
-    raise GridError(f"role must be 0, 1 or one of {', '.join(agents)}, got {role!r}")
+    raise ConfigError(f"role must be 0, 1 or one of {', '.join(agents)}, got {role!r}")
 
 
 @dataclass(frozen=True)
@@ -131,7 +133,7 @@ def evaluate(
     scripted player's name; game i's seed derives from `seed` and i, as a tournament's."""
     env_id = spec(game).id
     if games < 1:
-        raise GridError(f"games must be ≥ 1, got {games}")
+        raise ConfigError(f"games must be ≥ 1, got {games}")
     refs, policies = [], {}
     for i, player in enumerate((player0, player1)):
         if isinstance(player, str):

@@ -13,7 +13,7 @@ import pytest
 
 import stackarena
 from stackarena.envs import make
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 
 
 def test_version_and_python_dash_m() -> None:
@@ -76,6 +76,6 @@ def test_evaluate_plays_the_games_a_plain_loop_plays(trained: Path) -> None:
 )
 def test_what_is_not_stored_is_refused_in_one_line(trained: Path, kwargs: dict, words: str):
     args = {"sweep": "tiny", "setting": "maddpg", "seed": 0, "role": 0, **kwargs}
-    with pytest.raises(GridError) as refused:
+    with pytest.raises(ConfigError) as refused:
         stackarena.load_policy(trained, **args)
     assert words in str(refused.value) and "\n" not in str(refused.value)

@@ -17,7 +17,7 @@ from stackarena.agents.config import (
     config_fields,
     config_from_dict,
 )
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.experiments.grid import parse_overrides
 
 
@@ -46,7 +46,7 @@ def test_the_registry_is_read_when_asked(registered) -> None:
     config = SlowLeaderConfig(leader=1, leader_every=3)
     assert config.stackelberg and config_from_dict(config.to_dict()) == config
     assert parse_overrides(["leader_every=4"], ("maddpg", "st-slow")) == {"leader_every": 4}
-    with pytest.raises(GridError, match="does not apply to maddpg"):
+    with pytest.raises(ConfigError, match="does not apply to maddpg"):
         parse_overrides(["leader_every=4"], ("maddpg",))
     with pytest.raises(ValueError, match="st-slow needs leader 0 or 1"):
         SlowLeaderConfig()
@@ -78,3 +78,25 @@ def test_a_registered_algorithm_sweeps_from_the_cli(registered, tmp_path, capsys
     ]  # fmt: skip
     stored = json.loads(rows[1][2])
     assert stored["algo"] == "st-slow" and stored["leader_every"] == 3
+
+
+def test_a_bad_value_is_a_config_error_that_names_its_field() -> None:
+    """Validation lives with the config: its check and the CLI's parse raise one kind of
+    error (a ValueError, one line at the top), carrying the field it concerns."""
+    from stackarena.agents.config import MADDPGConfig, PPOConfig
+    from stackarena.platform.core.errors import ConfigError
+    from stackarena.platform.experiments.grid import parse_axes
+
+    for make, field in [
+        (lambda: MADDPGConfig(lr=-1.0), "lr"),
+        (lambda: MADDPGConfig(critic_loss="l1"), "critic_loss"),
+        (lambda: PPOConfig(clip=float("nan")), "clip"),
+        (lambda: MADDPGConfig(algo="maddpg", leader=0), "leader"),
+        (lambda: parse_overrides(["critic_loss=l1"]), "critic_loss"),
+        (lambda: parse_overrides(["lr=abc"]), "lr"),
+        (lambda: parse_axes(["batch_size=8,8"]), "batch_size"),
+    ]:
+        with pytest.raises(ConfigError) as error:
+            make()
+        assert error.value.field == field, (field, str(error.value))
+        assert "\n" not in str(error.value) and field in str(error.value)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import tiny_runs
 
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import default_url
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.kinds import KINDS, Kind, Params, option
@@ -247,7 +247,7 @@ class Gauntlet(Kind):
 
     def check(self, params, sweep):
         if params.against not in {r.setting for r in sweep.runs}:
-            raise GridError(f"--against: no setting {params.against!r} in {sweep.name}")
+            raise ConfigError(f"--against: no setting {params.against!r} in {sweep.name}")
 
     def schedule(self, name, params, players):
         panel = [b for b in players if b.setting == params.against]

@@ -81,9 +81,9 @@ def test_replay_video_retraces_the_stored_game(played: Path, tmp_path: Path) -> 
     # A trajectory whose actions were changed no longer replays: the check catches it.
     game = load_game(default_url(played), played, game_id)
     game.arrays["act0"][:] = -game.arrays["act0"]
-    from stackarena.platform.experiments.grid import GridError
+    from stackarena.platform.experiments.grid import ConfigError
 
-    with pytest.raises(GridError, match="does not replay"):
+    with pytest.raises(ConfigError, match="does not replay"):
         list(replay_frames(game, 64, 48))
 
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from sqlalchemy.orm import Session
 
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import Sweep
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.schedule import agent_name
@@ -121,12 +121,12 @@ class Kind:
         unknown = sorted(set(values) - known)
         if unknown:
             takes = ", ".join(sorted(known))
-            raise GridError(f"{self.name} takes no {unknown[0]!r} (it takes {takes})")
+            raise ConfigError(f"{self.name} takes no {unknown[0]!r} (it takes {takes})")
         missing = [
             o.name for o in self.options() if o.default is REQUIRED and o.field not in values
         ]
         if missing:
-            raise GridError(f"{self.name} needs --{missing[0].replace('_', '-')}")
+            raise ConfigError(f"{self.name} needs --{missing[0].replace('_', '-')}")
         return self.parameters(**values)
 
     def record(self, params: Params) -> dict[str, Any]:
@@ -146,7 +146,7 @@ class Kind:
         return self.parameters(**values)
 
     def check(self, params: Any, sweep: Sweep) -> None:
-        """Refuse parameters or a game this kind does not take (GridError, one line)."""
+        """Refuse parameters or a game this kind does not take (ConfigError, one line)."""
 
     # Schedule ---------------------------------------------------------------------------
     def players(
@@ -213,12 +213,12 @@ class Heuristic(Kind):
 
         names = scripted_names(sweep.env_id)
         if params.opponent not in names:
-            raise GridError(
+            raise ConfigError(
                 f"--opponent: unknown opponent {params.opponent!r} for {sweep.env_id}; "
                 f"known: {', '.join(names)}"
             )
         if params.role not in (0, 1):
-            raise GridError(f"--role must be 0 or 1, got {params.role}")
+            raise ConfigError(f"--role must be 0 or 1, got {params.role}")
 
     def schedule(self, name, params, players):
         return sched.heuristic_opponent(name, players, params.opponent, params.role, params.games)
@@ -297,21 +297,21 @@ class Disturbance(Kind):
         from stackarena.envs import make, spec
 
         if spec(sweep.env_id).disturbance is None:
-            raise GridError(
+            raise ConfigError(
                 f"{sweep.env_id} has no disturbance force: disturbance tournaments are for "
                 "the hopper"
             )
         if not params.forces:
-            raise GridError("--forces: give at least one strength, e.g. --forces 0,0.1,10")
+            raise ConfigError("--forces: give at least one strength, e.g. --forces 0,0.1,10")
         if params.max_steps < 1:
-            raise GridError(f"--max-steps must be ≥ 1, got {params.max_steps}")
+            raise ConfigError(f"--max-steps must be ≥ 1, got {params.max_steps}")
         env_options = dict(sweep.grid.get("env_options", {}))
         option = spec(sweep.env_id).disturbance or ""
         for force in params.forces:  # every game the schedule will make, made once here
             try:
                 make(sweep.env_id, **{**env_options, option: force}, max_steps=params.max_steps)
             except ValueError as error:
-                raise GridError(f"--forces: {error}") from None
+                raise ConfigError(f"--forces: {error}") from None
 
     def players(self, params, session, sweep, agents, files):
         from stackarena.envs import spec
@@ -367,7 +367,7 @@ class CrossSetting(Kind):
 
     def check(self, params, sweep):
         if len(params.settings) == 1:
-            raise GridError(
+            raise ConfigError(
                 f"--setting: cross-setting plays settings against each other; give two or "
                 f"more, or none for all (got only {params.settings[0]!r})"
             )
@@ -428,7 +428,7 @@ class Ladder(Kind):
 
     def check(self, params, sweep):
         if params.every < 0:
-            raise GridError(f"--every must be ≥ 0, got {params.every}")
+            raise ConfigError(f"--every must be ≥ 0, got {params.every}")
 
     def players(self, params, session, sweep, agents, files):
         from stackarena.tournaments.entrants import run_checkpoints
@@ -504,7 +504,7 @@ def kind(name: str) -> Kind:
     try:
         return KINDS[name]
     except KeyError:
-        raise GridError(f"unknown tournament kind {name!r}; known: {', '.join(KINDS)}") from None
+        raise ConfigError(f"unknown tournament kind {name!r}; known: {', '.join(KINDS)}") from None
 
 
 __all__ = ["KINDS", "REQUIRED", "Kind", "Option", "Params", "kind", "option"]

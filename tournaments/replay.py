@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from stackarena.platform.core.errors import ArtifactError, GridError
+from stackarena.platform.core.errors import ArtifactError, ConfigError
 from stackarena.platform.core.store import Game, confined, open_store
 
 PICTURES = (".png", ".pdf", ".svg")
@@ -44,9 +44,9 @@ def load_game(url: str, root: Path, game_id: int) -> StoredGame:
     with Session(engine) as session:
         game = session.get(Game, game_id)
         if game is None:
-            raise GridError(f"no game {game_id} in the store (see `platform games TOURNAMENT`)")
+            raise ConfigError(f"no game {game_id} in the store (see `platform games TOURNAMENT`)")
         if game.trajectory is None:
-            raise GridError(f"game {game_id} has no stored trajectory (see --trajectories)")
+            raise ConfigError(f"game {game_id} has no stored trajectory (see --trajectories)")
         path, sha, env_id = confined(root, game.trajectory), game.sha256, game.env_id
         takes = set(arguments(env_id))
         options = {
@@ -115,7 +115,7 @@ def replay(url: str, root: Path, game_id: int, out: Path, fps: float | None = No
     """Write game `game_id` to `out`: a picture (.png, .pdf, .svg) or a video (.mp4, .gif)."""
     suffix = out.suffix.lower()
     if suffix not in PICTURES + VIDEOS:
-        raise GridError(f"--out: use one of {', '.join(PICTURES + VIDEOS)}, got {out.name!r}")
+        raise ConfigError(f"--out: use one of {', '.join(PICTURES + VIDEOS)}, got {out.name!r}")
     game = load_game(url, root, game_id)
     out.parent.mkdir(parents=True, exist_ok=True)
     if suffix in VIDEOS:
@@ -154,7 +154,7 @@ def draw_game(game: StoredGame, out: Path) -> Path:
 def replay_frames(game: StoredGame, width: int = 480, height: int = 360):
     """Re-play the game in MuJoCo and yield one RGB frame per step (the first: the start).
 
-    Raises GridError if the replay leaves the stored states (a changed game or file)."""
+    Raises ConfigError if the replay leaves the stored states (a changed game or file)."""
     from stackarena.envs import make
 
     env = make(game.env_id, render_mode="rgb_array", **game.env_options)
@@ -165,7 +165,7 @@ def replay_frames(game: StoredGame, width: int = 480, height: int = 360):
         env.reset(seed=game.seed)
         for t in range(len(act0)):
             if not np.allclose(env.state(), states[t], rtol=1e-4, atol=1e-4):
-                raise GridError(
+                raise ConfigError(
                     f"game {game.id} does not replay: step {t} leaves the stored states "
                     f"(was {game.env_id} changed since it was played?)"
                 )

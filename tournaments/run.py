@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
 from stackarena.platform.core.driver import Workers, holding, run_tasks
-from stackarena.platform.core.errors import ArtifactError, GridError
+from stackarena.platform.core.errors import ArtifactError, ConfigError
 from stackarena.platform.core.ray_session import Placement
 from stackarena.platform.core.store import (
     Game,
@@ -90,7 +90,7 @@ class TournamentOutcome:
 def parse_trajectories(text: str) -> str:
     if text in ("all", "none") or (text.isascii() and text.isdigit()):
         return text
-    raise GridError(f"--trajectories: use all, none or a number of games, got {text!r}")
+    raise ConfigError(f"--trajectories: use all, none or a number of games, got {text!r}")
 
 
 def _record_flags(matches: list[sched.Match], trajectories: str) -> list[bool]:
@@ -112,18 +112,18 @@ def plan(
         games = next(  # the option's own name: disturbance trials are its games
             o.name for o in tournament_kind.options() if o.field == "games"
         )
-        raise GridError(f"--{games.replace('_', '-')} must be ≥ 1, got {params.games}")
+        raise ConfigError(f"--{games.replace('_', '-')} must be ≥ 1, got {params.games}")
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.sweep))
     if sweep is None:
         known = ", ".join(session.scalars(select(Sweep.name))) or "none"
-        raise GridError(f"no sweep named {request.sweep!r} (sweeps: {known})")
+        raise ConfigError(f"no sweep named {request.sweep!r} (sweeps: {known})")
     agents, files = trained_agents(session, sweep)
     if not agents:
-        raise GridError(f"sweep {request.sweep!r} has no finished runs yet")
+        raise ConfigError(f"sweep {request.sweep!r} has no finished runs yet")
     known_settings = sorted({a.setting for a in agents})
     for s in params.settings:
         if s not in known_settings:
-            raise GridError(
+            raise ConfigError(
                 f"--setting: {s!r} is not a finished setting of the sweep; "
                 f"known: {', '.join(known_settings)}"
             )
@@ -216,94 +216,18 @@ def _drive_tournament(
         # The tournament's row is written with its first games, so a tournament that
         # never got to play (Ray would not start, a file was bad) leaves nothing behind.
         tournament_id = tournament.id if tournament is not None else None
-        sweep_id, env_id = sweep.id, sweep.env_id
-        env_options = dict(sweep.grid.get("env_options", {}))
         stored = stored_keys(session, tournament_id) if tournament_id is not None else set()
         unfinished = session.scalar(
-            select(func.count(Run.id)).where(Run.sweep_id == sweep_id, Run.status != "done")
+            select(func.count(Run.id)).where(Run.sweep_id == sweep.id, Run.status != "done")
         )
-    problems: list[str] = []
-    actors, bad = read_files(request.root, files)
-    for label, reason in sorted(bad.items()):
-        lost = [m for m in matches if m.key not in stored and label in (m.p0.label, m.p1.label)]
-        pairings = len({(m.p0.label, m.p1_label) for m in lost})
-        problems.append(f"{label} ({reason}): {pairings} pairings, {len(lost)} games not played")
-    trajectory_dir = f"tournaments/{name.replace('/', '-')}"
-    # Chunks come from the whole schedule (so they are the same on every rerun); the
-    # games of an agent whose file is bad are taken out of them, the rest played.
-    playable = [
-        [m for m in c if m.p0.label not in bad and m.p1.label not in bad] for c in chunks(matches)
-    ]
-    todo = [c for c in playable if any(m.key not in stored for m in c)]
+        env = (sweep.env_id, dict(sweep.grid.get("env_options", {})))
+        writer = GameWriter(engine, request, sweep.id, sweep.env_id, name, len(matches))
+    writer.tournament_id = tournament_id
+    writer.progress = progress
+    jobs = _jobs(request, name, env, matches, files, stored, writer.problems)
     skipped = sum(m.key in stored for m in matches)
-    jobs = []
-    for chunk in todo:
-        labels = {m.p0.label for m in chunk} | {m.p1.label for m in chunk}
-        jobs.append(
-            {
-                "env_id": env_id,
-                "env_options": env_options,
-                "matches": chunk,
-                "record": _record_flags(chunk, request.trajectories),
-                "trajectory_dir": trajectory_dir,
-                "device": request.device,
-                "files": {k: v for k, v in files.items() if k in labels},
-                "actors": {k: actors[k] for k in labels if k in actors},
-            }
-        )
     if progress is not None:
         progress.begin(total=len(matches), done=skipped)
-    played = 0
-
-    def store(rows: list[dict[str, Any]]) -> None:
-        nonlocal tournament_id, played
-        with Session(engine) as session, session.begin():
-            if tournament_id is None:
-                tournament = Tournament(
-                    sweep_id=sweep_id,
-                    name=name,
-                    kind=request.kind,
-                    config=request.identity(),
-                    env_id=env_id,
-                    games_expected=len(matches),
-                    command=request.command,
-                )
-                session.add(tournament)
-                session.flush()
-                tournament_id = tournament.id
-            have = stored_keys(session, tournament_id)
-            for row in rows:
-                if (row["p0"], row["p1"], row["game_index"]) in have:
-                    continue
-                data = row.pop("data")
-                size = 0
-                if row["trajectory"]:  # the driver writes every file under the root
-                    if hashlib.sha256(data).hexdigest() != row["sha256"]:
-                        raise GridError(f"trajectory {row['trajectory']} arrived damaged")
-                    write_atomic(confined(request.root, row["trajectory"]), data)
-                    size = len(data)
-                ids = {
-                    f"{side}_checkpoint_id": int(label.split(":", 1)[1])
-                    if label.startswith("checkpoint:") and "@" not in label
-                    else None
-                    for side, label in (("p0", row["p0"]), ("p1", row["p1"]))
-                }
-                session.add(
-                    Game(tournament_id=tournament_id, env_id=env_id, bytes=size, **row, **ids)
-                )
-                played += 1
-        failpoint("tournament:stored")
-        if progress is not None:
-            progress.advance(len(rows))
-
-    def failed(job: dict[str, Any], error: BaseException) -> None:
-        first = job["matches"][0]
-        lines = str(error).strip().splitlines()
-        problems.append(
-            f"chunk of {first.setting} ({first.p0.label} vs {first.p1_label}, "
-            f"{len(job['matches'])} games) failed: {type(error).__name__}: "
-            f"{lines[0] if lines else ''}"
-        )
 
     def ray_task() -> Any:
         from stackarena.tournaments.ray_tasks import play_task
@@ -311,21 +235,131 @@ def _drive_tournament(
         return play_task
 
     where = Workers(request.workers, request.address, request.placement, use_ray)
-    run_tasks(jobs, play_job, ray_task, where, lambda job, rows: store(rows), failed)
+    run_tasks(jobs, play_job, ray_task, where, writer.store, writer.failed)
     if progress is not None:
         progress.end()
-    if tournament_id is None:  # nothing was left to play and nothing stored: an empty plan
-        tournament_id = -1
     return TournamentOutcome(
-        tournament_id,
+        writer.tournament_id if writer.tournament_id is not None else -1,  # -1: an empty plan
         name,
         len(matches),
-        played,
+        writer.played,
         skipped,
         time.perf_counter() - start,
-        problems,
+        writer.problems,
         int(unfinished or 0),
     )
+
+
+def _jobs(
+    request: TournamentRequest,
+    name: str,
+    env: tuple[str, dict[str, Any]],
+    matches: list[sched.Match],
+    files: dict[str, tuple[str, str]],
+    stored: set[tuple[str, str, int]],
+    problems: list[str],
+) -> list[dict[str, Any]]:
+    """The chunks still to play, each a job a worker plays without seeing the root (the
+    actors it needs as bytes); an agent whose file is bad is named in `problems` and its
+    games left out."""
+    actors, bad = read_files(request.root, files)
+    for label, reason in sorted(bad.items()):
+        lost = [m for m in matches if m.key not in stored and label in (m.p0.label, m.p1.label)]
+        pairings = len({(m.p0.label, m.p1_label) for m in lost})
+        problems.append(f"{label} ({reason}): {pairings} pairings, {len(lost)} games not played")
+    # Chunks come from the whole schedule (so they are the same on every rerun); the
+    # games of an agent whose file is bad are taken out of them, the rest played.
+    playable = [
+        [m for m in c if m.p0.label not in bad and m.p1.label not in bad] for c in chunks(matches)
+    ]
+    jobs = []
+    for chunk in [c for c in playable if any(m.key not in stored for m in c)]:
+        labels = {m.p0.label for m in chunk} | {m.p1.label for m in chunk}
+        jobs.append(
+            {
+                "env_id": env[0],
+                "env_options": env[1],
+                "matches": chunk,
+                "record": _record_flags(chunk, request.trajectories),
+                "trajectory_dir": f"tournaments/{name.replace('/', '-')}",
+                "device": request.device,
+                "files": {k: v for k, v in files.items() if k in labels},
+                "actors": {k: actors[k] for k in labels if k in actors},
+            }
+        )
+    return jobs
+
+
+@dataclass
+class GameWriter:
+    """The driver's side of a tournament: each chunk's games written in one transaction
+    (the tournament's row with the first), each failed chunk named in `problems`."""
+
+    engine: Engine
+    request: TournamentRequest
+    sweep_id: int
+    env_id: str
+    name: str
+    expected: int  # games in the whole schedule
+    tournament_id: int | None = None
+    played: int = 0
+    problems: list[str] = field(default_factory=list)
+    progress: Any = None
+
+    def store(self, job: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+        with Session(self.engine) as session, session.begin():
+            if self.tournament_id is None:
+                self.tournament_id = self._create(session)
+            have = stored_keys(session, self.tournament_id)
+            for row in rows:
+                if (row["p0"], row["p1"], row["game_index"]) not in have:
+                    session.add(self._game(row))
+                    self.played += 1
+        failpoint("tournament:stored")
+        if self.progress is not None:
+            self.progress.advance(len(rows))
+
+    def _create(self, session: Session) -> int:
+        request = self.request
+        tournament = Tournament(
+            sweep_id=self.sweep_id,
+            name=self.name,
+            kind=request.kind,
+            config=request.identity(),
+            env_id=self.env_id,
+            games_expected=self.expected,
+            command=request.command,
+        )
+        session.add(tournament)
+        session.flush()
+        return tournament.id
+
+    def _game(self, row: dict[str, Any]) -> Game:
+        """A played game's row; its trajectory, checked against its hash, written under
+        the root (the driver writes every file)."""
+        data = row.pop("data")
+        size = 0
+        if row["trajectory"]:
+            if hashlib.sha256(data).hexdigest() != row["sha256"]:
+                raise ArtifactError(f"trajectory {row['trajectory']} arrived damaged")
+            write_atomic(confined(self.request.root, row["trajectory"]), data)
+            size = len(data)
+        ids = {
+            f"{side}_checkpoint_id": int(label.split(":", 1)[1])
+            if label.startswith("checkpoint:") and "@" not in label
+            else None
+            for side, label in (("p0", row["p0"]), ("p1", row["p1"]))
+        }
+        return Game(tournament_id=self.tournament_id, env_id=self.env_id, bytes=size, **row, **ids)
+
+    def failed(self, job: dict[str, Any], error: BaseException) -> None:
+        first = job["matches"][0]
+        lines = str(error).strip().splitlines()
+        self.problems.append(
+            f"chunk of {first.setting} ({first.p0.label} vs {first.p1_label}, "
+            f"{len(job['matches'])} games) failed: {type(error).__name__}: "
+            f"{lines[0] if lines else ''}"
+        )
 
 
 def tournament_table(url: str) -> list[dict[str, Any]]:
@@ -375,7 +409,7 @@ def game_table(url: str, tournament_id: int) -> list[dict[str, Any]]:
                 ", ".join(map(str, session.scalars(select(Tournament.id).order_by(Tournament.id))))
                 or "none"
             )
-            raise GridError(f"no tournament {tournament_id} (tournaments: {known})")
+            raise ConfigError(f"no tournament {tournament_id} (tournaments: {known})")
         rows = [
             {
                 "id": g.id,

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 
 
 def register(app: typer.Typer) -> None:
@@ -48,15 +48,17 @@ def config(
     try:
         env_id = spec(game).id
         if algo not in algorithms():
-            raise GridError(f"--algo: unknown algorithm {algo!r}; known: {', '.join(algorithms())}")
+            raise ConfigError(
+                f"--algo: unknown algorithm {algo!r}; known: {', '.join(algorithms())}"
+            )
         layers: list[tuple[str, dict[str, Any]]] = []
         if study is not None:
             layers.append(_study_layer(study, scale, sweep, env_id, algo))
         elif sweep is not None:
-            raise GridError("--sweep names a sweep of --study")
+            raise ConfigError("--sweep names a sweep of --study")
         layers.append(("--set", parse_overrides(list(set_ or []), (algo,))))
         rows = config_sources(env_id, algo, layers)
-    except (GridError, UnknownEnvError, ValueError) as error:
+    except (ConfigError, UnknownEnvError, ValueError) as error:
         raise UsageError(str(error)) from None
     if as_json:
         typer.echo(json.dumps([{"key": k, "value": _plain(v), "from": s} for k, v, s in rows]))
@@ -80,12 +82,12 @@ def _study_layer(
             values["env_options"] = step.env
         if name is not None and step.name == name:
             if spec(step.game).id != env_id:
-                raise GridError(f"--sweep {name} trains {step.game}, not {env_id}")
+                raise ConfigError(f"--sweep {name} trains {step.game}, not {env_id}")
             return f"study {step.name}", values
         if name is None and spec(step.game).id == env_id and algo in step.algos:
             return f"study {step.name}", values
     which = f"no sweep {name!r}" if name else f"no sweep of {env_id} that trains {algo}"
-    raise GridError(f"--study {path.name} (scale {scale}): {which}")
+    raise ConfigError(f"--study {path.name} (scale {scale}): {which}")
 
 
 def _plain(value: Any) -> Any:

@@ -29,12 +29,12 @@ def demo(
     """
     from stackarena.agents.scripted import make_scripted  # imports torch: not for --help
     from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.experiments.grid import GridError, parse_env_options
+    from stackarena.platform.experiments.grid import ConfigError, parse_env_options
 
     try:
         env_spec = spec(env)
         game = make(env_spec.id, **parse_env_options(env_option or []))
-    except (UnknownEnvError, GridError) as error:
+    except (UnknownEnvError, ConfigError) as error:
         raise UsageError(str(error)) from None
     except (TypeError, ValueError) as error:
         raise UsageError(f"--env-option: {error}") from None

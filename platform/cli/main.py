@@ -92,12 +92,12 @@ def main(argv: list[str] | None = None) -> None:
     except ImportError:  # pragma: no cover - older Typer on the real Click
         from click import exceptions as click_errors  # type: ignore[no-redef]
 
-    from stackarena.platform.core.errors import ArtifactError, GridError, NoSpaceError, StoreError
+    from stackarena.platform.core.errors import ArtifactError, ConfigError, NoSpaceError, StoreError
     from stackarena.platform.core.ray_session import RayStartError
 
     try:
         code = app(args=argv, standalone_mode=False)
-    except (UsageError, RayStartError, GridError, StoreError, ArtifactError) as error:
+    except (UsageError, RayStartError, ConfigError, StoreError, ArtifactError) as error:
         typer.echo(f"error: {error}", err=True)
         sys.exit(2)
     except click_errors.UsageError as error:  # a mistyped command line: one line, not Click's box

@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from stackarena.platform.cli.sweep import DbOption, RootOption
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import StoreError, confined
 
 
@@ -58,23 +58,23 @@ def probe(
     try:
         check_name(sweep)
         if batches < 1:
-            raise GridError(f"--batches must be ≥ 1, got {batches}")
+            raise ConfigError(f"--batches must be ≥ 1, got {batches}")
         if leader not in (None, 0, 1):
-            raise GridError(f"--leader: 0 or 1, got {leader}")
+            raise ConfigError(f"--leader: 0 or 1, got {leader}")
         target = probe_target(_existing_store(root, db), sweep, run, step)
         config = config_from_dict(target["config"])
         if not hasattr(config, "cg_iters"):
-            raise GridError(f"run {run} is {config.algo}: the probe takes MADDPG-family runs")
+            raise ConfigError(f"run {run} is {config.algo}: the probe takes MADDPG-family runs")
         state_path = confined(root, target["actors"]).parent / f"state-{target['step']:09d}.pt"
         if not state_path.is_file():
-            raise GridError(f"run {run}'s state at step {target['step']} is not kept on disk")
+            raise ConfigError(f"run {run}'s state at step {target['step']} is not kept on disk")
         saved = load_checkpoint(state_path, target["state_sha256"])
         env = make(target["env_id"], **config.env_options)
         learner = MADDPG([config.replace(device="cpu")], GameSpec.from_env(env))
         learner.load_member_states([saved["learner"]])
         who = leader if leader is not None else (config.leader if config.leader is not None else 0)
         spectra, rows = dense_probe(learner, sample_batches(saved, config.batch_size, batches), who)
-    except (GridError, StoreError, CorruptCheckpointError, ValueError) as error:
+    except (ConfigError, StoreError, CorruptCheckpointError, ValueError) as error:
         raise UsageError(str(error)) from None
     label = f"{sweep} run {run} ({target['setting']}, seed {target['seed_index']})"
     where = f"{label}, step {target['step']}, player {who} leading, λ = {config.lam:g}"

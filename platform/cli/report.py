@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from stackarena.platform.cli.sweep import DbOption, RootOption
-from stackarena.platform.core.errors import ArtifactError, GridError
+from stackarena.platform.core.errors import ArtifactError, ConfigError
 from stackarena.platform.core.store import StoreError, confined
 
 
@@ -62,16 +62,16 @@ def report(
     try:
         formats = tuple(f.strip() for f in format_.split(","))
         if not formats or any(f not in ("html", "pdf") for f in formats):
-            raise GridError(f"--format: use html, pdf or html,pdf, got {format_!r}")
+            raise ConfigError(f"--format: use html, pdf or html,pdf, got {format_!r}")
         if unit not in ("game", "seed"):
-            raise GridError(f"--unit: use game or seed, got {unit!r}")
+            raise ConfigError(f"--unit: use game or seed, got {unit!r}")
         for sweep in sweeps:
             check_name(sweep, "SWEEP")
         if name is not None:
             check_name(name)
         if separate:
             if tournament:
-                raise GridError(
+                raise ConfigError(
                     "--separate reports every tournament of each sweep: no --tournament"
                 )
             paths = make_study_report(
@@ -94,7 +94,7 @@ def report(
                 title,
                 name,
             )
-    except (GridError, StoreError, ArtifactError) as error:
+    except (ConfigError, StoreError, ArtifactError) as error:
         raise UsageError(str(error)) from None
     for path in paths:
         typer.echo(f"report: {path.resolve()}")

@@ -27,8 +27,8 @@ from stackarena.platform.core.store import (
 from stackarena.platform.core.values import check_name, parse_number_list
 from stackarena.platform.experiments.grid import (
     MANAGED,
+    ConfigError,
     Grid,
-    GridError,
     check_game_options,
     parse_assignments,
     parse_axes,
@@ -77,7 +77,7 @@ def placement_from(gpus: float | None, resources: list[str] | None, device: str)
 
     share = (1.0 if device.startswith("cuda") else 0.0) if gpus is None else gpus
     if not math.isfinite(share) or share < 0:
-        raise GridError(f"--gpus-per-task must be a number ≥ 0, got {gpus}")
+        raise ConfigError(f"--gpus-per-task must be a number ≥ 0, got {gpus}")
     amounts = []
     for key, raw in parse_assignments(resources or [], "--task-resource").items():
         try:
@@ -85,7 +85,7 @@ def placement_from(gpus: float | None, resources: list[str] | None, device: str)
         except ValueError:
             amount = float("nan")
         if not math.isfinite(amount) or amount <= 0:
-            raise GridError(f"--task-resource {key}: {raw!r} is not a positive amount")
+            raise ConfigError(f"--task-resource {key}: {raw!r} is not a positive amount")
         amounts.append((key, amount))
     return Placement(share, tuple(amounts))
 
@@ -112,21 +112,21 @@ def check_device(device: str, address: str | None = None) -> None:
     """Refuse a device that is not cpu or cuda[:N], or CUDA where torch sees none (on a
     cluster, Ray's GPUs are checked instead: the driver itself may have none)."""
     if device != "cpu" and device != "cuda" and not device.startswith("cuda:"):
-        raise GridError(f"--device must be cpu or cuda, got {device!r}")
+        raise ConfigError(f"--device must be cpu or cuda, got {device!r}")
     if device.startswith("cuda") and address is None:
         import torch
 
         if not torch.cuda.is_available():
-            raise GridError(f"--device {device}: no CUDA device is visible here")
+            raise ConfigError(f"--device {device}: no CUDA device is visible here")
 
 
 def check_root(root: Path) -> None:
     """Refuse a root that exists as a file, cannot be created or written, or whose
     layout (the store, runs, tournaments, reports, tensorboard) leads out of it."""
     if root.exists() and not root.is_dir():
-        raise GridError(f"--root {root} is not a directory")
+        raise ConfigError(f"--root {root} is not a directory")
     if not can_create_in(root):
-        raise GridError(f"--root {root} is not writable")
+        raise ConfigError(f"--root {root} is not writable")
     for name in ROOT_LAYOUT:
         confined(root, name)
 
@@ -164,7 +164,9 @@ def probe_root(root: Path) -> None:
         if made:
             with contextlib.suppress(OSError):
                 root.rmdir()
-        raise GridError(f"--root {root}: cannot write there ({error.strerror or error})") from None
+        raise ConfigError(
+            f"--root {root}: cannot write there ({error.strerror or error})"
+        ) from None
 
 
 def sweep(
@@ -256,17 +258,17 @@ def sweep(
                        paired_seeds)  # fmt: skip
         env_spec = spec(grid.env_id)
         if workers < 1:
-            raise GridError(f"--workers must be ≥ 1, got {workers}")
+            raise ConfigError(f"--workers must be ≥ 1, got {workers}")
         if pack is not None and pack < 1:
-            raise GridError(f"--pack must be ≥ 1, got {pack}")
+            raise ConfigError(f"--pack must be ≥ 1, got {pack}")
         if not checkpoint_minutes >= 0 or checkpoint_minutes == float("inf"):
-            raise GridError(f"--checkpoint-minutes must be ≥ 0, got {checkpoint_minutes}")
+            raise ConfigError(f"--checkpoint-minutes must be ≥ 0, got {checkpoint_minutes}")
         check_device(device, None if no_ray else address)
         placement = placement_from(gpus_per_task, task_resource, device)
         check_cluster_first(address, device, no_ray)
         url = None
         if init is not None and not all(algorithm(a).starts_from_pair for a in grid.algos):
-            raise GridError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
+            raise ConfigError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
         if init is not None:  # the pair every run starts from, with no random warm-up
             from stackarena.platform.experiments.pretrain import pretrained_pair
 
@@ -280,13 +282,13 @@ def sweep(
             print_grid(sweep_name, grid, specs)
             return
         url = url or resolve_store(root, db)
-    except (GridError, StoreError, UnknownEnvError, RayStartError) as error:
+    except (ConfigError, StoreError, UnknownEnvError, RayStartError) as error:
         raise UsageError(str(error)) from None
 
     try:
         grid = check_grid(url, sweep_name, grid)
         specs = runs(grid, sweep_name, device)
-    except (GridError, StoreError) as error:
+    except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     command = shlex.join(["platform", *sys.argv[1:]])
     request = SweepRequest(
@@ -309,7 +311,7 @@ def sweep(
     )
     try:
         outcome = run_sweep(request, Progress(), use_ray=not no_ray)
-    except (GridError, StoreError, RayStartError) as error:
+    except (ConfigError, StoreError, RayStartError) as error:
         raise UsageError(str(error)) from None
     typer.echo(
         f"sweep {sweep_name}: {outcome.done} runs trained, {outcome.skipped} already done, "
@@ -333,28 +335,28 @@ def grid_of(
     axes: list[str] | None,
     paired_seeds: bool = False,
 ) -> Grid:
-    """The grid `platform sweep`'s options describe, every value checked (GridError or
+    """The grid `platform sweep`'s options describe, every value checked (ConfigError or
     UnknownEnvError, in one line naming the option)."""
     env_spec = spec(env)
     algos = tuple(a.strip() for a in algo.split(","))
     for a in algos:
         if a not in algorithms():
-            raise GridError(f"--algo: unknown algorithm {a!r}; known: {', '.join(algorithms())}")
+            raise ConfigError(f"--algo: unknown algorithm {a!r}; known: {', '.join(algorithms())}")
     leaders = tuple(int(x) for x in parse_number_list(leader, "--leader", integer=True))
     if any(x not in (0, 1) for x in leaders):
-        raise GridError(f"--leader: leaders are 0 and 1, got {leader!r}")
+        raise ConfigError(f"--leader: leaders are 0 and 1, got {leader!r}")
     default_lams = ",".join(f"{x:g}" for x in env_spec.lambdas)
     lams = tuple(parse_number_list(default_lams if lambdas is None else lambdas, "--lambda"))
     if seeds < 1:
-        raise GridError(f"--seeds must be ≥ 1, got {seeds}")
+        raise ConfigError(f"--seeds must be ≥ 1, got {seeds}")
     if steps < 1:
-        raise GridError(f"--steps must be ≥ 1, got {steps}")
+        raise ConfigError(f"--steps must be ≥ 1, got {steps}")
     overrides = parse_overrides(sets or [], algos)
     options = parse_env_options(env_options or [])
     spanned = parse_axes(axes or [], algos)
     for key in spanned:
         if key in overrides or key.removeprefix("env.") in options:
-            raise GridError(f"--axis {key}: also given a single value (--set/--env-option)")
+            raise ConfigError(f"--axis {key}: also given a single value (--set/--env-option)")
     check_game_options(env_spec.id, options, spanned)
     scheme = "paired" if paired_seeds else "setting"
     return Grid(env_spec.id, algos, leaders, lams, seeds, steps, overrides, options, spanned,
@@ -387,11 +389,11 @@ def check_grid(url: str, name: str, grid: Grid) -> Grid:
     if stored is None:
         return grid
     if "pretrain" in stored or "exploit_of" in stored or "algos" not in stored:
-        raise GridError(grid_conflict(name, stored))
+        raise ConfigError(grid_conflict(name, stored))
     try:
         merge_grids(stored, grid)
-    except GridError as error:
-        raise GridError(grid_conflict(name, stored, str(error))) from None
+    except ConfigError as error:
+        raise ConfigError(grid_conflict(name, stored, str(error))) from None
     return dataclasses.replace(grid, seed_scheme=stored.get("seed_scheme", "sweep"))
 
 
@@ -425,11 +427,11 @@ def list_runs(
 
     try:
         if export is not None and export.suffix not in (".csv", ".parquet"):
-            raise GridError(f"--export: use a .csv or .parquet file, got {export}")
+            raise ConfigError(f"--export: use a .csv or .parquet file, got {export}")
         if export is not None and not export.resolve().parent.is_dir():
-            raise GridError(f"--export: the folder {export.resolve().parent} does not exist")
+            raise ConfigError(f"--export: the folder {export.resolve().parent} does not exist")
         rows = run_table(_existing_store(root, db), sweep_name)
-    except (GridError, StoreError) as error:
+    except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     if export is not None:
         import pandas as pd
@@ -520,9 +522,9 @@ def pretrain(
     try:
         env_spec = spec(env)
         if rounds < 1:
-            raise GridError(f"--rounds must be ≥ 1, got {rounds}")
+            raise ConfigError(f"--rounds must be ≥ 1, got {rounds}")
         if steps < 1:
-            raise GridError(f"--steps must be ≥ 1, got {steps}")
+            raise ConfigError(f"--steps must be ≥ 1, got {steps}")
         overrides = parse_overrides(set_ or [], ("maddpg",))
         command = shlex.join(["platform", *sys.argv[1:]])
         request = PretrainRequest(
@@ -539,7 +541,7 @@ def pretrain(
         stage_specs(request)  # checks the configs before anything is written
         request = replace(request, db_url=resolve_store(root, db))
         path, sha = run_pretrain(request, Progress())
-    except (GridError, StoreError, UnknownEnvError) as error:
+    except (ConfigError, StoreError, UnknownEnvError) as error:
         raise UsageError(str(error)) from None
     typer.echo(
         f"pretrain {request.name}: {2 * rounds} stages done; final pair {path} "

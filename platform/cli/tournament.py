@@ -18,7 +18,7 @@ from stackarena.platform.cli.sweep import (
     TaskResourceOption,
     _existing_store,
 )
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import StoreError
 
 tournament_app = typer.Typer(
@@ -56,7 +56,7 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **opti
 
     try:
         if options["workers"] < 1:
-            raise GridError(f"--workers must be ≥ 1, got {options['workers']}")
+            raise ConfigError(f"--workers must be ≥ 1, got {options['workers']}")
         options["trajectories"] = parse_trajectories(options["trajectories"])
         device = options.pop("device", "cpu")
         check_device(device, None if no_ray else options["address"])
@@ -76,7 +76,7 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **opti
             **options,
         )
         outcome = run_tournament(request, CountProgress(), use_ray=not no_ray)
-    except (GridError, StoreError, RayStartError) as error:
+    except (ConfigError, StoreError, RayStartError) as error:
         raise UsageError(str(error)) from None
     if outcome.unfinished_runs:
         typer.echo(
@@ -147,7 +147,7 @@ def kind_command(k: Any) -> Any:
                 value = values.pop(o.name)
                 chosen[o.field] = o.parse(value) if o.parse else value
             kind_params = k.make_params(**chosen)
-        except GridError as error:
+        except ConfigError as error:
             raise UsageError(str(error)) from None
         _run(k.name, sweep, root, db, no_ray, params=kind_params, **values)
 
@@ -178,7 +178,7 @@ def list_tournaments(
 
     try:
         rows = tournament_table(_existing_store(root, db))
-    except (GridError, StoreError) as error:
+    except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     if as_json:
         typer.echo(json.dumps(rows, indent=2))
@@ -214,9 +214,9 @@ def list_games(
 
     try:
         if limit < 0:
-            raise GridError(f"--limit must be ≥ 0, got {limit}")
+            raise ConfigError(f"--limit must be ≥ 0, got {limit}")
         rows = game_table(_existing_store(root, db), tournament)
-    except (GridError, StoreError) as error:
+    except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     shown = rows[:limit] if limit else rows
     if as_json:
@@ -260,8 +260,8 @@ def replay(
 
     try:
         if fps is not None and not fps > 0:
-            raise GridError(f"--fps must be > 0, got {fps}")
+            raise ConfigError(f"--fps must be > 0, got {fps}")
         path = replay_game(_existing_store(root, db), root, game, out, fps)
-    except (GridError, StoreError) as error:
+    except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     typer.echo(f"wrote {path}")

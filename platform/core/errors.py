@@ -2,7 +2,8 @@
 
 Each is told to the user in one line (the CLI exits 2), by kind:
 
-- `GridError`: bad input, naming the option or field at fault;
+- `ConfigError`: bad input — a command line's option, a study file's key, a config's
+  field, a game's argument — naming what is at fault;
 - `StoreError` (and `NoStoreError`): the store cannot be opened or used;
 - `ArtifactError`: a file the store names is missing, damaged, or outside the root;
 - `NoSpaceError`: the disk filled up (the CLI exits 1: free space and rerun).
@@ -11,8 +12,13 @@ Each is told to the user in one line (the CLI exits 2), by kind:
 from __future__ import annotations
 
 
-class GridError(ValueError):
-    """Bad input (one line for the user, naming the option or field)."""
+class ConfigError(ValueError):
+    """Bad input (one line for the user, naming the option, key or field at fault);
+    `field` is the config field or game argument it concerns, where there is one."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 class StoreError(Exception):

@@ -7,7 +7,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import Checkpoint, Metric, Sweep, open_store
 
 SCORE_EPISODES = 10  # `runs` shows the mean score of each run's last this many episodes
@@ -25,7 +25,7 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
         sweeps = session.scalars(query).all()
         if sweep_name is not None and not sweeps:
             known = ", ".join(session.scalars(select(Sweep.name))) or "none"
-            raise GridError(f"no sweep named {sweep_name!r} (sweeps: {known})")
+            raise ConfigError(f"no sweep named {sweep_name!r} (sweeps: {known})")
         last_step = (
             select(Metric.run_id, Metric.name, func.max(Metric.step).label("step"))
             .group_by(Metric.run_id, Metric.name)
@@ -114,17 +114,17 @@ def probe_target(url: str, sweep_name: str, run_id: int, step: int | None) -> di
         with Session(engine) as session:
             sweep = session.scalar(select(Sweep).where(Sweep.name == sweep_name))
             if sweep is None:
-                raise GridError(f"no sweep named {sweep_name!r}")
+                raise ConfigError(f"no sweep named {sweep_name!r}")
             run = session.get(Run, run_id)
             if run is None or run.sweep_id != sweep.id:
-                raise GridError(f"sweep {sweep_name!r} has no run {run_id} (see platform runs)")
+                raise ConfigError(f"sweep {sweep_name!r} has no run {run_id} (see platform runs)")
             kept = [c for c in run.checkpoints if c.state_sha256]
             if not kept:
-                raise GridError(f"run {run_id} has no checkpoint with a resumable state yet")
+                raise ConfigError(f"run {run_id} has no checkpoint with a resumable state yet")
             chosen = kept[-1] if step is None else next((c for c in kept if c.step == step), None)
             if chosen is None:
                 steps = ", ".join(str(c.step) for c in kept)
-                raise GridError(f"run {run_id} has no checkpoint at step {step} (steps: {steps})")
+                raise ConfigError(f"run {run_id} has no checkpoint at step {step} (steps: {steps})")
             return {
                 "env_id": sweep.env_id,
                 "config": dict(run.config),

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import re
 
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 
 _NUMBER = re.compile(r"[0-9]+(\.[0-9]*)?([eE][+-]?[0-9]+)?|\.[0-9]+([eE][+-]?[0-9]+)?")
 
@@ -18,16 +18,16 @@ def parse_number_list(text: str, what: str, integer: bool = False) -> list[float
     for item in items:
         item = item.strip()
         if not item:
-            raise GridError(f"{what}: empty entry in {text!r}")
+            raise ConfigError(f"{what}: empty entry in {text!r}")
         if not item.isascii() or not _NUMBER.fullmatch(item):
-            raise GridError(f"{what}: {item!r} is not a non-negative number (ASCII digits)")
+            raise ConfigError(f"{what}: {item!r} is not a non-negative number (ASCII digits)")
         value = float(item)
         if not math.isfinite(value):
-            raise GridError(f"{what}: {item!r} is not finite")
+            raise ConfigError(f"{what}: {item!r} is not finite")
         if integer and value != int(value):
-            raise GridError(f"{what}: {item!r} is not an integer")
+            raise ConfigError(f"{what}: {item!r} is not an integer")
         if value in values:
-            raise GridError(f"{what}: {item!r} appears twice")
+            raise ConfigError(f"{what}: {item!r} appears twice")
         values.append(value)
     return values
 
@@ -40,7 +40,7 @@ def check_name(name: str, what: str = "--name") -> str:
     '.', '_' and '-', at most 100 characters, not starting with a punctuation mark."""
     if not NAME.fullmatch(name):
         shown = name if len(name) <= 40 else name[:40] + "…"
-        raise GridError(
+        raise ConfigError(
             f"{what}: {shown!r} is not a valid name (letters, digits, '.', '_', '-'; "
             "at most 100 characters; starting with a letter or digit)"
         )

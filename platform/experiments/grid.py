@@ -29,7 +29,7 @@ from stackarena.agents.config import (
     config_fields,
     default_config,
 )
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 
 # Fields the grid itself sets (or `--init` does); `--set` may change every other field.
 MANAGED = {
@@ -55,7 +55,7 @@ def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise GridError(f"{what}: expected KEY=VALUE, got {pair!r}")
+            raise ConfigError(f"{what}: expected KEY=VALUE, got {pair!r}")
         out[key.strip()] = value.strip()
     return out
 
@@ -78,18 +78,20 @@ def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, 
     out: dict[str, Any] = {}
     for key, raw in parse_assignments(pairs, "--set").items():
         if key in ("init", "init_sha256"):
-            raise GridError(
+            raise ConfigError(
                 "--set init: a starting pair is chosen with --init NAME (a pre-training)"
             )
         if key in known and key not in MANAGED and key not in settable:
-            raise GridError(
+            raise ConfigError(
                 f"--set: {key!r} does not apply to {', '.join(algos)}; settable: "
                 f"{', '.join(sorted(settable))}"
             )
         if key not in settable:
-            raise GridError(f"--set: unknown key {key!r}; settable: {', '.join(sorted(settable))}")
+            raise ConfigError(
+                f"--set: unknown key {key!r}; settable: {', '.join(sorted(settable))}"
+            )
         if not raw:
-            raise GridError(f"--set {key}: empty value")
+            raise ConfigError(f"--set {key}: empty value", key)
         out[key] = _coerce(key, raw, types[key])
     _check_values(out, algos)
     return out
@@ -109,7 +111,7 @@ def _check_values(values: dict[str, Any], algos: tuple[str, ...]) -> None:
             try:
                 cls(**fields)
             except ValueError as error:
-                raise GridError(f"--set {key}={value}: {error}") from None
+                raise ConfigError(f"--set {key}={value}: {error}", key) from None
 
 
 def _coerce(key: str, raw: str, kind: Any) -> Any:
@@ -133,10 +135,10 @@ def _coerce(key: str, raw: str, kind: Any) -> Any:
                 raise ValueError
             return truth[raw.lower()]
     except ValueError:
-        raise GridError(
-            f"--set {key}: {raw!r} is not a valid {getattr(kind, '__name__', kind)}"
+        raise ConfigError(
+            f"--set {key}: {raw!r} is not a valid {getattr(kind, '__name__', kind)}", key
         ) from None
-    raise GridError(f"--set {key}: cannot be set from the command line")
+    raise ConfigError(f"--set {key}: cannot be set from the command line", key)
 
 
 def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple[Any, ...]]:
@@ -147,27 +149,27 @@ def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple
     keys = [pair.partition("=")[0].strip() for pair in pairs]
     twice = sorted({k for k in keys if keys.count(k) > 1})
     if twice:
-        raise GridError(f"--axis {twice[0]} given twice: give its values in one --axis "
+        raise ConfigError(f"--axis {twice[0]} given twice: give its values in one --axis "
                         f"{twice[0]}=A,B")  # fmt: skip
     out: dict[str, tuple[Any, ...]] = {}
     for key, raw in parse_assignments(pairs, "--axis").items():
         if key.startswith(ENV_AXIS):
             if not key.removeprefix(ENV_AXIS):
-                raise GridError(f"--axis {key}: name the game option, e.g. env.force_ratio")
+                raise ConfigError(f"--axis {key}: name the game option, e.g. env.force_ratio", key)
             items = raw.split(",")
             values = tuple(parse_env_options([f"x={v.strip()}"])["x"] for v in items)
         else:
             if key in MANAGED:
-                raise GridError(f"--axis {key}: the grid sets {key} itself (--algo, --leader, "
+                raise ConfigError(f"--axis {key}: the grid sets {key} itself (--algo, --leader, "
                                 "--lambda, --seeds, --steps)")  # fmt: skip
             items = raw.split("/") if types.get(key) == tuple[int, ...] else raw.split(",")
             try:
                 values = tuple(parse_overrides([f"{key}={v.strip()}"], algos)[key] for v in items)
-            except GridError as error:  # said as the axis's, not as a --set's
-                raise GridError(f"--axis {key}: {str(error).split(': ', 1)[-1]}") from None
+            except ConfigError as error:  # said as the axis's, not as a --set's
+                raise ConfigError(f"--axis {key}: {str(error).split(': ', 1)[-1]}", key) from None
         # one value is an axis too: a sweep grows along it later (more values add runs)
         if len(set(values)) != len(values):
-            raise GridError(f"--axis {key}: give each value once, got {raw!r}")
+            raise ConfigError(f"--axis {key}: give each value once, got {raw!r}", key)
         out[key] = values
     return out
 
@@ -187,7 +189,7 @@ def check_game_options(
         try:
             make(env_id, **given).close()
         except (TypeError, ValueError) as error:
-            raise GridError(f"{what}: {error}") from None
+            raise ConfigError(f"{what}: {error}") from None
 
 
 def parse_env_options(pairs: list[str]) -> dict[str, Any]:
@@ -333,7 +335,7 @@ def _typed(overrides: dict[str, Any]) -> dict[str, Any]:
 def merge_grids(stored: dict[str, Any], grid: Grid) -> Grid:
     """The stored grid grown by `grid`: more seeds, algorithms, leaders, λs or axis values
     are added (the stored grid's seed scheme kept). A change to what the existing runs
-    share is refused with the difference: GridError."""
+    share is refused with the difference: ConfigError."""
     old = Grid.from_json(stored)
     new = dataclasses.replace(grid, seed_scheme=old.seed_scheme)
     differences = []
@@ -357,7 +359,7 @@ def merge_grids(stored: dict[str, Any], grid: Grid) -> Grid:
                     f"{after.get(key, '(default)')!r}"
                 )
     if differences:
-        raise GridError("; ".join(differences))
+        raise ConfigError("; ".join(differences))
     return dataclasses.replace(
         old,
         algos=_union(old.algos, new.algos),
@@ -427,6 +429,6 @@ def runs(grid: Grid, sweep_name: str, device: str = "cpu") -> list[RunSpec]:
             try:
                 config = default_config(grid.env_id, setting.algo, **values)
             except (TypeError, ValueError) as error:
-                raise GridError(str(error)) from None
+                raise ConfigError(str(error), getattr(error, "field", None)) from None
             out.append(RunSpec(setting, index, config, grid.env_id))
     return out

@@ -24,7 +24,7 @@ from stackarena.platform.core.driver import holding
 from stackarena.platform.core.progress import Progress
 from stackarena.platform.core.store import Checkpoint, Run, Sweep, open_store
 from stackarena.platform.experiments.grid import (
-    GridError,
+    ConfigError,
     RunSpec,
     Setting,
     derive_seed,
@@ -96,7 +96,7 @@ def stage_specs(request: PretrainRequest) -> list[RunSpec]:
         try:
             config = default_config(request.env_id, "maddpg", **values)
         except (TypeError, ValueError) as error:
-            raise GridError(str(error)) from None
+            raise ConfigError(str(error), getattr(error, "field", None)) from None
         setting = Setting(f"pretrain-{stage // 2 + 1}-{agents[player]}")
         spec = RunSpec(setting, stage, config, request.env_id)
         specs.append(spec)
@@ -173,7 +173,7 @@ def _last_checkpoint(session: Session, run_id: int) -> tuple[str, str]:
         .limit(1)
     )
     if row is None:
-        raise GridError("a finished pre-training stage has no checkpoint")
+        raise ConfigError("a finished pre-training stage has no checkpoint")
     return row.path, row.sha256
 
 
@@ -184,12 +184,14 @@ def pretrained_pair(db_url: str, name: str, env_id: str) -> tuple[str, str]:
         with Session(engine) as session:
             sweep = session.scalar(select(Sweep).where(Sweep.name == name))
             if sweep is None or not sweep.grid.get("pretrain"):
-                raise GridError(f"--init: no pre-training named {name!r} (platform pretrain ENV)")
+                raise ConfigError(f"--init: no pre-training named {name!r} (platform pretrain ENV)")
             if sweep.env_id != env_id:
-                raise GridError(f"--init: pre-training {name!r} is on {sweep.env_id}, not {env_id}")
+                raise ConfigError(
+                    f"--init: pre-training {name!r} is on {sweep.env_id}, not {env_id}"
+                )
             runs = sorted(sweep.runs, key=lambda r: r.seed_index)
             if not runs or any(r.status != "done" for r in runs):
-                raise GridError(f"--init: pre-training {name!r} has not finished; rerun it")
+                raise ConfigError(f"--init: pre-training {name!r} has not finished; rerun it")
             return _last_checkpoint(session, runs[-1].id)
     finally:
         engine.dispose()

@@ -33,7 +33,7 @@ from stackarena.platform.core.store import (
     confined,
     utcnow,
 )
-from stackarena.platform.experiments.grid import Grid, GridError, RunSpec, merge_grids, runs
+from stackarena.platform.experiments.grid import ConfigError, Grid, RunSpec, merge_grids, runs
 from stackarena.platform.experiments.worker import execute_pack
 
 
@@ -92,10 +92,10 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
     elif isinstance(request.grid, Grid):  # a grid grows; what its runs share stays
         try:
             sweep.grid = merge_grids(sweep.grid, request.grid).to_json()
-        except GridError as error:
-            raise GridError(grid_conflict(request.name, sweep.grid, str(error))) from None
+        except ConfigError as error:
+            raise ConfigError(grid_conflict(request.name, sweep.grid, str(error))) from None
     elif sweep.grid != grid_json:
-        raise GridError(grid_conflict(request.name, sweep.grid))
+        raise ConfigError(grid_conflict(request.name, sweep.grid))
     known = {run.key for run in sweep.runs}
     for spec in specs:
         if spec.key not in known:

@@ -55,12 +55,12 @@ from typing import Any
 
 import tomllib
 
-from stackarena.platform.core.errors import GridError
+from stackarena.platform.core.errors import ConfigError
 
 SCALES = ("paper", "quick", "machine")
 
 
-class StudyError(GridError):
+class StudyError(ConfigError):
     """A study file that does not validate: the message names the file, line and key."""
 
 
@@ -381,7 +381,7 @@ def _name(where: _Where, value: str, table: str, index: int | None) -> str:
 
     try:
         return check_name(value)
-    except GridError as error:
+    except ConfigError as error:
         raise where.error(str(error), table, index, "name") from None
 
 
@@ -446,14 +446,14 @@ def _check_values(
     for key, value in values.items():
         try:
             parse_overrides([f"{key}={_cli_value(value)}"], algos)
-        except GridError as error:
+        except ConfigError as error:
             raise where.error(str(error), *origin.of(key), key, "set") from None
     for key, choices in axes.items():
         if key.startswith("env."):
             continue
         try:
             parse_axes([f"{key}={_cli_axis(choices)}"], algos)
-        except GridError as error:
+        except ConfigError as error:
             raise where.error(str(error), *origin.of(key), key, "set") from None
 
 
@@ -480,18 +480,18 @@ def _check_sweep(
     _check_values(where, origin, step.values, step.axes, step.algos)
     try:  # all together too: a value may be refused beside another (an axis and a value)
         parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()], step.algos)
-    except GridError as error:
+    except ConfigError as error:
         raise where.error(str(error), "sweep", index, "set") from None
     for key, values in step.axes.items():
         if not key.startswith("env."):
             continue
         try:
             parse_axes([f"{key}={_cli_axis(values)}"], step.algos)
-        except GridError as error:
+        except ConfigError as error:
             raise where.error(str(error), "sweep", index, key.removeprefix("env.")) from None
     try:
         check_game_options(spec(step.game).id, step.env, step.axes)
-    except GridError as error:
+    except ConfigError as error:
         raise where.error(str(error), "sweep", index, "env") from None
 
 
