@@ -87,3 +87,31 @@ def test_the_migrations_build_the_schema_the_models_describe(tmp_path: Path) -> 
         diff = compare_metadata(MigrationContext.configure(c), Base.metadata)
     engine.dispose()
     assert diff == []
+
+
+def test_the_committed_stores_of_earlier_releases_key_their_runs_as_today(tmp_path: Path) -> None:
+    """Each committed study store (made by earlier releases, upgraded on open): every
+    sweep's grid, as stored, gives today's run keys for exactly its stored runs, so a
+    rerun of the study resumes it (nothing to train) instead of training it again."""
+    from sqlalchemy.orm import Session
+
+    from stackarena.platform.core.store import Sweep
+    from stackarena.platform.experiments.grid import Grid, runs
+
+    results = Path(__file__).resolve().parents[1] / "docs" / "results"
+    checked = 0
+    for committed in sorted(results.glob("*/arena.db")):
+        root = tmp_path / committed.parent.name
+        root.mkdir()
+        shutil.copy(committed, root / "arena.db")
+        engine = open_store(default_url(root))
+        with Session(engine) as session:
+            for sweep in session.query(Sweep):
+                if sweep.grid.get("pretrain") or sweep.grid.get("exploit_of"):
+                    continue  # a pre-training's or best responses' runs are no grid's
+                planned = {spec.key for spec in runs(Grid.from_json(sweep.grid), sweep.name)}
+                stored = {run.key for run in sweep.runs}
+                assert stored <= planned, (committed.parent.name, sweep.name)
+                checked += 1
+        engine.dispose()
+    assert checked == 7  # cartpoles (3 sweeps), hopper, solvers (3 critic remedies)
