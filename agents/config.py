@@ -1,4 +1,5 @@
-"""Typed configs of the learners, with the paper's defaults per game (SPEC §1)."""
+"""Typed configs of the learners, the registry of algorithms, and the paper's values of
+their hyperparameters on each game (its §5 and appendix)."""
 
 from __future__ import annotations
 
@@ -241,7 +242,6 @@ class AlgorithmSpec:
     axes: tuple[str, ...]  # the grid axes its settings span: "leader", "lam"
     baseline: str  # the plain algorithm its settings are compared with first
     starts_from_pair: bool  # whether a pre-trained pair (`--init`) can start it
-    deterministic_actor: bool  # act(obs) is a deterministic actor (else a sampled policy)
     # "module:Class"es, imported when first used: the learner, built by `for_game(configs,
     # spec)`, and the collector that feeds it, built as (configs, envs, learner, spec,
     # episodes, rngs); the training loop (`agents/train.py`) is the same for every algorithm
@@ -255,7 +255,7 @@ class AlgorithmSpec:
     on_games: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
 
-# The paper's MADDPG and ST-MADDPG hyperparameters per game (SPEC §1): λ is the value a
+# The paper's MADDPG and ST-MADDPG hyperparameters per game (its appendix): λ is the value a
 # config takes alone (a sweep's default λ grid is the game's `lambdas`); fencing's are
 # its co-evolution's.
 MADDPG_ON_GAMES: dict[str, dict[str, Any]] = {
@@ -274,22 +274,22 @@ ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
     for spec in [
         AlgorithmSpec(
             name="maddpg", config=MADDPGConfig, stackelberg=False, axes=(), baseline="maddpg",
-            starts_from_pair=True, deterministic_actor=True, ignores=STACKELBERG_SOLVE,
+            starts_from_pair=True, ignores=STACKELBERG_SOLVE,
             on_games=MADDPG_ON_GAMES,
         ),
         AlgorithmSpec(
             name="st-maddpg", config=MADDPGConfig, stackelberg=True, axes=("leader", "lam"),
-            baseline="maddpg", starts_from_pair=True, deterministic_actor=True,
+            baseline="maddpg", starts_from_pair=True,
             on_games=MADDPG_ON_GAMES,
         ),
         AlgorithmSpec(
             name="ppo", config=PPOConfig, stackelberg=False, axes=(), baseline="ppo",
-            starts_from_pair=False, deterministic_actor=False, **PPO_PARTS,
+            starts_from_pair=False, **PPO_PARTS,
         ),
         # no λ: the follower's k× policy steps approximate the leader's best response
         AlgorithmSpec(
             name="st-ppo", config=PPOConfig, stackelberg=True, axes=("leader",), baseline="ppo",
-            starts_from_pair=False, deterministic_actor=False, **PPO_PARTS,
+            starts_from_pair=False, **PPO_PARTS,
         ),
     ]
 }  # fmt: skip

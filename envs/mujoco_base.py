@@ -1,9 +1,11 @@
 """Shared plumbing of the StackArena MuJoCo games: one model, seeding, agent bookkeeping.
 
-Each game subclasses `MujocoParallelEnv` and fills in four hooks, as Gymnasium's MuJoCo
-envs do: `reset_model()`, `_apply_actions(actions)`, `_get_obs()` and
-`_after_step() -> (rewards, terminated, truncated, infos)`. Everything else (the
-PettingZoo contract, seeding, action validation) lives here once.
+Each game subclasses `MujocoParallelEnv` and fills in its hooks, as Gymnasium's MuJoCo
+envs do: `reset_model()`, `_apply_actions(actions)`, `_get_obs()`,
+`_after_step() -> (rewards, terminated, infos)` and `state()` (the centralized critic's
+input); a game with bookkeeping beyond the physics also saves it for snapshots
+(`_game_state`, `_set_game_state`). Everything else (the PettingZoo contract, seeding,
+action validation, the time limit, the outcome from the score's sign) lives here once.
 """
 
 from __future__ import annotations

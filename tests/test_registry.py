@@ -32,7 +32,7 @@ class SlowLeaderConfig(MADDPGConfig):
 
 SLOW = AlgorithmSpec(
     name="st-slow", config=SlowLeaderConfig, stackelberg=True, axes=("leader", "lam"),
-    baseline="maddpg", starts_from_pair=True, deterministic_actor=True,
+    baseline="maddpg", starts_from_pair=True,
 )  # fmt: skip
 
 

@@ -119,7 +119,7 @@ class Tournament(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     sweep_id: Mapped[int] = mapped_column(ForeignKey("sweeps.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(200), unique=True)
-    kind: Mapped[str] = mapped_column(String(30))  # round-robin, heuristic, cross-setting
+    kind: Mapped[str] = mapped_column(String(30))  # a registered kind (tournaments.kinds.KINDS)
     config: Mapped[dict[str, Any]]
     env_id: Mapped[str] = mapped_column(String(100))
     games_expected: Mapped[int]

@@ -228,7 +228,6 @@ ENV_AXIS = "env."  # an axis over a game option: "env.force_ratio"
 # a run's seed from its setting and seed index (or, before, its sweep's name too), or, for
 # paired seeds, from its seed index alone: seed index i has one seed in every setting, so
 # the settings of an ablation start from the same networks and warm-up data
-SEED_SCHEMES = ("setting", "sweep", "paired")
 
 
 def _axis_label(axis: str) -> str:
@@ -398,7 +397,8 @@ def exploit_name(sweep: str, role: int) -> str:
 
 
 def derive_seed(*parts: object) -> int:
-    """A 31-bit seed from the sweep name, setting and seed index (stable across runs)."""
+    """A 31-bit seed from its parts (a setting and a seed index, a stage, …): the same on
+    every machine and in every process."""
     digest = hashlib.sha256("/".join(map(str, parts)).encode()).digest()
     return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 

@@ -2,7 +2,7 @@
 
 Stages alternate the players: each trains its actor with MADDPG against the other,
 frozen, starting from the previous stage's pair (`rounds` best responses per player;
-SPEC §4: 10⁴ random steps per stage, lr 8e-4, batch 100). Stages are stored as the
+the paper: 10⁴ random steps per stage, lr 8e-4, batch 100). Stages are stored as the
 runs of a sweep named after the pre-training, run one after another in-process, and
 resume like any run. `platform sweep ENV --init NAME` starts every run from the pair
 of the last stage.
