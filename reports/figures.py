@@ -165,15 +165,11 @@ def ratings_plot(table: pd.DataFrame, title: str) -> Figure:
     for x, (pool, setting) in enumerate(groups):
         part = rows[(rows["pool"] == pool) & (rows["setting"] == setting)]
         offsets = np.linspace(-0.25, 0.25, len(part)) if len(part) > 1 else np.zeros(1)
-        ax.errorbar(
-            x + offsets,
-            part["rating"],
-            yerr=[part["rating"] - part["ci95_low"], part["ci95_high"] - part["rating"]],
-            fmt="o",
-            ms=4,
-            capsize=2,
-            lw=0.8,
-        )
+        # the bootstrap's percentile interval, drawn as it is: with few games it need not
+        # hold the fitted rating (an agent that won its one game), so no error bar
+        dots = ax.plot(x + offsets, part["rating"], "o", ms=4)[0]
+        ax.vlines(x + offsets, part["ci95_low"], part["ci95_high"], lw=0.8,
+                  color=dots.get_color())  # fmt: skip
     labels = [f"{s}\n({p})" if p else s for p, s in groups]
     ax.set_xticks(range(len(groups)), labels, rotation=20, ha="right", fontsize=8)
     ax.axhline(1500, color="grey", lw=0.6)

@@ -1,5 +1,6 @@
 """A new algorithm is its config class and one registry entry: the grid, `--set`,
-`platform config`, the sweep and the stored runs take it with nothing else changed."""
+`platform config`, the sweep, the stored runs, tournaments, reports and study files take
+it with nothing else changed."""
 
 from __future__ import annotations
 
@@ -78,6 +79,31 @@ def test_a_registered_algorithm_sweeps_from_the_cli(registered, tmp_path, capsys
     ]  # fmt: skip
     stored = json.loads(rows[1][2])
     assert stored["algo"] == "st-slow" and stored["leader_every"] == 3
+    # its agents play a tournament, enter a report, and a study file trains it
+    played = cli("tournament", "round-robin", "slow", "--games", "1", "--no-ray",
+                 "--root", str(root))  # fmt: skip
+    assert "2 games played" in played
+    cli("report", "slow", "--format", "html", "--root", str(root), "--out", str(tmp_path))
+    report = (tmp_path / "report-slow.html").read_text()
+    assert "st-slow-leader0-lam1" in report and "Tournament 1: round-robin" in report
+    study = tmp_path / "slow.toml"
+    study.write_text(
+        '[study]\nname = "slow-study"\ntitle = "A registered algorithm in a study"\n\n'
+        '[[sweep]]\nname = "slow-study"\ngame = "cartpoles"\nalgos = ["st-slow"]\n'
+        "leaders = [1]\nseeds = 1\nsteps = 200\nset = { leader_every = 5, hidden = [8, 8], "
+        "warmup_steps = 100, update_after = 50, batch_size = 16 }\n\n"
+        '[[tournament]]\nkind = "round-robin"\nsweep = "slow-study"\ngames = 1\n\n'
+        '[report]\nformat = "html"\n'
+    )
+    cli("study", "run", str(study), "--no-ray", "--root", str(root))
+    with sqlite3.connect(root / "arena.db") as c:
+        (config,) = c.execute(
+            "select r.config from runs r join sweeps s on s.id = r.sweep_id "
+            "where s.name = 'slow-study'"
+        ).fetchone()
+        games = c.execute("select count(*) from games").fetchone()[0]
+    assert json.loads(config)["leader_every"] == 5 and json.loads(config)["leader"] == 1
+    assert games == 3  # the first round-robin's 2, the study's 1
 
 
 def test_a_bad_value_is_a_config_error_that_names_its_field() -> None:

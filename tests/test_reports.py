@@ -361,3 +361,20 @@ def test_the_headline_compares_each_setting_with_the_baseline_at_each_level(tmp_
     for force in ("0", "0.1", "10"):
         assert sum(f"maddpg @ {force} N" in v for v in verdicts) == 1, verdicts
     assert len(verdicts) == 4  # and the round-robin against the trained adversaries
+
+
+def test_a_rating_outside_its_bootstrap_interval_is_still_drawn() -> None:
+    """With few games a percentile interval need not hold the fitted rating (an agent
+    that won its only game): the ratings figure draws it as it is (it used to raise)."""
+    import pandas as pd
+
+    from stackarena.reports.figures import ratings_plot
+
+    table = pd.DataFrame(
+        {"pool": ["", ""], "setting": ["a", "a"], "rating": [1700.0, 1300.0],
+         "ci95_low": [1500.0, 1200.0], "ci95_high": [1650.0, 1400.0]}
+    )  # fmt: skip
+    figure = ratings_plot(table, "two agents")
+    (ax,) = figure.axes
+    lows = sorted(y for line in ax.collections for (_, y), _ in line.get_segments())
+    assert lows == [1200.0, 1500.0]
