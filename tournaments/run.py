@@ -221,9 +221,8 @@ def _drive_tournament(
             select(func.count(Run.id)).where(Run.sweep_id == sweep.id, Run.status != "done")
         )
         env = (sweep.env_id, dict(sweep.grid.get("env_options", {})))
-        writer = GameWriter(engine, request, sweep.id, sweep.env_id, name, len(matches))
-    writer.tournament_id = tournament_id
-    writer.progress = progress
+        writer = GameWriter(engine, request, sweep.id, sweep.env_id, name, len(matches),
+                            tournament_id=tournament_id, progress=progress)  # fmt: skip
     jobs = _jobs(request, name, env, matches, files, stored, writer.problems)
     skipped = sum(m.key in stored for m in matches)
     if progress is not None:
