@@ -269,3 +269,37 @@ def test_a_dry_run_estimates_the_training_time_from_a_measured_probe(capsys) -> 
     code, out, _ = cli(capsys, "study", "run", str(STUDIES / "cartpoles.toml"), "--scale",
                          "quick", "--dry-run", "--workers", "2")  # fmt: skip
     assert code == 0 and "training about" in out and "measured env steps/s" in out
+
+
+@pytest.mark.parametrize("name", ["cartpoles", "hopper", "stackelberg-solvers"])
+def test_a_studys_sweeps_are_the_grids_their_shown_command_lines_make(name, tmp_path, capsys):
+    """A study builds its grids from the file's typed values, not from command lines;
+    the lines `study check` shows must still make the same runs (the same keys)."""
+    from stackarena.platform.experiments.grid import runs
+    from stackarena.platform.studies.study import command_line, grid_of
+
+    study = load_study(STUDIES / f"{name}.toml", "quick")
+    for step in study.sweeps:
+        code, out, err = cli(capsys, *command_line(step), "--dry-run", "--root", str(tmp_path))
+        assert code == 0, err
+        shown = [line.rsplit("key=", 1)[1] for line in out.splitlines()[1:]]
+        assert shown == [r.key[:12] for r in runs(grid_of(step), step.name)]
+
+
+def test_typed_values_are_checked_as_typed_not_as_text() -> None:
+    """A study's (TOML's) values: an integer where a number is asked for is a number, a
+    list of integers a layer size; text, booleans and NaN are refused where a number is."""
+    from stackarena.platform.core.errors import ConfigError
+    from stackarena.platform.experiments.grid import check_axes, check_overrides
+
+    checked = check_overrides({"lr": 1, "hidden": [8, 8], "target_clip": True}, ("maddpg",))
+    assert checked == {"lr": 1.0, "hidden": (8, 8), "target_clip": True}
+    assert isinstance(checked["lr"], float)
+    for bad in [{"lr": "0.001"}, {"lr": True}, {"lr": float("nan")}, {"hidden": [8, "8"]},
+                {"target_clip": 1}, {"batch_size": 2.5}]:  # fmt: skip
+        with pytest.raises(ConfigError) as error:
+            check_overrides(bad, ("maddpg",))
+        assert error.value.field == next(iter(bad))
+    assert check_axes({"cg_iters": (5, 20)}, ("st-maddpg",)) == {"cg_iters": (5, 20)}
+    with pytest.raises(ConfigError, match="give each value once"):
+        check_axes({"cg_iters": (5, 5)}, ("st-maddpg",))

@@ -24,6 +24,7 @@ from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
 from stackarena.platform.core.driver import Workers, holding, run_tasks
 from stackarena.platform.core.errors import ArtifactError, ConfigError
+from stackarena.platform.core.launch import check_cluster_first, check_device, existing_store
 from stackarena.platform.core.ray_session import Placement
 from stackarena.platform.core.store import (
     Game,
@@ -91,6 +92,50 @@ def parse_trajectories(text: str) -> str:
     if text in ("all", "none") or (text.isascii() and text.isdigit()):
         return text
     raise ConfigError(f"--trajectories: use all, none or a number of games, got {text!r}")
+
+
+def tournament_request(
+    sweep: str,
+    kind_name: str,
+    root: Path,
+    db: str | None = None,
+    *,
+    params: Params | None = None,
+    trajectories: str | None = None,
+    workers: int = 2,
+    address: str | None = None,
+    device: str = "cpu",
+    no_ray: bool = False,
+    placement: Placement | None = None,
+    command: str = "",
+) -> TournamentRequest:
+    """The request `run_tournament` plays, every part checked before anything is written
+    (ConfigError, StoreError, RayStartError). `trajectories` None: the kind's default."""
+    if workers < 1:
+        raise ConfigError(f"--workers must be ≥ 1, got {workers}")
+    kept = parse_trajectories(trajectories or kind(kind_name).trajectories)
+    check_device(device, None if no_ray else address)
+    url = existing_store(root, db)
+    check_cluster_first(address, device, no_ray)
+    return TournamentRequest(sweep, kind_name, root, url, params, kept, workers, address,
+                             device, command, placement or Placement())  # fmt: skip
+
+
+def summary(outcome: TournamentOutcome, sweep: str) -> list[tuple[str, bool]]:
+    """What a tournament did, line by line, each with whether it is a note or an error
+    (standard error) rather than the result (standard output)."""
+    lines = [(
+        f"note: {outcome.unfinished_runs} runs of sweep {sweep!r} are not done; this "
+        "tournament covers the finished ones (rerun it once they are for one that covers all)",
+        True,
+    )] if outcome.unfinished_runs else []  # fmt: skip
+    lines.append((
+        f"tournament {outcome.tournament_id} ({outcome.name}): {outcome.played} games "
+        f"played, {outcome.skipped} already stored, {outcome.expected} in all, "
+        f"{outcome.seconds:.1f}s",
+        False,
+    ))  # fmt: skip
+    return lines + [(f"error: {problem}", True) for problem in outcome.problems]
 
 
 def _record_flags(matches: list[sched.Match], trajectories: str) -> list[bool]:

@@ -65,7 +65,7 @@ def _register() -> None:
 
     demo.register(app)
     config.register(app)
-    study.register(app, run_step=main)  # a study's steps run as this command's lines
+    study.register(app)
     exploit.register(app)
     report.register(app)
     probe.register(app)

@@ -50,7 +50,7 @@ def probe(
     from stackarena.agents.protocols import GameSpec
     from stackarena.envs import make
     from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.cli.sweep import _existing_store
+    from stackarena.platform.core.launch import existing_store
     from stackarena.platform.core.queries import probe_target
     from stackarena.platform.core.values import check_name
     from stackarena.reports.figures import probe_figure
@@ -61,7 +61,7 @@ def probe(
             raise ConfigError(f"--batches must be ≥ 1, got {batches}")
         if leader not in (None, 0, 1):
             raise ConfigError(f"--leader: 0 or 1, got {leader}")
-        target = probe_target(_existing_store(root, db), sweep, run, step)
+        target = probe_target(existing_store(root, db), sweep, run, step)
         config = config_from_dict(target["config"])
         if not hasattr(config, "cg_iters"):
             raise ConfigError(f"run {run} is {config.algo}: the probe takes MADDPG-family runs")

@@ -55,7 +55,7 @@ def report(
     Example: platform report demo --format html
     """
     from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.cli.sweep import _existing_store
+    from stackarena.platform.core.launch import existing_store
     from stackarena.platform.core.values import check_name
     from stackarena.reports.build import make_report, make_study_report
 
@@ -75,7 +75,7 @@ def report(
                     "--separate reports every tournament of each sweep: no --tournament"
                 )
             paths = make_study_report(
-                _existing_store(root, db),
+                existing_store(root, db),
                 sweeps,
                 out or confined(root, "reports"),
                 formats,
@@ -85,7 +85,7 @@ def report(
             )
         else:
             paths = make_report(
-                _existing_store(root, db),
+                existing_store(root, db),
                 sweeps,
                 out or confined(root, "reports"),
                 formats,

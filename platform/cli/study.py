@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shlex
-from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -25,14 +24,8 @@ Scale = Annotated[
 ]
 
 
-# How a step runs: `platform`'s own entry point, given by the app that registers this
-# group (a command line in, SystemExit out), so that this module does not import it.
-_run_step: list[Callable[[list[str]], None]] = []
-
-
-def register(app: typer.Typer, run_step: Callable[[list[str]], None]) -> None:
+def register(app: typer.Typer) -> None:
     app.add_typer(study_app, name="study")
-    _run_step[:] = [run_step]
 
 
 def _load(file: Path, scale: str):
@@ -68,36 +61,33 @@ def run(
     db: DbOption = None,
 ) -> None:
     """Run every step of a study in order — pre-trainings, sweeps, tournaments, the
-    report — each as its `platform` command. Rerun it to resume: finished work is skipped,
-    interrupted work continues, and a grown study trains only what is new.
+    report — each as its `platform` command would. Rerun it to resume: finished work is
+    skipped, interrupted work continues, and a grown study trains only what is new.
 
     Example: platform study run studies/cartpoles.toml --scale quick --no-ray
     """
+    from stackarena.platform.studies.execute import Running, StepFailed, run_study
     from stackarena.platform.studies.study import commands
 
     study = _load(file, scale)
-    lines = commands(study, workers, no_ray)
-    where = ["--root", str(root), *(["--db", db] if db else [])]
-    for i, line in enumerate(lines, 1):
-        typer.echo(f"study {study.name} [{i}/{len(lines)}]: platform {shlex.join(line)}", err=True)
-        if dry_run:
-            continue
-        try:
-            _run_step[0]([*line, *where])
-            code = 0
-        except SystemExit as exit_:
-            code = exit_.code if isinstance(exit_.code, int) else 1
-        if code:
-            typer.echo(
-                f"error: study {study.name}: step {i} ({line[0]}) exited {code}; rerun the "
-                "study to resume once it is fixed",
-                err=True,
-            )
-            raise typer.Exit(code)
     if dry_run:
+        for i, line in enumerate(commands(study, workers, no_ray), 1):
+            typer.echo(f"study {study.name} [{i}/{len(study.steps())}]: platform "
+                       f"{shlex.join(line)}", err=True)  # fmt: skip
         _print_estimate(study, workers)
-    else:
-        typer.echo(f"study {study.name}: all {len(lines)} steps done")
+        return
+    try:
+        run_study(study, Running(root, db, workers, no_ray), _say)
+    except StepFailed as failed:
+        if failed.cause is not None:
+            typer.echo(f"error: {failed.cause}", err=True)
+        typer.echo(f"error: {failed}", err=True)
+        raise typer.Exit(failed.code) from None
+    typer.echo(f"study {study.name}: all {len(study.steps())} steps done")
+
+
+def _say(line: str, to_stderr: bool) -> None:
+    typer.echo(line, err=to_stderr)
 
 
 def _print_estimate(study: Any, workers: int | None) -> None:

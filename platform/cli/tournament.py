@@ -16,9 +16,9 @@ from stackarena.platform.cli.sweep import (
     GpusOption,
     RootOption,
     TaskResourceOption,
-    _existing_store,
 )
 from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.launch import existing_store
 from stackarena.platform.core.store import StoreError
 
 tournament_app = typer.Typer(
@@ -49,48 +49,25 @@ def register(app: typer.Typer) -> None:
 
 def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **options) -> None:
     from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.cli.sweep import check_cluster_first, check_device, placement_from
+    from stackarena.platform.core.launch import placement_from
     from stackarena.platform.core.progress import CountProgress
     from stackarena.platform.core.ray_session import RayStartError
-    from stackarena.tournaments.run import TournamentRequest, parse_trajectories, run_tournament
+    from stackarena.tournaments.run import run_tournament, summary, tournament_request
 
     try:
-        if options["workers"] < 1:
-            raise ConfigError(f"--workers must be ≥ 1, got {options['workers']}")
-        options["trajectories"] = parse_trajectories(options["trajectories"])
         device = options.pop("device", "cpu")
-        check_device(device, None if no_ray else options["address"])
         placement = placement_from(
             options.pop("gpus_per_task", None), options.pop("task_resource", None), device
         )
-        url = _existing_store(root, db)
-        check_cluster_first(options["address"], device, no_ray)
-        request = TournamentRequest(
-            sweep=sweep,
-            kind=kind,
-            root=root,
-            db_url=url,
-            command=shlex.join(["platform", *sys.argv[1:]]),
-            device=device,
-            placement=placement,
-            **options,
-        )
+        request = tournament_request(
+            sweep, kind, root, db, device=device, no_ray=no_ray, placement=placement,
+            command=shlex.join(["platform", *sys.argv[1:]]), **options,
+        )  # fmt: skip
         outcome = run_tournament(request, CountProgress(), use_ray=not no_ray)
     except (ConfigError, StoreError, RayStartError) as error:
         raise UsageError(str(error)) from None
-    if outcome.unfinished_runs:
-        typer.echo(
-            f"note: {outcome.unfinished_runs} runs of sweep {sweep!r} are not done; this "
-            "tournament covers the finished ones (rerun it once they are for one that covers all)",
-            err=True,
-        )
-    typer.echo(
-        f"tournament {outcome.tournament_id} ({outcome.name}): {outcome.played} games "
-        f"played, {outcome.skipped} already stored, {outcome.expected} in all, "
-        f"{outcome.seconds:.1f}s"
-    )
-    for problem in outcome.problems:
-        typer.echo(f"error: {problem}", err=True)
+    for line, to_stderr in summary(outcome, sweep):
+        typer.echo(line, err=to_stderr)
     if outcome.problems:
         raise typer.Exit(1)
 
@@ -177,7 +154,7 @@ def list_tournaments(
     from stackarena.tournaments.run import tournament_table
 
     try:
-        rows = tournament_table(_existing_store(root, db))
+        rows = tournament_table(existing_store(root, db))
     except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     if as_json:
@@ -215,7 +192,7 @@ def list_games(
     try:
         if limit < 0:
             raise ConfigError(f"--limit must be ≥ 0, got {limit}")
-        rows = game_table(_existing_store(root, db), tournament)
+        rows = game_table(existing_store(root, db), tournament)
     except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     shown = rows[:limit] if limit else rows
@@ -261,7 +238,7 @@ def replay(
     try:
         if fps is not None and not fps > 0:
             raise ConfigError(f"--fps must be > 0, got {fps}")
-        path = replay_game(_existing_store(root, db), root, game, out, fps)
+        path = replay_game(existing_store(root, db), root, game, out, fps)
     except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None
     typer.echo(f"wrote {path}")

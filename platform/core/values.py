@@ -1,5 +1,5 @@
 """Values of the command line and of study files, parsed and checked where every layer
-can reach them: lists of numbers and names that become file names."""
+can reach them: lists of numbers, KEY=VALUE pairs and names that become file names."""
 
 from __future__ import annotations
 
@@ -30,6 +30,16 @@ def parse_number_list(text: str, what: str, integer: bool = False) -> list[float
             raise ConfigError(f"{what}: {item!r} appears twice")
         values.append(value)
     return values
+
+
+def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"{what}: expected KEY=VALUE, got {pair!r}")
+        out[key.strip()] = value.strip()
+    return out
 
 
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")

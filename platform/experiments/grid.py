@@ -30,6 +30,7 @@ from stackarena.agents.config import (
     default_config,
 )
 from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.values import parse_assignments
 
 # Fields the grid itself sets (or `--init` does); `--set` may change every other field.
 MANAGED = {
@@ -50,16 +51,6 @@ def tuple_keys() -> set[str]:
     return {k for k, t in _field_types().items() if t == tuple[int, ...]}
 
 
-def parse_assignments(pairs: list[str], what: str) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            raise ConfigError(f"{what}: expected KEY=VALUE, got {pair!r}")
-        out[key.strip()] = value.strip()
-    return out
-
-
 def _field_types() -> dict[str, Any]:
     """Each config field's type, over every registered algorithm's config class."""
     configs = dict.fromkeys(s.config for s in ALGORITHM_SPECS.values())
@@ -67,34 +58,48 @@ def _field_types() -> dict[str, Any]:
     return {k: t for c in configs for k, t in typing.get_type_hints(c).items() if k in known}
 
 
-def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, Any]:
-    """`--set KEY=VALUE` pairs into typed config values.
+def _settable(algos: tuple[str, ...]) -> set[str]:
+    """The keys `--set` may give `algos`' configs (any registered config's, without)."""
+    fields_of = [{f.name for f in dataclasses.fields(config_class(a))} for a in algos]
+    return (set().union(*fields_of) if algos else config_fields()) - MANAGED
+
+
+def _check_settable(key: str, settable: set[str], algos: tuple[str, ...]) -> None:
+    if key in ("init", "init_sha256"):
+        raise ConfigError("--set init: a starting pair is chosen with --init NAME (a pre-training)")
+    if key in config_fields() and key not in MANAGED and key not in settable:
+        raise ConfigError(
+            f"--set: {key!r} does not apply to {', '.join(algos)}; settable: "
+            f"{', '.join(sorted(settable))}"
+        )
+    if key not in settable:
+        raise ConfigError(f"--set: unknown key {key!r}; settable: {', '.join(sorted(settable))}")
+
+
+def check_overrides(values: dict[str, Any], algos: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Config values (a study's `set`, the Python API's, `--set` once parsed) as their
+    fields' types, each checked as its config checks it.
 
     With `algos`, a key that none of their configs has is refused, not dropped."""
-    types = _field_types()
-    fields_of = {a: {f.name for f in dataclasses.fields(config_class(a))} for a in algos}
-    known = config_fields()
-    settable = set().union(*fields_of.values()) - MANAGED if algos else known - MANAGED
+    types, settable = _field_types(), _settable(algos)
     out: dict[str, Any] = {}
-    for key, raw in parse_assignments(pairs, "--set").items():
-        if key in ("init", "init_sha256"):
-            raise ConfigError(
-                "--set init: a starting pair is chosen with --init NAME (a pre-training)"
-            )
-        if key in known and key not in MANAGED and key not in settable:
-            raise ConfigError(
-                f"--set: {key!r} does not apply to {', '.join(algos)}; settable: "
-                f"{', '.join(sorted(settable))}"
-            )
-        if key not in settable:
-            raise ConfigError(
-                f"--set: unknown key {key!r}; settable: {', '.join(sorted(settable))}"
-            )
-        if not raw:
-            raise ConfigError(f"--set {key}: empty value", key)
-        out[key] = _coerce(key, raw, types[key])
+    for key, value in values.items():
+        _check_settable(key, settable, algos)
+        out[key] = _as_type(key, value, types[key])
     _check_values(out, algos)
     return out
+
+
+def parse_overrides(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, Any]:
+    """`--set KEY=VALUE` pairs into checked config values (`check_overrides`)."""
+    types, settable = _field_types(), _settable(algos)
+    values: dict[str, Any] = {}
+    for key, raw in parse_assignments(pairs, "--set").items():
+        _check_settable(key, settable, algos)
+        if not raw:
+            raise ConfigError(f"--set {key}: empty value", key)
+        values[key] = _coerce(key, raw, types[key])
+    return check_overrides(values, algos)
 
 
 def _check_values(values: dict[str, Any], algos: tuple[str, ...]) -> None:
@@ -111,18 +116,20 @@ def _check_values(values: dict[str, Any], algos: tuple[str, ...]) -> None:
             try:
                 cls(**fields)
             except ValueError as error:
-                raise ConfigError(f"--set {key}={value}: {error}", key) from None
+                raise ConfigError(f"--set {key}={_shown(value)}: {error}", key) from None
+
+
+def _shown(value: Any) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
 def _coerce(key: str, raw: str, kind: Any) -> Any:
+    """Command-line text as the field's type."""
     try:
         if kind is int:
             return int(raw)
         if kind is float:
-            value = float(raw)
-            if not math.isfinite(value):
-                raise ValueError
-            return value
+            return float(raw)
         if kind == tuple[int, ...]:
             return tuple(int(x) for x in raw.split(","))
         if kind == (float | None):
@@ -141,37 +148,86 @@ def _coerce(key: str, raw: str, kind: Any) -> Any:
     raise ConfigError(f"--set {key}: cannot be set from the command line", key)
 
 
+def _as_type(key: str, value: Any, kind: Any) -> Any:
+    """A typed value (TOML's, Python's) as the field's type: an integer where a number
+    is asked for becomes a float, a list of integers a tuple; anything else is refused."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is int and number and float(value).is_integer():
+        return int(value)
+    if kind in (float, float | None) and number and math.isfinite(value):
+        return float(value)
+    if kind == (float | None) and value is None:
+        return None
+    if kind == tuple[int, ...] and _integers(value):
+        return tuple(value)
+    if kind in (str, bool) and type(value) is kind:
+        return value
+    raise ConfigError(
+        f"--set {key}: {_shown(value)!r} is not a valid {getattr(kind, '__name__', kind)}", key
+    )
+
+
+def _integers(value: Any) -> bool:
+    """A non-empty list or tuple of integers (not booleans)."""
+    return (
+        isinstance(value, (list, tuple))
+        and bool(value)
+        and all(isinstance(x, int) and not isinstance(x, bool) for x in value)
+    )
+
+
+def check_axes(
+    axes: dict[str, tuple[Any, ...]], algos: tuple[str, ...] = ()
+) -> dict[str, tuple[Any, ...]]:
+    """Grid axes (a config key, or `env.OPTION`: a game option) and their typed values,
+    each value checked as `check_overrides` checks a `--set` value (a game option's values
+    are the game's to check: `check_game_options`). One value is an axis too: a sweep
+    grows along it later (more values add runs)."""
+    out: dict[str, tuple[Any, ...]] = {}
+    for key, values in axes.items():
+        if key.startswith(ENV_AXIS):
+            if not key.removeprefix(ENV_AXIS):
+                raise ConfigError(f"--axis {key}: name the game option, e.g. env.force_ratio", key)
+        elif key in MANAGED:
+            raise ConfigError(f"--axis {key}: the grid sets {key} itself (--algo, --leader, "
+                              "--lambda, --seeds, --steps)")  # fmt: skip
+        else:
+            try:
+                values = tuple(check_overrides({key: v}, algos)[key] for v in values)
+            except ConfigError as error:  # said as the axis's, not as a --set's
+                raise ConfigError(f"--axis {key}: {str(error).split(': ', 1)[-1]}", key) from None
+        if not values:
+            raise ConfigError(f"--axis {key}: give at least one value", key)
+        if len(set(values)) != len(values):
+            shown = ", ".join(map(_shown, values))
+            raise ConfigError(f"--axis {key}: give each value once, got {shown}", key)
+        out[key] = tuple(values)
+    return out
+
+
 def parse_axes(pairs: list[str], algos: tuple[str, ...] = ()) -> dict[str, tuple[Any, ...]]:
-    """`--axis KEY=V1,V2` pairs: a config key (or `env.OPTION`, a game option) and the
-    values the grid spans along it. Values of a tuple-valued key (hidden) are separated by
-    '/' (`hidden=64,64/256,256`), others by ','."""
+    """`--axis KEY=V1,V2` pairs into checked axes (`check_axes`). Values of a
+    tuple-valued key (hidden) are separated by '/' (`hidden=64,64/256,256`), others by ','."""
     types = _field_types()
     keys = [pair.partition("=")[0].strip() for pair in pairs]
     twice = sorted({k for k in keys if keys.count(k) > 1})
     if twice:
         raise ConfigError(f"--axis {twice[0]} given twice: give its values in one --axis "
                         f"{twice[0]}=A,B")  # fmt: skip
-    out: dict[str, tuple[Any, ...]] = {}
+    axes: dict[str, tuple[Any, ...]] = {}
     for key, raw in parse_assignments(pairs, "--axis").items():
         if key.startswith(ENV_AXIS):
-            if not key.removeprefix(ENV_AXIS):
-                raise ConfigError(f"--axis {key}: name the game option, e.g. env.force_ratio", key)
             items = raw.split(",")
-            values = tuple(parse_env_options([f"x={v.strip()}"])["x"] for v in items)
+            axes[key] = tuple(parse_env_options([f"x={v.strip()}"])["x"] for v in items)
+        elif key in MANAGED or key not in types:
+            axes[key] = tuple(raw.split(","))  # refused by check_axes, in its words
         else:
-            if key in MANAGED:
-                raise ConfigError(f"--axis {key}: the grid sets {key} itself (--algo, --leader, "
-                                "--lambda, --seeds, --steps)")  # fmt: skip
-            items = raw.split("/") if types.get(key) == tuple[int, ...] else raw.split(",")
+            items = raw.split("/") if types[key] == tuple[int, ...] else raw.split(",")
             try:
-                values = tuple(parse_overrides([f"{key}={v.strip()}"], algos)[key] for v in items)
-            except ConfigError as error:  # said as the axis's, not as a --set's
+                axes[key] = tuple(_coerce(key, v.strip(), types[key]) for v in items)
+            except ConfigError as error:
                 raise ConfigError(f"--axis {key}: {str(error).split(': ', 1)[-1]}", key) from None
-        # one value is an axis too: a sweep grows along it later (more values add runs)
-        if len(set(values)) != len(values):
-            raise ConfigError(f"--axis {key}: give each value once, got {raw!r}", key)
-        out[key] = values
-    return out
+    return check_axes(axes, algos)
 
 
 def check_game_options(
@@ -190,6 +246,54 @@ def check_game_options(
             make(env_id, **given).close()
         except (TypeError, ValueError) as error:
             raise ConfigError(f"{what}: {error}") from None
+
+
+def make_grid(
+    game: str,
+    algos: tuple[str, ...],
+    leaders: tuple[int, ...] = (0, 1),
+    lambdas: tuple[float, ...] | None = None,
+    seeds: int = 3,
+    steps: int = 100_000,
+    overrides: dict[str, Any] | None = None,
+    env_options: dict[str, Any] | None = None,
+    axes: dict[str, tuple[Any, ...]] | None = None,
+    paired_seeds: bool = False,
+) -> Grid:
+    """A sweep's grid from typed values, every value checked (one ConfigError, or
+    UnknownEnvError for the game, naming the option): what `platform sweep` parses its
+    options into and a study's sweep gives. `lambdas` None: the game's (the paper's)."""
+    from stackarena.envs import spec
+
+    env_id = spec(game).id
+    for algo in algos:
+        if algo not in algorithms():
+            raise ConfigError(
+                f"--algo: unknown algorithm {algo!r}; known: {', '.join(algorithms())}"
+            )
+    if not algos:
+        raise ConfigError("--algo: name at least one algorithm")
+    if any(isinstance(x, bool) or x not in (0, 1) for x in leaders):
+        raise ConfigError(f"--leader: leaders are 0 and 1, got {','.join(map(str, leaders))}")
+    lams = spec(env_id).lambdas if lambdas is None else lambdas
+    for lam in lams:
+        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 <= lam < math.inf:
+            raise ConfigError(f"--lambda: a λ is a number ≥ 0, got {lam!r}")
+    if len(set(lams)) != len(lams):
+        raise ConfigError("--lambda: give each λ once")
+    for what, value in (("--seeds", seeds), ("--steps", steps)):
+        if value < 1:
+            raise ConfigError(f"{what} must be ≥ 1, got {value}")
+    values = check_overrides(overrides or {}, algos)
+    options = dict(env_options or {})
+    spanned = check_axes(axes or {}, algos)
+    for key in spanned:
+        if key in values or key.removeprefix(ENV_AXIS) in options:
+            raise ConfigError(f"--axis {key}: also given a single value (--set/--env-option)")
+    check_game_options(env_id, options, spanned)
+    scheme = "paired" if paired_seeds else "setting"
+    return Grid(env_id, algos, tuple(int(x) for x in leaders), tuple(float(x) for x in lams),
+                seeds, steps, values, options, spanned, scheme)  # fmt: skip
 
 
 def parse_env_options(pairs: list[str]) -> dict[str, Any]:

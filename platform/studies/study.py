@@ -37,10 +37,12 @@ A study file names its pre-trainings, sweeps, tournaments and report:
     steps = 200000                  # games, trials, max_steps, pretrain_steps, set,
                                     # algos (those of each sweep it keeps)
 
-Each step is the command line of the CLI command it corresponds to, run in this process
-(`commands` lists them), so a study checks, stores and resumes exactly as those
-commands do: rerunning a study trains and plays only what is missing, and a grown study
-(more seeds or settings) trains only what is new. At a scale other than `paper`, every
+Each step is checked here, key by key, by the library's own checks (`check_overrides`,
+`check_axes`, `make_grid`, the kinds' parameters), and run as the library request its
+CLI command builds (`execute.py`; `commands` shows each as that command line), so a
+study checks, stores and resumes exactly as those commands do: rerunning a study trains
+and plays only what is missing, and a grown study (more seeds or settings) trains only
+what is new. At a scale other than `paper`, every
 sweep and pre-training is named `<name>-<scale>`, so that a smoke test never mixes with
 the real runs in one store.
 """
@@ -98,6 +100,15 @@ class TournamentStep:
 
 
 @dataclass(frozen=True)
+class ReportStep:
+    sweeps: tuple[str, ...]
+    unit: str  # the headline's unit: seed or game
+    formats: tuple[str, ...]
+    title: str
+    name: str  # report-<name>.html
+
+
+@dataclass(frozen=True)
 class Study:
     path: Path
     name: str
@@ -106,7 +117,20 @@ class Study:
     pretrains: list[PretrainStep] = field(default_factory=list)
     sweeps: list[SweepStep] = field(default_factory=list)
     tournaments: list[TournamentStep] = field(default_factory=list)
-    report: dict[str, Any] = field(default_factory=dict)
+    reports: list[ReportStep] = field(default_factory=list)  # one: the study's
+
+    @property
+    def label(self) -> str:
+        """The study's name at its scale (`<name>-<scale>` but at the paper's)."""
+        return self.name + ("" if self.scale == "paper" else f"-{self.scale}")
+
+    def steps(self) -> list[PretrainStep | SweepStep | TournamentStep | ReportStep]:
+        """The steps in the order they run: the pre-trainings, each sweep followed by the
+        tournaments of its agents, then the report."""
+        out: list[PretrainStep | SweepStep | TournamentStep | ReportStep] = [*self.pretrains]
+        for sweep in self.sweeps:
+            out += [sweep, *(t for t in self.tournaments if t.sweep == sweep.name)]
+        return out + self.reports
 
 
 # Reading and checking ---------------------------------------------------------------------
@@ -372,7 +396,9 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
         if name not in sweeps:
             raise where.error(f"no sweep named {name!r} in this study", "report", None, "sweeps")
     names = report["sweeps"] or [s.name.removesuffix(suffix) for s in study.sweeps]
-    study.report.update(report, sweeps=[n + suffix for n in names])
+    title = study.title or study.name
+    sweeps_of = tuple(n + suffix for n in names)
+    study.reports.append(ReportStep(sweeps_of, report["unit"], tuple(formats), title, study.label))
     return study
 
 
@@ -439,20 +465,20 @@ def _check_values(
     axes: dict[str, tuple[Any, ...]],
     algos: tuple[str, ...],
 ) -> None:
-    """Each `set` value and axis as the CLI parses it, one key at a time, so that an
+    """Each `set` value and axis as the library checks it, one key at a time, so that an
     error is reported at the key's own line."""
-    from stackarena.platform.experiments.grid import parse_axes, parse_overrides
+    from stackarena.platform.experiments.grid import check_axes, check_overrides
 
     for key, value in values.items():
         try:
-            parse_overrides([f"{key}={_cli_value(value)}"], algos)
+            check_overrides({key: value}, algos)
         except ConfigError as error:
             raise where.error(str(error), *origin.of(key), key, "set") from None
     for key, choices in axes.items():
         if key.startswith("env."):
             continue
         try:
-            parse_axes([f"{key}={_cli_axis(choices)}"], algos)
+            check_axes({key: choices}, algos)
         except ConfigError as error:
             raise where.error(str(error), *origin.of(key), key, "set") from None
 
@@ -460,10 +486,9 @@ def _check_values(
 def _check_sweep(
     where: _Where, index: int, step: SweepStep, scale_keys: set[str], scale_table: str
 ) -> None:
-    """The sweep's values as the CLI checks them (the same parsers), before anything runs."""
+    """The sweep's values as the library checks a sweep's grid, before anything runs."""
     from stackarena.agents.config import algorithms
-    from stackarena.envs import spec
-    from stackarena.platform.experiments.grid import check_game_options, parse_axes, parse_overrides
+    from stackarena.platform.experiments.grid import check_axes, check_game_options
 
     for algo in step.algos:
         if algo not in algorithms():
@@ -478,21 +503,21 @@ def _check_sweep(
         raise where.error("each λ once", "sweep", index, "lambdas")
     origin = _Origin(("sweep", index), (scale_table, None), scale_keys)
     _check_values(where, origin, step.values, step.axes, step.algos)
-    try:  # all together too: a value may be refused beside another (an axis and a value)
-        parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()], step.algos)
-    except ConfigError as error:
-        raise where.error(str(error), "sweep", index, "set") from None
     for key, values in step.axes.items():
         if not key.startswith("env."):
             continue
         try:
-            parse_axes([f"{key}={_cli_axis(values)}"], step.algos)
+            check_axes({key: values}, step.algos)
         except ConfigError as error:
             raise where.error(str(error), "sweep", index, key.removeprefix("env.")) from None
     try:
-        check_game_options(spec(step.game).id, step.env, step.axes)
+        check_game_options(step.game, step.env, step.axes)
     except ConfigError as error:
         raise where.error(str(error), "sweep", index, "env") from None
+    try:  # all together too: a value may be refused beside another (an axis and a value)
+        grid_of(step)
+    except ConfigError as error:
+        raise where.error(str(error), "sweep", index, "set") from None
 
 
 def _check_tournament(
@@ -543,46 +568,48 @@ def _cli_axis(values: tuple[Any, ...]) -> str:
     return ",".join(map(str, values))
 
 
-def commands(study: Study, workers: int | None = None, no_ray: bool = False) -> list[list[str]]:
-    """The study's steps as `platform` command lines, in order: pre-trainings, then each
-    sweep followed by its tournaments, then the report (without --root/--db)."""
+def command_line(step: PretrainStep | SweepStep | TournamentStep | ReportStep) -> list[str]:
+    """A step as the `platform` command line that does the same (without --root, --db and
+    the options of how it runs): what `study check` and `--dry-run` show."""
     from stackarena.envs import spec
 
+    if isinstance(step, PretrainStep):
+        return ["pretrain", spec(step.game).short_name, "--name", step.name, "--rounds",
+                str(step.rounds), "--steps", str(step.steps),
+                *(f"--set={k}={_cli_value(v)}" for k, v in step.values.items())]  # fmt: skip
+    if isinstance(step, SweepStep):
+        line = ["sweep", spec(step.game).short_name, "--name", step.name, "--algo",
+                ",".join(step.algos), "--leader", ",".join(map(str, step.leaders)), "--seeds",
+                str(step.seeds), "--steps", str(step.steps)]  # fmt: skip
+        if step.lambdas is not None:
+            line += ["--lambda", ",".join(f"{x:g}" for x in step.lambdas)]
+        line += [f"--set={k}={_cli_value(v)}" for k, v in step.values.items()]
+        line += [f"--axis={k}={_cli_axis(v)}" for k, v in step.axes.items()]
+        line += [f"--env-option={k}={v}" for k, v in step.env.items()]
+        line += ["--init", step.init] if step.init else []
+        line += ["--pack", str(step.pack)] if step.pack else []
+        return line + (["--paired-seeds"] if step.paired_seeds else [])
+    if isinstance(step, TournamentStep):
+        line = ["tournament", step.kind, step.sweep]
+        for key, value in step.options.items():
+            flag = "--" + key.replace("_", "-")
+            if isinstance(value, list) and key != "forces":
+                line += [f"{flag}={v}" for v in value]
+            else:
+                line += [f"{flag}={_cli_value(value)}"]
+        return line
+    return ["report", *step.sweeps, "--separate", "--unit", step.unit, "--format",
+            ",".join(step.formats), "--title", step.title, "--name", step.name]  # fmt: skip
+
+
+def commands(study: Study, workers: int | None = None, no_ray: bool = False) -> list[list[str]]:
+    """The study's steps as `platform` command lines, in order (`Study.steps`); the steps
+    that train or play with the options of how they run."""
     run = (["--no-ray"] if no_ray else []) + ([f"--workers={workers}"] if workers else [])
-    out = []
-    for p in study.pretrains:
-        out.append(["pretrain", spec(p.game).short_name, "--name", p.name, "--rounds",
-                    str(p.rounds), "--steps", str(p.steps),
-                    *(f"--set={k}={_cli_value(v)}" for k, v in p.values.items())])  # fmt: skip
-    for s in study.sweeps:  # each sweep, then the tournaments of its agents
-        line = ["sweep", spec(s.game).short_name, "--name", s.name, "--algo", ",".join(s.algos),
-                "--leader", ",".join(map(str, s.leaders)), "--seeds", str(s.seeds),
-                "--steps", str(s.steps)]  # fmt: skip
-        if s.lambdas is not None:
-            line += ["--lambda", ",".join(f"{x:g}" for x in s.lambdas)]
-        line += [f"--set={k}={_cli_value(v)}" for k, v in s.values.items()]
-        line += [f"--axis={k}={_cli_axis(v)}" for k, v in s.axes.items()]
-        line += [f"--env-option={k}={v}" for k, v in s.env.items()]
-        line += ["--init", s.init] if s.init else []
-        line += ["--pack", str(s.pack)] if s.pack else []
-        line += ["--paired-seeds"] if s.paired_seeds else []
-        out.append(line + run)
-        for t in study.tournaments:
-            if t.sweep != s.name:
-                continue
-            line = ["tournament", t.kind, t.sweep]
-            for key, value in t.options.items():
-                flag = "--" + key.replace("_", "-")
-                if isinstance(value, list) and key != "forces":
-                    line += [f"{flag}={v}" for v in value]
-                else:
-                    line += [f"{flag}={_cli_value(value)}"]
-            out.append(line + run)
-    report = study.report
-    out.append(["report", *report["sweeps"], "--separate", "--unit", report["unit"], "--format",
-                report["format"], "--title", study.title or study.name, "--name",
-                study.name + ("" if study.scale == "paper" else f"-{study.scale}")])  # fmt: skip
-    return out
+    return [
+        command_line(step) + (run if isinstance(step, (SweepStep, TournamentStep)) else [])
+        for step in study.steps()
+    ]
 
 
 # Where a study stands -------------------------------------------------------------------
@@ -627,8 +654,7 @@ def study_status(study: Study, url: str | None, root: Path) -> list[dict[str, An
             if not mine:  # not started: how many games it will play is not known yet
                 row.update(state="to do", progress="")
             rows.append(row)
-        label = study.name + ("" if study.scale == "paper" else f"-{study.scale}")
-        report = root / "reports" / f"report-{label}.html"
+        report = root / "reports" / f"report-{study.label}.html"
         rows.append({"step": "report", "what": str(report), "progress": "",
                      "state": "done" if report.is_file() else "to do"})  # fmt: skip
     finally:
@@ -642,20 +668,21 @@ def _row(step: str, what: str, done: int, total: int, unit: str) -> dict[str, An
     return {"step": step, "what": what, "progress": f"{done}/{total} {unit}", "state": state}
 
 
+def grid_of(step: SweepStep) -> Any:
+    """The sweep's grid (`make_grid`: checked as `platform sweep` checks its own); its
+    seed scheme and starting pair are the store's (`sweep_request`)."""
+    from stackarena.platform.experiments.grid import make_grid
+
+    return make_grid(step.game, step.algos, step.leaders, step.lambdas, step.seeds, step.steps,
+                     step.values, step.env, step.axes, step.paired_seeds)  # fmt: skip
+
+
 def _sweep_runs(step: SweepStep) -> list[Any]:
     """The runs `platform sweep` makes of this step (a run is known here by its setting
     and seed index: its seed scheme and starting pair are the store's)."""
-    from stackarena.envs import spec
-    from stackarena.platform.experiments.grid import Grid, parse_axes, parse_overrides, runs
+    from stackarena.platform.experiments.grid import runs
 
-    lambdas = step.lambdas if step.lambdas is not None else spec(step.game).lambdas
-    overrides = parse_overrides([f"{k}={_cli_value(v)}" for k, v in step.values.items()],
-                                step.algos)  # fmt: skip
-    axes = parse_axes([f"{k}={_cli_axis(v)}" for k, v in step.axes.items()], step.algos)
-    grid = Grid(step.game, step.algos, step.leaders, tuple(float(x) for x in lambdas),
-                step.seeds, step.steps, overrides, dict(step.env), axes,
-                "paired" if step.paired_seeds else "setting")  # fmt: skip
-    return runs(grid, step.name)
+    return runs(grid_of(step), step.name)
 
 
 def _tournaments(url: str | None) -> list[dict[str, Any]]:
