@@ -246,7 +246,7 @@ class AlgorithmSpec:
     # spec)`, and the collector that feeds it, built as (configs, envs, learner, spec,
     # episodes, rngs); the training loop (`agents/train.py`) is the same for every algorithm
     learner: str = "stackarena.agents.maddpg:MADDPG"
-    collector: str = "stackarena.agents.train:ReplayCollector"  # a replay buffer
+    collector: str = "stackarena.agents.collectors:ReplayCollector"  # a replay buffer
     # config fields its learner never reads: a grid axis over one does not multiply its
     # settings (MADDPG has no Stackelberg solve)
     ignores: tuple[str, ...] = ()
@@ -267,7 +267,7 @@ MADDPG_ON_GAMES: dict[str, dict[str, Any]] = {
 STACKELBERG_SOLVE = ("solver", "cg_iters", "cg_tol", "residual_every", "stackelberg_backend")
 PPO_PARTS: dict[str, Any] = {
     "learner": "stackarena.agents.ppo:PPO",
-    "collector": "stackarena.agents.train:RolloutCollector",
+    "collector": "stackarena.agents.collectors:RolloutCollector",
 }
 ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
     spec.name: spec

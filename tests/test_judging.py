@@ -18,9 +18,9 @@ from conftest import tiny_runs
 from stackarena.platform.core.store import default_url, open_store
 from stackarena.platform.experiments.grid import Grid
 from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
-from stackarena.reports.build import exploit_section
 from stackarena.reports.data import load
 from stackarena.reports.ratings import ELO, ratings
+from stackarena.reports.sections import exploit_section
 from stackarena.tournaments.run import TournamentRequest, run_tournament
 
 PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main; main()"]

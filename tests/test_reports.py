@@ -324,8 +324,8 @@ def _overflow(page_html: str) -> float:
 def test_no_table_overflows_its_pdf_page(reported: Path) -> None:
     """Wide tables wrap inside the page (the U-test tables used to lose every column
     after the sixth at the edge of an A4 page)."""
-    from stackarena.reports.build import to_html
     from stackarena.reports.parts import Section
+    from stackarena.reports.render import to_html
 
     wide = pd.DataFrame(
         [

@@ -47,12 +47,12 @@ def test_a_version_2_store_is_upgraded_with_its_rows_kept(trained: Path, tmp_pat
         before = c.execute("select id, run_id, step, sha256 from checkpoints").fetchall()
     open_store(default_url(root)).dispose()
     with sqlite3.connect(root / "arena.db") as c:
-        assert c.execute("select version from schema_info").fetchone()[0] == SCHEMA_VERSION == 5
+        assert c.execute("select version from schema_info").fetchone()[0] == SCHEMA_VERSION == 6
         columns = {row[1] for row in c.execute("pragma table_info(checkpoints)")}
         assert "state_sha256" in columns
         assert c.execute("select id, run_id, step, sha256 from checkpoints").fetchall() == before
         assert c.execute("select count(*) from leases").fetchone()[0] == 0
-        assert c.execute("select version_num from alembic_version").fetchone()[0] == "v5"
+        assert c.execute("select version_num from alembic_version").fetchone()[0] == "v6"
         # the games already stored get their agents as keys, scripted players none
         assert c.execute("select p0_checkpoint_id, p1_checkpoint_id from games").fetchall() == [
             (1, None)

@@ -3,6 +3,7 @@ CLI, resumed and grown; seeds that derive from the setting, not the sweep's name
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sqlite3
 from pathlib import Path
@@ -215,15 +216,36 @@ def test_an_axis_spans_config_keys_and_game_options(tmp_path, capsys) -> None:
 
 
 def test_an_earlier_releases_sweep_keeps_its_seeds(tmp_path) -> None:
-    """A stored grid without a seed scheme (release 3) derives seeds from its name."""
+    """A grid stored without a seed scheme or axes (release 3) is made to name them by
+    the store's migration when the store is opened: its seeds derive from its name, as
+    that release derived them, and it grows (more seeds) along them."""
+    import sqlalchemy as sa
+    from alembic import command
+    from sqlalchemy.orm import Session
+
+    from stackarena.platform.core.store import Sweep, _alembic, default_url, open_store
     from stackarena.platform.experiments.grid import Grid, derive_seed, merge_grids, runs
 
+    url = default_url(tmp_path)
+    open_store(url).dispose()
+    engine = sa.create_engine(url)
+    with engine.begin() as c:  # the store as release 5 left it, with a release-3 grid
+        command.downgrade(_alembic(c), "v5")
+        c.exec_driver_sql("update schema_info set version = 5")
     grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (0,), (1.0,), 2, 100, {}, {})
-    stored = {k: v for k, v in grid.to_json().items() if k not in ("axes", "seed_scheme")}
-    merged = merge_grids(stored, grid)
-    assert merged.seed_scheme == "sweep"
+    old = {k: v for k, v in grid.to_json().items() if k not in ("axes", "seed_scheme")}
+    with Session(engine) as session, session.begin():
+        session.add(Sweep(name="old", env_id=grid.env_id, grid=old, code_version="3"))
+    engine.dispose()
+    engine = open_store(url)
+    with Session(engine) as session:
+        stored = session.scalar(sa.select(Sweep.grid).where(Sweep.name == "old"))
+    engine.dispose()
+    assert stored["seed_scheme"] == "sweep" and stored["axes"] == {}
+    merged = merge_grids(stored, dataclasses.replace(grid, seeds=3))
+    assert merged.seed_scheme == "sweep" and merged.seeds == 3
     assert [r.config.seed for r in runs(merged, "old")] == [
-        derive_seed("old", "maddpg", i) for i in range(2)
+        derive_seed("old", "maddpg", i) for i in range(3)
     ]
     assert json.dumps(merged.to_json()["axes"]) == "{}"
 

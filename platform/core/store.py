@@ -38,7 +38,7 @@ from stackarena.platform.core.errors import ArtifactError, NoStoreError, StoreEr
 # 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
 # 3: + checkpoints.state_sha256, leases; 4: + games.p0_checkpoint_id, p1_checkpoint_id;
 # 5: + runs.pack
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 
 def utcnow() -> dt.datetime:
@@ -360,7 +360,7 @@ def _check_version(bind: Any) -> None:
 
 
 # The Alembic revision of each schema version (platform/core/migrations/versions).
-REVISIONS = {2: "v2", 3: "v3", 4: "v4", 5: "v5"}
+REVISIONS = {2: "v2", 3: "v3", 4: "v4", 5: "v5", 6: "v6"}
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 
 

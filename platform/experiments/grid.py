@@ -409,7 +409,8 @@ class Grid:
 
     @classmethod
     def from_json(cls, stored: dict[str, Any]) -> Grid:
-        """A stored grid (`to_json`; an earlier release's lacks axes and seed_scheme)."""
+        """A stored grid (`to_json`; a store's migrations make an earlier release's
+        grid name its axes and seed scheme)."""
         return cls(
             stored["env_id"],
             tuple(stored["algos"]),
@@ -419,8 +420,8 @@ class Grid:
             int(stored["steps"]),
             _typed(stored["overrides"]),
             dict(stored["env_options"]),
-            {k: tuple(_typed({k: v})[k] for v in vs) for k, vs in stored.get("axes", {}).items()},
-            stored.get("seed_scheme", "sweep"),
+            {k: tuple(_typed({k: v})[k] for v in vs) for k, vs in stored["axes"].items()},
+            stored["seed_scheme"],
         )
 
 

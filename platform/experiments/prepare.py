@@ -83,7 +83,7 @@ def check_grid(url: str, name: str, grid: Grid) -> Grid:
         merge_grids(stored, grid)
     except ConfigError as error:
         raise ConfigError(grid_conflict(name, stored, str(error))) from None
-    return dataclasses.replace(grid, seed_scheme=stored.get("seed_scheme", "sweep"))
+    return dataclasses.replace(grid, seed_scheme=stored["seed_scheme"])
 
 
 def sweep_request(

@@ -241,7 +241,7 @@ class Driver:
         import hashlib
 
         from stackarena.agents.checkpoint import write_atomic
-        from stackarena.agents.train import KEEP_STATES, state_files
+        from stackarena.agents.run_files import KEEP_STATES, state_files
 
         assert self.root is not None, "a driver that receives files needs a root"
         actors = confined(self.root, record["path"])
