@@ -324,29 +324,50 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     where = _Where(path, text)
     top = _take(where, data, "", None, TOP)
     head = _take(where, top["study"], "study", None, schema_of("study"))
-    scales = top["scale"]
-    for name in scales:
+    for name in top["scale"]:
         if name not in SCALES or name == "paper":
             raise where.error(
                 f"unknown scale (known: {', '.join(SCALES[1:])})", "scale", None, name
             )
-    shrink = _take(where, scales.get(scale, {}), f"scale.{scale}", None, schema_of("scale.NAME"))
-    suffix = "" if scale == "paper" else f"-{scale}"
     study = Study(path, _name(where, head["name"], "study", None), head["title"], scale)
-
+    reader = _Reader(where, study, top["scale"].get(scale, {}))
     for i, table in enumerate(top["pretrain"]):
+        study.pretrains.append(reader.pretrain(i, table))
+    for i, table in enumerate(top["sweep"]):
+        study.sweeps.append(reader.sweep(i, table))
+    for i, table in enumerate(top["tournament"]):
+        study.tournaments.append(reader.tournament(i, table))
+    study.reports.append(reader.report(top["report"]))
+    return study
+
+
+class _Reader:
+    """A study file's tables as steps, each checked where it is written, at one scale
+    (the scale's table shrinks and sets over each step's own values)."""
+
+    def __init__(self, where: _Where, study: Study, scale_table: dict[str, Any]) -> None:
+        self.where, self.study, self.scale = where, study, f"scale.{study.scale}"
+        self.shrink = _take(where, scale_table, self.scale, None, schema_of("scale.NAME"))
+        self.suffix = "" if study.scale == "paper" else f"-{study.scale}"
+
+    def _own(self, steps: list[Any]) -> set[str]:
+        """The names of `steps` as the file writes them (without the scale's suffix)."""
+        return {step.name.removesuffix(self.suffix) for step in steps}
+
+    def pretrain(self, i: int, table: dict[str, Any]) -> PretrainStep:
+        where, shrink = self.where, self.shrink
         p = _take(where, table, "pretrain", i, schema_of("pretrain"))
         values = {**p["set"], **shrink["set"]}
         steps = shrink["pretrain_steps"] or p["steps"]
         _positive(where, "pretrain", i, rounds=p["rounds"], steps=steps)
-        origin = _Origin(("pretrain", i), (f"scale.{scale}", None), set(shrink["set"]))
+        origin = _Origin(("pretrain", i), (self.scale, None), set(shrink["set"]))
         _check_values(where, origin, values, {}, ("maddpg",))
-        study.pretrains.append(PretrainStep(_name(where, p["name"], "pretrain", i) + suffix,
-                                            _game(where, p["game"], "pretrain", i), p["rounds"],
-                                            steps, values))  # fmt: skip
-    pretrains = {p.name.removesuffix(suffix) for p in study.pretrains}
+        name = _name(where, p["name"], "pretrain", i) + self.suffix
+        game = _game(where, p["game"], "pretrain", i)
+        return PretrainStep(name, game, p["rounds"], steps, values)
 
-    for i, table in enumerate(top["sweep"]):
+    def sweep(self, i: int, table: dict[str, Any]) -> SweepStep:
+        where, shrink = self.where, self.shrink
         s = _take(where, table, "sweep", i, schema_of("sweep"))
         game = _game(where, s["game"], "sweep", i)
         if shrink["algos"] is not None:  # the scale's algorithms, where the sweep has them
@@ -357,49 +378,50 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
         seeds = min(s["seeds"], shrink["seeds"]) if shrink["seeds"] else s["seeds"]
         steps = shrink["steps"] or s["steps"]
         _positive(where, "sweep", i, seeds=seeds, steps=steps)
-        if s["init"] is not None and s["init"] not in pretrains:
+        if s["init"] is not None and s["init"] not in self._own(self.study.pretrains):
             raise where.error(
                 f"no pre-training named {s['init']!r} in this study", "sweep", i, "init"
             )
         step = SweepStep(
-            _name(where, s["name"], "sweep", i) + suffix, game, tuple(map(str, s["algos"])),
+            _name(where, s["name"], "sweep", i) + self.suffix, game, tuple(map(str, s["algos"])),
             tuple(s["leaders"]), tuple(s["lambdas"]) if s["lambdas"] is not None else None,
-            seeds, steps, values, axes, env, s["init"] + suffix if s["init"] else None, s["pack"],
-            s["paired_seeds"],
+            seeds, steps, values, axes, env, s["init"] + self.suffix if s["init"] else None,
+            s["pack"], s["paired_seeds"],
         )  # fmt: skip
-        _check_sweep(where, i, step, set(shrink["set"]), f"scale.{scale}")
-        if step.name in {x.name for x in study.sweeps}:
+        _check_sweep(where, i, step, set(shrink["set"]), self.scale)
+        if step.name in {x.name for x in self.study.sweeps}:
             raise where.error("another sweep has this name", "sweep", i, "name")
-        study.sweeps.append(step)
-    sweeps = {s.name.removesuffix(suffix) for s in study.sweeps}
+        return step
 
-    for i, table in enumerate(top["tournament"]):
-        kind_name = table.get("kind")
-        t = _take(where, {k: v for k, v in table.items() if k in ("kind", "sweep")}, "tournament",
-                  i, schema_of("tournament"))  # fmt: skip
-        if t["sweep"] not in sweeps:
+    def tournament(self, i: int, table: dict[str, Any]) -> TournamentStep:
+        where = self.where
+        named = {k: v for k, v in table.items() if k in ("kind", "sweep")}
+        t = _take(where, named, "tournament", i, schema_of("tournament"))
+        if t["sweep"] not in self._own(self.study.sweeps):
             raise where.error(
                 f"no sweep named {t['sweep']!r} in this study", "tournament", i, "sweep"
             )
         options = {k: v for k, v in table.items() if k not in ("kind", "sweep")}
-        options = _check_tournament(where, i, str(kind_name), options, shrink)
-        study.tournaments.append(TournamentStep(t["kind"], t["sweep"] + suffix, options))
+        options = _check_tournament(where, i, str(t["kind"]), options, self.shrink)
+        return TournamentStep(t["kind"], t["sweep"] + self.suffix, options)
 
-    report = _take(where, top["report"], "report", None, schema_of("report"))
-    if report["unit"] not in ("seed", "game"):
-        raise where.error("must be seed or game", "report", None, "unit")
-    formats = [f.strip() for f in report["format"].split(",")]
-    if not all(f in ("html", "pdf") for f in formats):
-        raise where.error(f"use html, pdf or html,pdf, got {report['format']!r}", "report",
-                          None, "format")  # fmt: skip
-    for name in report["sweeps"] or []:
-        if name not in sweeps:
-            raise where.error(f"no sweep named {name!r} in this study", "report", None, "sweeps")
-    names = report["sweeps"] or [s.name.removesuffix(suffix) for s in study.sweeps]
-    title = study.title or study.name
-    sweeps_of = tuple(n + suffix for n in names)
-    study.reports.append(ReportStep(sweeps_of, report["unit"], tuple(formats), title, study.label))
-    return study
+    def report(self, table: dict[str, Any]) -> ReportStep:
+        where, study = self.where, self.study
+        report = _take(where, table, "report", None, schema_of("report"))
+        if report["unit"] not in ("seed", "game"):
+            raise where.error("must be seed or game", "report", None, "unit")
+        formats = [f.strip() for f in report["format"].split(",")]
+        if not all(f in ("html", "pdf") for f in formats):
+            raise where.error(f"use html, pdf or html,pdf, got {report['format']!r}", "report",
+                              None, "format")  # fmt: skip
+        for name in report["sweeps"] or []:
+            if name not in self._own(study.sweeps):
+                raise where.error(
+                    f"no sweep named {name!r} in this study", "report", None, "sweeps"
+                )
+        names = report["sweeps"] or [s.name.removesuffix(self.suffix) for s in study.sweeps]
+        return ReportStep(tuple(n + self.suffix for n in names), report["unit"], tuple(formats),
+                          study.title or study.name, study.label)  # fmt: skip
 
 
 def _name(where: _Where, value: str, table: str, index: int | None) -> str:
