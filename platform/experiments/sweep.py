@@ -432,81 +432,88 @@ def drive_sweep(
     mirror = TensorBoardMirror(confined(request.root, Path("tensorboard") / request.name))
     driver = Driver(engine, sweep_id, progress, mirror, request.root)
     start = time.perf_counter()
-
-    ids = [run_id for run_id, _ in todo]
-    failures: dict[str, str] = {}
-    key_of = dict(todo)
-
-    def job_of(run_id: int) -> dict[str, Any] | None:
-        run_dir = run_dir_of(request.root, request.name, key_of[run_id])
-        try:
-            with Session(engine) as session:
-                job = driver.start(session.get_one(Run, run_id), run_dir)
-        except CorruptStateError as error:
-            failures[key_of[run_id]] = str(error)
-            progress.finish(key_of[run_id], ok=False)
-            return None
-        job["run_dir"] = str(run_dir.relative_to(request.root))
-        job["checkpoint_seconds"] = request.checkpoint_seconds
-        attach_files(job, request.root, run_dir)
-        return job
-
-    def jobs_of(pack: list[int]) -> list[list[dict[str, Any]]]:
-        """A pack's jobs, all resuming from one step: runs that stored a later checkpoint
-        than the others (a driver killed between their commits) go back to the pack's
-        earliest, so that the pack trains on with the numbers of an uninterrupted one;
-        where a state for that is gone, the pack splits by step."""
-        jobs = [job for job in map(job_of, pack) if job is not None]
-        steps = [job["resume_step"] for job in jobs]
-        if len(set(steps)) > 1:
-            earliest = None if None in steps else min(s for s in steps if s is not None)
-            for i, job in enumerate(jobs):
-                if job["resume_step"] != earliest:
-                    jobs[i] = driver.rewind(job, earliest, request.root) or job
-        by_step: dict[int | None, list[dict[str, Any]]] = {}
-        for job in jobs:
-            by_step.setdefault(job["resume_step"], []).append(job)
-        return list(by_step.values())
-
-    packs = plan_packs(engine, ids, request.pack, request.workers)
-
-    def failed(jobs: list[dict[str, Any]], error: BaseException) -> None:
-        for job in jobs:
-            failures[job["key"]] = _one_line(error)
-            driver.finish(job["key"], None, "".join(traceback.format_exception(error)))
-
-    def ray_task() -> Any:
-        from stackarena.platform.experiments.ray_workers import train_task
-
-        return train_task
-
-    def board() -> tuple[Any]:
-        from stackarena.platform.experiments.ray_workers import make_board
-
-        return (make_board(),)
-
+    jobs = _PackJobs(request, engine, driver, dict(todo))
+    packs = plan_packs(engine, [run_id for run_id, _ in todo], request.pack, request.workers)
     if packs:  # (the jobs below are lazy: each pack is prepared when it can start)
         run_tasks(
-            (jobs for pack in packs for jobs in jobs_of(pack)),
-            lambda jobs: execute_pack(jobs, driver.handle),
-            ray_task,
+            (pack_jobs for pack in packs for pack_jobs in jobs.of(pack)),
+            lambda pack_jobs: execute_pack(pack_jobs, driver.handle),
+            _ray_task,
             Workers(request.workers, request.address, request.placement, use_ray),
-            lambda jobs, results: _finish_pack(driver, results, failures),
-            failed,
-            extra=board,
+            lambda _, results: _finish_pack(driver, results, jobs.failures),
+            jobs.failed,
+            extra=_board,
             between=lambda board: drain(board, driver),
         )
     progress.end()
     mirror.close()
     failpoint("sweep:end")
+    failures = jobs.failures
     return SweepOutcome(
-        sweep_id,
-        len(ids) - len(failures),
-        len(failures),
-        skipped,
-        time.perf_counter() - start,
-        failures,
-    )
+        sweep_id, len(todo) - len(failures), len(failures), skipped,
+        time.perf_counter() - start, failures,
+    )  # fmt: skip
+
+
+class _PackJobs:
+    """The jobs of a sweep's packs, each prepared when its pack can start, and the runs
+    that failed (run key → one line)."""
+
+    def __init__(
+        self, request: SweepRequest, engine: Engine, driver: Driver, key_of: dict[int, str]
+    ) -> None:
+        self.request, self.engine, self.driver, self.key_of = request, engine, driver, key_of
+        self.failures: dict[str, str] = {}
+
+    def job(self, run_id: int) -> dict[str, Any] | None:
+        """One run's job (None: its state is corrupt, and the run failed)."""
+        key, root = self.key_of[run_id], self.request.root
+        run_dir = run_dir_of(root, self.request.name, key)
+        try:
+            with Session(self.engine) as session:
+                job = self.driver.start(session.get_one(Run, run_id), run_dir)
+        except CorruptStateError as error:
+            self.failures[key] = str(error)
+            self.driver.progress.finish(key, ok=False)
+            return None
+        job["run_dir"] = str(run_dir.relative_to(root))
+        job["checkpoint_seconds"] = self.request.checkpoint_seconds
+        attach_files(job, root, run_dir)
+        return job
+
+    def of(self, pack: list[int]) -> list[list[dict[str, Any]]]:
+        """A pack's jobs, all resuming from one step: runs that stored a later checkpoint
+        than the others (a driver killed between their commits) go back to the pack's
+        earliest, so that the pack trains on with the numbers of an uninterrupted one;
+        where a state for that is gone, the pack splits by step."""
+        jobs = [job for job in map(self.job, pack) if job is not None]
+        steps = [job["resume_step"] for job in jobs]
+        if len(set(steps)) > 1:
+            earliest = None if None in steps else min(s for s in steps if s is not None)
+            for i, job in enumerate(jobs):
+                if job["resume_step"] != earliest:
+                    jobs[i] = self.driver.rewind(job, earliest, self.request.root) or job
+        by_step: dict[int | None, list[dict[str, Any]]] = {}
+        for job in jobs:
+            by_step.setdefault(job["resume_step"], []).append(job)
+        return list(by_step.values())
+
+    def failed(self, jobs: list[dict[str, Any]], error: BaseException) -> None:
+        for job in jobs:
+            self.failures[job["key"]] = _one_line(error)
+            self.driver.finish(job["key"], None, "".join(traceback.format_exception(error)))
+
+
+def _ray_task() -> Any:
+    from stackarena.platform.experiments.ray_workers import train_task  # Ray: only if used
+
+    return train_task
+
+
+def _board() -> tuple[Any]:
+    from stackarena.platform.experiments.ray_workers import make_board  # Ray: only if used
+
+    return (make_board(),)
 
 
 def _one_line(error: BaseException) -> str:
