@@ -189,15 +189,8 @@ def tournament_section(
     title = k.title(params)
     section = Section(f"Tournament {t.id}: {title}")
     section.notes.append(f"{t.name}; command: {t.command or '-'}")
-    stored = len(t.games)
-    if stored == 0:
-        section.notes.append(f"No games stored yet (0 of {t.games_expected}): nothing to report.")
+    if not _stored_games_noted(section, t):
         return section, []
-    if stored < t.games_expected:
-        section.notes.append(
-            f"Half-finished: {stored} of {t.games_expected} games stored; "
-            "the statistics cover the stored games only."
-        )
     sign = -1.0 if role == 1 else 1.0  # scores of the trained player
     games = t.games.assign(score=sign * t.games["score"])
     games["setting"], levels = k.groups(games, params, env_id)
@@ -212,71 +205,100 @@ def tournament_section(
     section.tables.append(("Score per game, by setting", summary, t.query))
     by_game = {s: g["score"].to_numpy() for s, g in games.groupby("setting")}
     by_seed = {s: g["score"].to_numpy() for s, g in per_seed(games, agent).groupby("setting")}
-    if levels:  # compare groups at the same level only
-        pairs = [
-            p
-            for f in sorted(set(levels.values()))
-            for p in comparisons(
-                sorted(s for s in by_game if levels[s] == f), baseline=f"{baseline} @ {f:g} N"
-            )
-        ]
-    else:
-        pairs = comparisons(sorted(by_game), baseline=baseline)
+    pairs = _pairs(by_game, levels, baseline)
     game_tests = u_table(by_game, pairs)
     seed_tests = u_table(by_seed, pairs) if k.per_seed else []
     if paired and k.per_seed and f"{agent}_seed" in games:
         paired_section(section, games, agent, pairs, t.query)
     findings = []
     if game_tests:
-        if seed_tests:
-            section.tables.append(
-                (
-                    "Per seed (each trained agent's mean score: the independent unit): "
-                    "Mann-Whitney U tests, two-sided, Holm-corrected over the table; "
-                    "bootstrap 95% CI of the mean difference",
-                    _u_frame(seed_tests, "seed"),
-                    t.query,
-                )
-            )
-        section.tables.append(
-            (
-                "Per game (as the paper; the games of one agent are not independent): "
-                "Mann-Whitney U tests, two-sided, Holm-corrected over the table; bootstrap "
-                "95% CI of the mean difference; A12 = P(a > b) + ½P(a = b)",
-                _u_frame(game_tests, "game"),
-                t.query,
-            )
-        )
+        _u_tables(section, game_tests, seed_tests, t.query)
         seed_of = {(x.a, x.b): x for x in seed_tests}
         label = f"{t.id} ({title})"
         findings = [Finding(label, g.a, g.b, g, seed_of.get((g.a, g.b))) for g in game_tests]
-        small = [x for x in seed_tests if not x.can_reach]
-        if small:
-            sizes = sorted({f"{x.n_a} vs {x.n_b}" for x in small})
-            which = (
-                f"{small[0].a} ({small[0].n_a}) vs {small[0].b} ({small[0].n_b})"
-                if len(small) == 1
-                else f"{len(small)} of {len(seed_tests)} comparisons ({', '.join(sizes)} agents)"
-            )
-            section.notes.append(
-                f"Per seed, {which}: groups this small cannot reach p < 0.05 with any data "
-                "(the exact test's smallest p); add seeds."
-            )
-        for x in game_tests + seed_tests:
-            if x.note:
-                section.notes.append(f"{x.a} vs {x.b}: {x.note}.")
     else:
         section.notes.append("One setting only: no comparison to test.")
     k.report(view)
     section.figures.append(
         (
-            f"Score distributions, tournament {t.id} ({stored} games)",
+            f"Score distributions, tournament {t.id} ({len(t.games)} games)",
             figures.score_distributions(
                 games, f"Tournament {t.id}, {title}: the trained player's score"
             ),
         )
     )
     return section, findings
+
+
+def _stored_games_noted(section: Section, t: TournamentData) -> bool:
+    """Say how many of the tournament's games are stored; False when none is."""
+    stored = len(t.games)
+    if stored == 0:
+        section.notes.append(f"No games stored yet (0 of {t.games_expected}): nothing to report.")
+        return False
+    if stored < t.games_expected:
+        section.notes.append(
+            f"Half-finished: {stored} of {t.games_expected} games stored; "
+            "the statistics cover the stored games only."
+        )
+    return True
+
+
+def _pairs(
+    by_game: dict[str, object], levels: dict[str, float], baseline: str
+) -> list[tuple[str, str]]:
+    """The comparisons to test (`comparisons`: each setting against the baseline, then
+    the others against each other), within each level where the groups have levels (a
+    disturbance's force)."""
+    if not levels:
+        return comparisons(sorted(by_game), baseline=baseline)
+    return [
+        pair
+        for level in sorted(set(levels.values()))
+        for pair in comparisons(
+            sorted(s for s in by_game if levels[s] == level), baseline=f"{baseline} @ {level:g} N"
+        )
+    ]
+
+
+def _u_tables(
+    section: Section, game_tests: list[UTest], seed_tests: list[UTest], query: str
+) -> None:
+    """The U tests per seed (when there are) then per game, and what limits them."""
+    if seed_tests:
+        section.tables.append(
+            (
+                "Per seed (each trained agent's mean score: the independent unit): "
+                "Mann-Whitney U tests, two-sided, Holm-corrected over the table; "
+                "bootstrap 95% CI of the mean difference",
+                _u_frame(seed_tests, "seed"),
+                query,
+            )
+        )
+    section.tables.append(
+        (
+            "Per game (as the paper; the games of one agent are not independent): "
+            "Mann-Whitney U tests, two-sided, Holm-corrected over the table; bootstrap "
+            "95% CI of the mean difference; A12 = P(a > b) + ½P(a = b)",
+            _u_frame(game_tests, "game"),
+            query,
+        )
+    )
+    small = [x for x in seed_tests if not x.can_reach]
+    if small:
+        sizes = sorted({f"{x.n_a} vs {x.n_b}" for x in small})
+        which = (
+            f"{small[0].a} ({small[0].n_a}) vs {small[0].b} ({small[0].n_b})"
+            if len(small) == 1
+            else f"{len(small)} of {len(seed_tests)} comparisons ({', '.join(sizes)} agents)"
+        )
+        section.notes.append(
+            f"Per seed, {which}: groups this small cannot reach p < 0.05 with any data "
+            "(the exact test's smallest p); add seeds."
+        )
+    for x in game_tests + seed_tests:
+        if x.note:
+            section.notes.append(f"{x.a} vs {x.b}: {x.note}.")
 
 
 def paired_section(
