@@ -1,0 +1,98 @@
+"""The committed results (docs/results/*/): each root holds the final actors its store
+names, byte for byte, and its tournaments rerun with no game left to play, so `platform
+tournament …`, `platform replay` and `platform report` work from a fresh clone."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from stackarena.platform.core.store import Checkpoint, Run, Sweep, default_url, open_store
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+ROOTS = sorted(p.parent.name for p in RESULTS.glob("*/arena.db"))
+
+
+def _copy_store(name: str, tmp_path: Path) -> Path:
+    root = tmp_path / name
+    root.mkdir()
+    shutil.copy(RESULTS / name / "arena.db", root / "arena.db")
+    return root
+
+
+@pytest.mark.parametrize("name", ROOTS)
+def test_a_committed_root_holds_each_finished_runs_final_actors(name: str, tmp_path) -> None:
+    engine = open_store(default_url(_copy_store(name, tmp_path)), create=False)
+    with Session(engine) as session:
+        last = (
+            select(Checkpoint.run_id, func.max(Checkpoint.step).label("step"))
+            .group_by(Checkpoint.run_id)
+            .subquery()
+        )
+        finals = session.execute(
+            select(Sweep.name, Checkpoint.path, Checkpoint.sha256)
+            .join(last, (last.c.run_id == Checkpoint.run_id) & (last.c.step == Checkpoint.step))
+            .join(Run, Run.id == Checkpoint.run_id)
+            .join(Sweep, Sweep.id == Run.sweep_id)
+            .where(Run.status == "done")
+        ).all()
+    engine.dispose()
+    assert finals, name
+    for sweep, path, sha in finals:
+        stored = RESULTS / name / path
+        assert stored.is_file(), (sweep, path)
+        assert hashlib.sha256(stored.read_bytes()).hexdigest() == sha, (sweep, path)
+
+
+def _documented(command: str) -> list[tuple[str, str]]:
+    """(result page, command line) of every `platform <command>` line of the results
+    pages' shell blocks, without its trailing comment."""
+    found = []
+    for page in sorted(RESULTS.glob("*.md")):
+        for line in page.read_text(encoding="utf-8").splitlines():
+            if line.startswith(f"platform {command} "):
+                found.append((page.stem, line.split("   #")[0].strip()))
+    return found
+
+
+def _run_here(line: str, name: str, root: Path, capsys) -> tuple[int, str]:
+    import shlex
+
+    from stackarena.platform.cli.main import main
+
+    argv = shlex.split(line)[1:]
+    argv = [str(root) if a == f"docs/results/{name}" else a for a in argv]
+    try:
+        main(argv)
+        code = 0
+    except SystemExit as exit_:
+        code = int(exit_.code or 0)
+    printed = capsys.readouterr()
+    return code, printed.out + printed.err
+
+
+@pytest.mark.parametrize(("page", "line"), _documented("tournament"))
+def test_a_documented_tournament_has_no_game_left_to_play(page, line, tmp_path, capsys) -> None:
+    name = line.split("--root docs/results/")[1].split()[0]
+    root = Path(shutil.copytree(RESULTS / name, tmp_path / name))
+    code, printed = _run_here(line, name, root, capsys)
+    assert code == 0, printed
+    assert " 0 games played" in printed, printed
+
+
+@pytest.mark.parametrize(("page", "line"), _documented("replay") + _documented("runs"))
+def test_a_documented_listing_or_replay_runs_on_the_committed_root(
+    page, line, tmp_path, capsys
+) -> None:
+    name = line.split("--root docs/results/")[1].split()[0]
+    root = Path(shutil.copytree(RESULTS / name, tmp_path / name))
+    line = line.replace("--out game.mp4", f"--out {tmp_path / 'game.png'}")
+    code, printed = _run_here(line, name, root, capsys)
+    assert code == 0, printed
+    if "replay" in line:
+        assert (tmp_path / "game.png").stat().st_size > 0
