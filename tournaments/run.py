@@ -24,7 +24,7 @@ from stackarena.agents.checkpoint import write_atomic
 from stackarena.agents.failpoints import failpoint
 from stackarena.platform.core.driver import Workers, holding, run_tasks
 from stackarena.platform.core.errors import ArtifactError, ConfigError
-from stackarena.platform.core.launch import check_cluster_first, check_device, existing_store
+from stackarena.platform.core.launch import check_cluster_first, check_workers, existing_store
 from stackarena.platform.core.ray_session import Placement
 from stackarena.platform.core.store import (
     Game,
@@ -111,10 +111,8 @@ def tournament_request(
 ) -> TournamentRequest:
     """The request `run_tournament` plays, every part checked before anything is written
     (ConfigError, StoreError, RayStartError). `trajectories` None: the kind's default."""
-    if workers < 1:
-        raise ConfigError(f"--workers must be ≥ 1, got {workers}")
+    check_workers(workers, device, address, no_ray)
     kept = parse_trajectories(trajectories or kind(kind_name).trajectories)
-    check_device(device, None if no_ray else address)
     url = existing_store(root, db)
     check_cluster_first(address, device, no_ray)
     return TournamentRequest(sweep, kind_name, root, url, params, kept, workers, address,

@@ -71,9 +71,10 @@ def run(
 
     study = _load(file, scale)
     if dry_run:
-        for i, line in enumerate(commands(study, workers, no_ray), 1):
-            typer.echo(f"study {study.name} [{i}/{len(study.steps())}]: platform "
-                       f"{shlex.join(line)}", err=True)  # fmt: skip
+        lines = commands(study, workers, no_ray)
+        for i, line in enumerate(lines, 1):
+            typer.echo(f"study {study.name} [{i}/{len(lines)}]: platform {shlex.join(line)}",
+                       err=True)  # fmt: skip
         _print_estimate(study, workers)
         return
     try:

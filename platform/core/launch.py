@@ -42,6 +42,13 @@ def placement_from(gpus: float | None, resources: list[str] | None, device: str)
     return Placement(share, tuple(amounts))
 
 
+def check_workers(workers: int, device: str, address: str | None, no_ray: bool) -> None:
+    """How many tasks run at once, and on what device (the cluster's GPUs, on a cluster)."""
+    if workers < 1:
+        raise ConfigError(f"--workers must be ≥ 1, got {workers}")
+    check_device(device, None if no_ray else address)
+
+
 def check_cluster_first(address: str | None, device: str, no_ray: bool) -> None:
     """Before anything is written: a cluster that can be reached, runs this code on every
     node and, for --device cuda, has a GPU."""

@@ -16,7 +16,7 @@ from stackarena.envs import spec
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.launch import (
     check_cluster_first,
-    check_device,
+    check_workers,
     existing_store,
     resolve_store,
 )
@@ -38,13 +38,11 @@ def check_running(
     no_ray: bool,
 ) -> None:
     """How the runs are trained (workers, packing, checkpoints, device, cluster)."""
-    if workers < 1:
-        raise ConfigError(f"--workers must be ≥ 1, got {workers}")
+    check_workers(workers, device, address, no_ray)
     if pack is not None and pack < 1:
         raise ConfigError(f"--pack must be ≥ 1, got {pack}")
     if not checkpoint_minutes >= 0 or checkpoint_minutes == float("inf"):
         raise ConfigError(f"--checkpoint-minutes must be ≥ 0, got {checkpoint_minutes}")
-    check_device(device, None if no_ray else address)
     check_cluster_first(address, device, no_ray)
 
 

@@ -103,7 +103,6 @@ def _tournament(step: TournamentStep, running: Running, say: Say, command: str) 
 def tournament_params(step: TournamentStep) -> Any:
     """The kind's parameters from the study's options (checked by the loader): each
     option's value as its field takes it."""
-
     chosen = kind(step.kind)
     options = {o.name: o for o in chosen.options()}
     values: dict[str, Any] = {}
@@ -140,7 +139,6 @@ class StepFailed(Exception):
 def run_study(study: Study, running: Running, say: Say) -> None:
     """Every step in order (StepFailed at the first that does not finish). A rerun
     resumes: finished work is skipped, interrupted work continues."""
-
     steps = study.steps()
     for i, step in enumerate(steps, 1):
         line = command_line(step)
