@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 # no torch; a test holds the two lists equal).
 ACTIVATION_NAMES = ("silu", "tanh", "elu", "softplus", "relu")
 CRITIC_LOSSES = ("mse", "huber")  # the critic's TD losses
+CRITIC_HEADS = ("linear", "bounded")  # the critic's output maps (`networks.bounded`)
 
 
 def _check_activation(name: str, value: object) -> None:
@@ -159,6 +160,9 @@ class MADDPGConfig(AlgorithmConfig):
     target_clip: bool = False  # clip TD targets to ±r_max/(1−γ), the game's return bound
     critic_loss: str = "mse"  # TD loss: "mse" or "huber" (Huber, δ = 1)
     critic_grad_clip: float = 0.0  # max norm of each member's critic gradient (0: none)
+    # the critic's output: "linear" (the paper's, Q = MLP) or "bounded" (Q = R·tanh(MLP/R),
+    # R = r_max/(1−γ) the game's return bound: no Q can leave it; needs a reward bound)
+    critic_head: str = "linear"
     gamma: float = 0.99  # discount
     tau: float = 0.005  # Polyak rate of the target networks (0.995 averaging)
     hidden: tuple[int, ...] = (256, 256)  # hidden units of actors and critic
@@ -221,6 +225,11 @@ def check_config(c: MADDPGConfig) -> None:
         raise ConfigError(
             f"critic_loss must be one of {', '.join(CRITIC_LOSSES)}, got {c.critic_loss!r}",
             field="critic_loss",
+        )
+    if c.critic_head not in CRITIC_HEADS:
+        raise ConfigError(
+            f"critic_head must be one of {', '.join(CRITIC_HEADS)}, got {c.critic_head!r}",
+            field="critic_head",
         )
     if not isinstance(c.target_clip, bool):
         raise ConfigError(
@@ -362,6 +371,7 @@ KEY_NEUTRAL = {
     "target_clip": False,
     "critic_loss": "mse",
     "critic_grad_clip": 0.0,
+    "critic_head": "linear",
 }
 
 

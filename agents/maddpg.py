@@ -32,6 +32,7 @@ from stackarena.agents.stackelberg import (
     plain_game_gradients,
     reference_game_gradients,
 )
+from stackarena.platform.core.errors import ConfigError
 
 # Every this many updates, the actors' objective J = E[Q(s, μ0(o0), μ1(o1))] on the batch
 # is logged (`update/actor_objective`: player 0's actor maximizes it, player 1's minimizes
@@ -52,6 +53,18 @@ class MADDPG:
         self.config, self.configs, self.spec = c, configs, spec
         self.members = len(configs)
         self.device = torch.device(c.device)
+        # the bound of every return, r_max/(1−γ) (inf: the game declares no r_max)
+        bound = spec.reward_bound
+        self.return_bound = math.inf if bound is None or c.gamma >= 1 else bound / (1.0 - c.gamma)
+        head_bound = None
+        if c.critic_head == "bounded":
+            if not math.isfinite(self.return_bound):
+                raise ConfigError(
+                    "critic_head=bounded: this game declares no reward bound (or gamma ≥ "
+                    "1), so no return bound to keep Q inside (use critic_head=linear)",
+                    field="critic_head",
+                )
+            head_bound = self.return_bound
         actors: list[list[Actor]] = [[], []]
         critics: list[Critic] = []
         for member in configs:  # each member initialized from its own seed, as alone
@@ -73,6 +86,7 @@ class MADDPG:
                     c.hidden,
                     c.critic_activation,
                     warn_piecewise_linear=c.stackelberg and not critics,
+                    bound=head_bound,
                 )
             )
         if c.stackelberg and c.stackelberg_backend == "fast":
@@ -96,9 +110,6 @@ class MADDPG:
             p for net in [*self.target_actors, self.target_critic] for p in net.parameters()
         ]
         self.updates = 0
-        # the bound of every return, r_max/(1−γ) (inf: the game declares no r_max)
-        bound = spec.reward_bound
-        self.return_bound = math.inf if bound is None or c.gamma >= 1 else bound / (1.0 - c.gamma)
         self.solver_state = solver(c.solver).initial_state(self.members, c.lam)
 
     @classmethod

@@ -202,14 +202,17 @@ def input_derivatives(
     x: Tensor,
     cols: slice,
     axes: slice | None = None,
+    bound: float | None = None,
 ) -> tuple[Tensor, Tensor | None]:
-    """∂f/∂x_c, (K, B, C), and ∂²f/∂x_a ∂x_c, (A, K, B, C), of a scalar MLP f (identity
-    output) for the input columns c in `cols` and the input axes a in `axes` (None: the
-    first derivatives alone, and None for the second).
+    """∂q/∂x_c, (K, B, C), and ∂²q/∂x_a ∂x_c, (A, K, B, C), of a scalar MLP f's output map
+    q = f (`bound` None) or q = R·tanh(f/R) (`bound` R) for the input columns c in `cols`
+    and the input axes a in `axes`, a part of `cols` (None: the first derivatives alone,
+    and None for the second).
 
     One forward pass that carries the derivatives along the A axes beside it (along an
     axis, R{z_1} is a column of W_1), then one backward pass of the adjoint and of its
-    derivatives, R{gz_i} = R{gh_i} ⊙ σ' + gh_i ⊙ σ'' ⊙ R{z_i}. f itself is never formed.
+    derivatives, R{gz_i} = R{gh_i} ⊙ σ' + gh_i ⊙ σ'' ⊙ R{z_i}. f itself is formed only
+    for a bounded output, whose chain rule is q' ∂f and q' ∂²f + q'' ∂f ∂fᵀ.
     """
     assert len(layers) > 1, "input_derivatives needs a hidden layer"
     w, b = layers[0]
@@ -217,10 +220,12 @@ def input_derivatives(
     # R{z_1} along each axis, (A, K, 1, H): broadcast over the batch
     rz = None if axes is None else w[:, :, axes].permute(2, 0, 1).unsqueeze(2)
     hidden: list[tuple[Tensor | None, Tensor | None, Tensor | None]] = []  # σ', σ'', R{z}
+    f: Tensor | None = None  # the MLP's output, formed for a bounded output map only
     for i in range(1, len(layers)):
         h, d1, d2 = _derivatives(activation, z, second=rz is not None)
         hidden.append((d1, d2, rz))
         if i == len(layers) - 1:  # the last hidden layer feeds only f
+            f = None if bound is None else _affine(layers[-1][1], h, layers[-1][0])
             break
         w, b = layers[i]
         z = _affine(b, h, w)
@@ -240,7 +245,26 @@ def input_derivatives(
         r_gh = None if r_gz is None else r_gz @ w
     if r_gh is None and axes is not None:  # piecewise-linear: no second derivatives
         r_gh = gh.new_zeros(axes.stop - axes.start, *gh.shape)
-    return gh, r_gh
+    if f is None or bound is None:
+        return gh, r_gh
+    return _bounded_output(f, bound, gh, r_gh, cols, axes)
+
+
+def _bounded_output(
+    f: Tensor, bound: float, gf: Tensor, r_gf: Tensor | None, cols: slice, axes: slice | None
+) -> tuple[Tensor, Tensor | None]:
+    """`input_derivatives` of q = R·tanh(f/R) from f, (K, B, 1), and f's: q' = 1 − t² and
+    q'' = −(2/R) t q' for t = tanh(f/R)."""
+    t = torch.tanh(f / bound)
+    d1 = torch.rsub(t * t, 1.0)  # (K, B, 1)
+    gq = gf * d1
+    if r_gf is None or axes is None:
+        return gq, None
+    assert cols.start <= axes.start and axes.stop <= cols.stop, "axes must lie in cols"
+    g_axes = gf[..., axes.start - cols.start : axes.stop - cols.start]  # ∂f/∂x_a, (K, B, A)
+    d2 = (t * d1).mul_(-2.0 / bound)
+    r_gq = r_gf * d1 + (d2 * g_axes).permute(2, 0, 1).unsqueeze(-1) * gf
+    return gq, r_gq
 
 
 class ParameterHessian:

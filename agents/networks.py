@@ -6,6 +6,7 @@ action cross-derivative ∂²Q/∂a1∂a2, which is zero almost everywhere for a
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -84,8 +85,15 @@ class Actor(nn.Module):
         return self.act_limit * torch.tanh(self.net(obs))
 
 
+def bounded(f: torch.Tensor, bound: float | None) -> torch.Tensor:
+    """The critic's output map: Q = f (None: the paper's linear head) or
+    Q = R·tanh(f/R), R = `bound` (a head that cannot leave ±R; Q ≈ f where |f| ≪ R)."""
+    return f if bound is None else torch.tanh(f / bound) * bound
+
+
 class Critic(nn.Module):
-    """Centralized Q(s, a1, a2): player 1's (`player_0`'s) expected return."""
+    """Centralized Q(s, a1, a2): player 1's (`player_0`'s) expected return, the MLP's
+    output itself or, with a `bound` R, R·tanh(MLP/R) (`bounded`)."""
 
     def __init__(
         self,
@@ -94,10 +102,14 @@ class Critic(nn.Module):
         hidden: Sequence[int],
         activation: str,
         warn_piecewise_linear: bool = True,
+        bound: float | None = None,
     ) -> None:
         super().__init__()
+        if bound is not None and not (math.isfinite(bound) and bound > 0):
+            raise ValueError(f"a bounded critic's bound must be finite and > 0, got {bound!r}")
         self.net = mlp([state_dim + act_dims[0] + act_dims[1], *hidden, 1], activation)
         self.activation = activation
+        self.bound = bound
         if warn_piecewise_linear and activation in PIECEWISE_LINEAR:
             warnings.warn(
                 f"a {activation} critic has ∂²Q/∂a1∂a2 = 0 almost everywhere: the Stackelberg "
@@ -106,7 +118,7 @@ class Critic(nn.Module):
             )
 
     def forward(self, state: torch.Tensor, a1: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat((state, a1, a2), dim=-1)).squeeze(-1)
+        return bounded(self.net(torch.cat((state, a1, a2), dim=-1)).squeeze(-1), self.bound)
 
 
 def per_member(metrics: dict[str, torch.Tensor], members: int) -> list[dict[str, float]]:
@@ -193,12 +205,15 @@ class StackedActor(nn.Module):
 
 
 class StackedCritic(nn.Module):
-    """K centralized critics Q(s, a1, a2), stacked (`StackedMLP`)."""
+    """K centralized critics Q(s, a1, a2) of one output map, stacked (`StackedMLP`)."""
 
     def __init__(self, members: Sequence[Critic]) -> None:
         super().__init__()
+        if len({m.bound for m in members}) > 1:
+            raise UnsupportedNetworkError("StackedCritic: the members' output bounds differ")
         self.activation = members[0].activation
+        self.bound = members[0].bound
         self.net = StackedMLP([m.net for m in members], self.activation)
 
     def forward(self, state: torch.Tensor, a1: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat((state, a1, a2), dim=-1)).squeeze(-1)
+        return bounded(self.net(torch.cat((state, a1, a2), dim=-1)).squeeze(-1), self.bound)

@@ -196,7 +196,7 @@ def _critic_input_derivatives(
     ds, d0 = state.shape[-1], actions[0].shape[-1]
     x = torch.cat((state, *actions), dim=-1)
     ga, r_ga = input_derivatives(
-        critic.net.layers(), critic.activation, x, slice(ds, x.shape[-1]), axes
+        critic.net.layers(), critic.activation, x, slice(ds, x.shape[-1]), axes, critic.bound
     )
     return (ga[..., :d0], ga[..., d0:]), r_ga
 
@@ -231,7 +231,8 @@ def _batched_matvec(m: Tensor, v: Tensor) -> Tensor:
 
 def check_fast_path(net: nn.Module) -> None:
     """Refuse what the hand-written passes do not model: an actor other than
-    act_limit·tanh(MLP) or a critic other than Q(s, a1, a2) = MLP([s, a1, a2]), or an MLP
+    act_limit·tanh(MLP) or a critic other than Q(s, a1, a2) = MLP([s, a1, a2]) or its
+    bounded R·tanh(MLP/R), or an MLP
     with anything but Linear layers and its one activation at its default parameters."""
     if not isinstance(net, (Actor, Critic, StackedActor, StackedCritic)):
         raise UnsupportedNetworkError(

@@ -85,6 +85,36 @@ def test_the_metrics_are_per_sample_extremes_and_shares() -> None:
     assert torch.equal(m._update_critic(data)["target_out_of_bound"], torch.ones(2))
 
 
+def test_a_bounded_critic_head_keeps_every_q_inside_the_return_bound() -> None:
+    """critic_head=bounded: Q = R·tanh(f/R) with R the return bound, for the online and
+    the target critic; near 0 it is the linear head's f; a game without a reward bound
+    refuses it in one line, naming the field."""
+    from stackarena.platform.core.errors import ConfigError
+    from stackarena.platform.experiments.grid import make_grid
+
+    m, linear = learner(critic_head="bounded"), learner()
+    assert m.critic.bound == m.target_critic.bound == pytest.approx(100.0)
+    data = batch(2, seed=4)
+    with torch.no_grad():
+        f = linear.critic(data["state"], data["act0"], data["act1"])  # same seeds: same MLP
+        q = m.critic(data["state"], data["act0"], data["act1"])
+    torch.testing.assert_close(q, 100.0 * torch.tanh(f / 100.0))
+    torch.testing.assert_close(q, f, rtol=1e-3, atol=1e-6)  # |f| ≪ R: the linear head
+    blow_up_target_critic(m, 1e4)  # the MLP's output far outside: Q stays inside
+    target, outside = m.td_target(data)
+    assert target.abs().max() <= 100.0 + 1.0 and torch.equal(outside, torch.zeros(2))
+    with pytest.raises(ConfigError, match="no reward bound") as error:
+        MADDPG(
+            [default_config("hopper", "maddpg", critic_head="bounded", **SMALL)],
+            GameSpec.from_env(make("hopper")),
+        )
+    assert error.value.field == "critic_head"
+    with pytest.raises(ConfigError, match="no reward bound"):  # a sweep refuses it first
+        make_grid("hopper", ("maddpg",), overrides={"critic_head": "bounded"})
+    with pytest.raises(ConfigError, match="critic_head must be one of linear, bounded"):
+        default_config("cartpoles", "maddpg", critic_head="tanh")
+
+
 def test_the_huber_loss_is_each_members_mean_huber() -> None:
     m = learner(critic_loss="huber")
     data = batch(2, seed=2)

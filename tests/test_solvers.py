@@ -203,12 +203,13 @@ def dense_gauss_newton_solution(critic, actors, state, obs, leader, lam):
 
 @pytest.mark.parametrize("leader", [0, 1])
 @pytest.mark.parametrize("backend", ["fast", "reference"])
-def test_gauss_newton_equals_the_dense_ggn_solve(leader, backend) -> None:
+@pytest.mark.parametrize("bound", [None, 0.5])  # the critic's linear or bounded head
+def test_gauss_newton_equals_the_dense_ggn_solve(leader, backend, bound) -> None:
     """Both backends' gauss-newton leader gradients equal the one from the dense GGN
     solve: the implicit term computed from x = (G + λI)⁻¹ b by the exact solve."""
     from stackarena.agents.stackelberg import reference_game_gradients
 
-    critic, actors, state, obs = tiny_game(seed=11)
+    critic, actors, state, obs = tiny_game(seed=11, bound=bound)
     x = dense_gauss_newton_solution(critic, actors, state, obs, leader, 0.7)
     # the leader's gradient from that x: g_L = ∇θL f_L − (∂²f_F/∂θL∂θF)ᵀ x
     follower = 1 - leader
@@ -227,10 +228,11 @@ def test_gauss_newton_equals_the_dense_ggn_solve(leader, backend) -> None:
 
 
 @pytest.mark.parametrize("name", list(SOLVERS))
-def test_fast_and_reference_backends_agree_for_every_solver(name) -> None:
+@pytest.mark.parametrize("bound", [None, 0.5])
+def test_fast_and_reference_backends_agree_for_every_solver(name, bound) -> None:
     from stackarena.agents.stackelberg import reference_game_gradients
 
-    critic, actors, state, obs = tiny_game(seed=12)
+    critic, actors, state, obs = tiny_game(seed=12, bound=bound)
     results = []
     for run in (critic_game_gradients, reference_game_gradients):
         request = LeaderSolve(0.4, 6, 1e-14, name, solver(name).initial_state(1, 0.4), True)

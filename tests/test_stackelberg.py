@@ -121,7 +121,9 @@ def test_small_lambda_approaches_the_exact_total_derivative(leader: int) -> None
 
 
 # Tiny networks: the fast path against materialized Hessians and an explicit solve -----
-def tiny_game(critic_activation: str = "silu", seed: int = 0, act_dims=(2, 3)):
+def tiny_game(critic_activation: str = "silu", seed: int = 0, act_dims=(2, 3), bound=None):
+    """Tiny actors and critic; `bound`: the critic's bounded head R·tanh(MLP/R) (R = 0.5 is
+    on the scale of these critics' outputs, so its curvature shows)."""
     torch.manual_seed(seed)
     obs_dims, state_dim, batch = (3, 4), 5, 16
     actors = (
@@ -130,7 +132,7 @@ def tiny_game(critic_activation: str = "silu", seed: int = 0, act_dims=(2, 3)):
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        critic = Critic(state_dim, act_dims, (7, 6), critic_activation)
+        critic = Critic(state_dim, act_dims, (7, 6), critic_activation, bound=bound)
     state = torch.randn(batch, state_dim)
     obs = (torch.randn(batch, obs_dims[0]), torch.randn(batch, obs_dims[1]))
     return critic, actors, state, obs
@@ -173,8 +175,9 @@ def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float
 
 @pytest.mark.parametrize("leader", [0, 1])
 @pytest.mark.parametrize("lam", [0.5, 5.0])
-def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float) -> None:
-    critic, actors, state, obs = tiny_game()
+@pytest.mark.parametrize("bound", [None, 0.5])  # the paper's linear critic head; a bounded one
+def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float, bound) -> None:
+    critic, actors, state, obs = tiny_game(bound=bound)
     grads, diag = critic_game_gradients(
         critic, actors, state, obs, leader=leader, lam=lam, cg_iters=200, cg_tol=1e-14
     )
@@ -187,9 +190,10 @@ def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float) -> No
 
 
 @pytest.mark.parametrize("leader", [0, 1])
-def test_one_dimensional_actions_take_the_same_solution(leader: int) -> None:
+@pytest.mark.parametrize("bound", [None, 0.5])
+def test_one_dimensional_actions_take_the_same_solution(leader: int, bound) -> None:
     """Cartpoles' 1-D actions go a path of their own through the critic's derivatives."""
-    critic, actors, state, obs = tiny_game(seed=4, act_dims=(1, 1))
+    critic, actors, state, obs = tiny_game(seed=4, act_dims=(1, 1), bound=bound)
     grads, _ = critic_game_gradients(critic, actors, state, obs, leader, 0.5, 200, 1e-14)
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
     torch.testing.assert_close(vector(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
@@ -197,9 +201,10 @@ def test_one_dimensional_actions_take_the_same_solution(leader: int) -> None:
 
 
 @pytest.mark.parametrize("act_dims", [(2, 3), (1, 1)])
-def test_plain_gradients_are_autograds_of_j(act_dims) -> None:
+@pytest.mark.parametrize("bound", [None, 0.5])
+def test_plain_gradients_are_autograds_of_j(act_dims, bound) -> None:
     """MADDPG's update: −∇θ0 J and ∇θ1 J by the hand-written passes, against autograd."""
-    critic, actors, state, obs = tiny_game(seed=6, act_dims=act_dims)
+    critic, actors, state, obs = tiny_game(seed=6, act_dims=act_dims, bound=bound)
     j = critic(state, actors[0](obs[0]), actors[1](obs[1])).mean()
     got = plain_game_gradients(*one(critic, actors, state, obs))
     for sign, actor, grads in zip((-1.0, 1.0), actors, got, strict=True):

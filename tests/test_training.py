@@ -62,6 +62,7 @@ RESUMED = [
     # the damped solver's shifts are part of the state (λ = 0: it raises them throughout)
     ("st-maddpg", {"solver": "damped", "lam": 0.0, "target_clip": True,
                    "critic_loss": "huber", "critic_grad_clip": 1.0, "residual_every": 3}),
+    ("st-maddpg", {"solver": "minres", "critic_head": "bounded"}),
 ]  # fmt: skip
 
 

@@ -81,95 +81,121 @@ def play_chunk(
     Per step, each trained agent acts once, on the rows of the running games it plays
     in that role; each scripted player (one per game) acts on its own game's row.
     """
-    envs = [make(env_id, **{**env_options, **dict(m.env_options)}) for m in matches]
-    stats = spec(env_id).episode_stats  # what the game reports of a game (fencing: attacks)
-    agents = envs[0].possible_agents
-    # For each role: {trained agent label: (policy, game indices)}, and scripted players.
+    games = _Games(env_id, env_options, matches, record)
+    trained, scripted = _players(env_id, matches, games, load)
+    while games.active:
+        for i in range(2):
+            for policy, rows in trained[i].values():
+                running = [g for g in rows if games.running[g]]
+                if running:
+                    games.acts[i][running] = policy.act(games.obs[i][running])
+            for g, player in scripted[i].items():
+                if games.running[g]:
+                    games.acts[i][g] = player.act(games.obs[i][g : g + 1])[0]
+        games.active = [g for g in games.active if games.step(g)]
+    return [games.result(g, trajectory_dir) for g in range(len(matches))]
+
+
+Players = tuple[list[dict[str, tuple[Policy, list[int]]]], list[dict[int, Policy]]]
+
+
+def _players(env_id: str, matches: Sequence[Match], games: _Games, load: PolicyLoader) -> Players:
+    """For each role, {trained agent's label: (policy, the games it plays)} and {game:
+    scripted player} (one per game, seeded by the game)."""
     trained: list[dict[str, tuple[Policy, list[int]]]] = [{}, {}]
     scripted: list[dict[int, Policy]] = [{}, {}]
     for g, m in enumerate(matches):
         for i, ref in enumerate((m.p0, m.p1)):
             if ref.kind == "scripted":
-                space = envs[0].action_space(agents[i])
+                space = games.envs[0].action_space(games.agents[i])
                 scripted[i][g] = make_scripted(ref.name, env_id, space, m.seed * 2 + i)
             elif ref.label in trained[i]:
                 trained[i][ref.label][1].append(g)
             else:
                 trained[i][ref.label] = (load(ref, i), [g])
+    return trained, scripted
 
-    n = len(matches)
-    obs = [np.zeros((n, *envs[0].observation_space(a).shape), np.float32) for a in agents]
-    for g, (env, m) in enumerate(zip(envs, matches, strict=True)):
-        o, _ = env.reset(seed=m.seed)
-        obs[0][g], obs[1][g] = o[agents[0]], o[agents[1]]
-    acts = [np.zeros((n, *envs[0].action_space(a).shape), np.float32) for a in agents]
-    returns = [[0.0, 0.0] for _ in range(n)]
-    lengths = [0] * n
-    outcomes = ["ongoing"] * n
-    final_stats: list[dict[str, Any]] = [{} for _ in range(n)]
-    traj: list[dict[str, list] | None] = [
-        {"obs0": [], "obs1": [], "act0": [], "act1": [], "reward": [], "state": []} if r else None
-        for r in record
-    ]
-    a0, a1 = agents
-    active = list(range(n))
-    running = np.ones(n, dtype=bool)
-    while active:
-        for i in range(2):
-            for policy, games in trained[i].values():
-                rows = [g for g in games if running[g]]
-                if rows:
-                    acts[i][rows] = policy.act(obs[i][rows])
-            for g, player in scripted[i].items():
-                if running[g]:
-                    acts[i][g] = player.act(obs[i][g : g + 1])[0]
-        still = []
-        for g in active:
-            env = envs[g]
-            t = traj[g]
-            act0, act1 = acts[0][g], acts[1][g]
-            if t is not None:
-                t["state"].append(env.state())
-                t["obs0"].append(obs[0][g].copy())
-                t["obs1"].append(obs[1][g].copy())
-                t["act0"].append(act0.copy())
-                t["act1"].append(act1.copy())
-            o, rewards, terms, truncs, infos = env.step({a0: act0, a1: act1})
-            total = returns[g]
-            total[0] += rewards[a0]
-            total[1] += rewards[a1]
-            lengths[g] += 1
-            if t is not None:
-                t["reward"].append(rewards[a0])
-            if terms[a0] or truncs[a0]:
-                outcomes[g] = infos[a0].get("outcome", "draw")
-                final_stats[g] = {k: infos[a1][k] for k in stats if k in infos[a1]}
-                running[g] = False
-            else:
-                obs[0][g] = o[a0]
-                obs[1][g] = o[a1]
-                still.append(g)
-        active = still
 
-    results = []
-    for g, m in enumerate(matches):
+class _Games:
+    """A chunk's envs, reset by their matches' seeds, and each game's running state:
+    both players' observation and action rows, returns, length, outcome, the game's
+    statistics at its end and, where recorded, its trajectory."""
+
+    def __init__(
+        self,
+        env_id: str,
+        env_options: dict[str, Any],
+        matches: Sequence[Match],
+        record: Sequence[bool],
+    ) -> None:
+        self.matches = matches
+        self.envs = [make(env_id, **{**env_options, **dict(m.env_options)}) for m in matches]
+        self.stats = spec(env_id).episode_stats  # what the game reports of a game
+        self.agents = self.envs[0].possible_agents
+        n, first = len(matches), self.envs[0]
+        self.obs = [
+            np.zeros((n, *first.observation_space(a).shape), np.float32) for a in self.agents
+        ]
+        for g, (env, m) in enumerate(zip(self.envs, matches, strict=True)):
+            o, _ = env.reset(seed=m.seed)
+            self.obs[0][g], self.obs[1][g] = o[self.agents[0]], o[self.agents[1]]
+        self.acts = [np.zeros((n, *first.action_space(a).shape), np.float32) for a in self.agents]
+        self.returns = [[0.0, 0.0] for _ in range(n)]
+        self.lengths = [0] * n
+        self.outcomes = ["ongoing"] * n
+        self.final_stats: list[dict[str, Any]] = [{} for _ in range(n)]
+        self.traj: list[dict[str, list] | None] = [
+            {"obs0": [], "obs1": [], "act0": [], "act1": [], "reward": [], "state": []}
+            if r else None
+            for r in record
+        ]  # fmt: skip
+        self.active = list(range(n))
+        self.running = np.ones(n, dtype=bool)
+
+    def step(self, g: int) -> bool:
+        """Step game g on its action rows; whether it still runs."""
+        env, t, (a0, a1) = self.envs[g], self.traj[g], self.agents
+        act0, act1 = self.acts[0][g], self.acts[1][g]
+        if t is not None:
+            t["state"].append(env.state())
+            t["obs0"].append(self.obs[0][g].copy())
+            t["obs1"].append(self.obs[1][g].copy())
+            t["act0"].append(act0.copy())
+            t["act1"].append(act1.copy())
+        o, rewards, terms, truncs, infos = env.step({a0: act0, a1: act1})
+        total = self.returns[g]
+        total[0] += rewards[a0]
+        total[1] += rewards[a1]
+        self.lengths[g] += 1
+        if t is not None:
+            t["reward"].append(rewards[a0])
+        if terms[a0] or truncs[a0]:
+            self.outcomes[g] = infos[a0].get("outcome", "draw")
+            self.final_stats[g] = {k: infos[a1][k] for k in self.stats if k in infos[a1]}
+            self.running[g] = False
+            return False
+        self.obs[0][g] = o[a0]
+        self.obs[1][g] = o[a1]
+        return True
+
+    def result(self, g: int, trajectory_dir: Path | None) -> GameResult:
+        m, (a0, a1) = self.matches[g], self.agents
         result = GameResult(
             m,
-            returns[g][0],
-            lengths[g],
-            outcomes[g],
-            {a0: returns[g][0], a1: returns[g][1]},
-            {**dict(m.env_options), **final_stats[g]},
+            self.returns[g][0],
+            self.lengths[g],
+            self.outcomes[g],
+            {a0: self.returns[g][0], a1: self.returns[g][1]},
+            {**dict(m.env_options), **self.final_stats[g]},
         )
-        t = traj[g]
+        t = self.traj[g]
         if t is not None and trajectory_dir is not None:
             arrays = {k: np.asarray(np.stack(v), dtype=np.float32) for k, v in t.items()}
             name = f"{_safe(m.p0.label)}__{_safe(m.p1_label)}__{m.game_index:05d}.npz"
             result.data = trajectory_bytes(arrays)
             result.sha256 = hashlib.sha256(result.data).hexdigest()
             result.trajectory = str(trajectory_dir / name)
-        results.append(result)
-    return results
+        return result
 
 
 def _safe(label: str) -> str:
