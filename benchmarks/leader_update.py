@@ -1,10 +1,12 @@
 """Time of one ST-MADDPG leader update over one plain actor update, same run.
 
-    python benchmarks/leader_update.py [--solver cg] [--device cpu] [--repeats 400]
+    python benchmarks/leader_update.py [--solver cg] [--products 5] [--critic-head linear]
 
-Leader update: the regularized total derivative with a budget of 5 Hessian-vector
-products (the follower's plain gradient comes with it) + the optimizer step, by the
-registered solver `--solver` and, as the reference, by `cg`. Plain actor update: the
+Leader update: the regularized total derivative with a budget of `--products` (5)
+Hessian-vector products (the follower's plain gradient comes with it) + the optimizer
+step, by the registered solver `--solver` and, as the reference, by `cg`, through a
+critic of `--critic-head` (with `bounded`, the same update through the linear head is
+timed too, and the line `critic head bounded: <h>x linear` printed). Plain actor update: the
 gradient of J for one actor + the optimizer step. Batch 100, 2×256 networks, one
 thread, CompetitiveCartpoles-v0 dimensions, a learner of one member (`--members K`: K
 members, times per member). The last line is `solver NAME: <r>x plain, <s>x cg` (goals:
@@ -46,13 +48,18 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=100)
     parser.add_argument("--members", type=int, default=1)
     parser.add_argument("--solver", default="cg", choices=sorted(SOLVERS))
+    parser.add_argument("--products", type=int, default=5)
+    parser.add_argument("--critic-head", default="linear", choices=["linear", "bounded"])
     args = parser.parse_args()
     torch.set_num_threads(1)
     device = torch.device(args.device)
     spec = GameSpec.from_env(make("cartpoles"))
-    config = default_config("CompetitiveCartpoles-v0", "st-maddpg", device=args.device)
+    config = default_config(
+        "CompetitiveCartpoles-v0", "st-maddpg", device=args.device, critic_head=args.critic_head
+    )
     k = args.members
     learner = MADDPG([config.replace(seed=s) for s in range(k)], spec)
+    linear = MADDPG([config.replace(seed=s, critic_head="linear") for s in range(k)], spec)
     g = torch.Generator(device="cpu").manual_seed(0)
     state = torch.randn(k, args.batch, spec.state_dim, generator=g).to(device)
     obs = tuple(torch.randn(k, args.batch, d, generator=g).to(device) for d in spec.obs_dims)
@@ -65,12 +72,12 @@ def main() -> None:
             p.grad = grad
         optim.step()
 
-    def leader_update(name: str):
-        request = LeaderSolve(1.0, 5, 0.0, name, solver(name).initial_state(k, 1.0))
+    def leader_update(name: str, critic=learner.critic):
+        request = LeaderSolve(1.0, args.products, 0.0, name, solver(name).initial_state(k, 1.0))
 
         def update() -> None:
             grads, _ = critic_game_gradients(
-                learner.critic,
+                critic,
                 (learner.actors[0], learner.actors[1]),
                 state,
                 obs,  # type: ignore[arg-type]
@@ -86,6 +93,8 @@ def main() -> None:
     # Interleaved rounds, best of each: a shared machine's noise hits all alike.
     rounds = 20
     fns = {"plain": plain, "cg": leader_update("cg"), args.solver: leader_update(args.solver)}
+    if args.critic_head == "bounded":
+        fns["linear head"] = leader_update(args.solver, linear.critic)
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(rounds):
         for name, fn in fns.items():
@@ -93,7 +102,12 @@ def main() -> None:
     best = {name: min(t) / k for name, t in times.items()}
     print(f"plain actor update:   {best['plain'] * 1e3:8.3f} ms")
     for name in dict.fromkeys(["cg", args.solver]):
-        print(f"ST-MADDPG leader update ({name}, 5 products): {best[name] * 1e3:8.3f} ms")
+        print(
+            f"ST-MADDPG leader update ({name}, {args.products} products): "
+            f"{best[name] * 1e3:8.3f} ms"
+        )
+    if "linear head" in best:
+        print(f"critic head bounded: {best[args.solver] / best['linear head']:.2f}x linear")
     print(
         f"solver {args.solver}: {best[args.solver] / best['plain']:.2f}x plain, "
         f"{best[args.solver] / best['cg']:.2f}x cg"
