@@ -139,7 +139,8 @@ def tiny_game(critic_activation: str = "silu", seed: int = 0, act_dims=(2, 3), b
 
 
 def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float):
-    """g_L from the SPEC's formula, every matrix materialized by torch.func."""
+    """g_L = ∇θL f_L − (∂²f_F/∂θF∂θL)ᵀ (H_FF + λI)⁻¹ ∇θF f_L, the paper's total
+    derivative, every matrix materialized by torch.func."""
     follower = 1 - leader
     params = [{k: v.detach() for k, v in a.named_parameters()} for a in actors]
     names = [list(p) for p in params]
