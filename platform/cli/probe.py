@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import StoreError, confined
+
+if TYPE_CHECKING:
+    from stackarena.agents.probe import SolverRow, Spectrum
 
 
 def register(app: typer.Typer) -> None:
@@ -86,21 +89,26 @@ def probe(
             "solvers": [r.__dict__ for r in rows],
         }, indent=2))  # fmt: skip
     else:
-        typer.echo(f"probe of {where}")
-        typer.echo(f"{'batch':>5} {'params':>7} {'λ_min':>10} {'λ_max':>10} {'# < −λ':>7} "
-                   f"{'bᵀHb/‖b‖²':>10}")  # fmt: skip
-        for s in spectra:
-            typer.echo(f"{s.batch:5d} {s.parameters:7d} {s.lam_min:10.4g} {s.lam_max:10.4g} "
-                       f"{s.below_minus_lam:7d} {s.rayleigh:10.4g}")  # fmt: skip
-        typer.echo(f"{'batch':>5} {'solver':13s} {'λ_eff':>8} {'iters':>5} {'trunc':>5} "
-                   f"{'res own':>9} {'res true':>9} {'cos own':>8} {'cos true':>8}")  # fmt: skip
-        for r in rows:
-            truncated = "yes" if r.truncated else "no"
-            typer.echo(f"{r.batch:5d} {r.solver:13s} {r.lam_eff:8.4g} {r.iterations:5.0f} "
-                       f"{truncated:>5} {r.residual_own:9.3g} {r.residual_true:9.3g} "
-                       f"{r.cosine_own:8.3f} {r.cosine_true:8.3f}")  # fmt: skip
+        _echo_probe(where, spectra, rows)
     folder = out or confined(root, "reports")
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"probe-{sweep}-run{run}-step{target['step']}.png"
     probe_figure(spectra, rows, f"Probe of {where}").savefig(path, dpi=110)
     typer.echo(f"wrote {path}")
+
+
+def _echo_probe(where: str, spectra: list[Spectrum], rows: list[SolverRow]) -> None:
+    """The probe's two tables: each batch's spectrum, then each solver's solve."""
+    typer.echo(f"probe of {where}")
+    typer.echo(f"{'batch':>5} {'params':>7} {'λ_min':>10} {'λ_max':>10} {'# < −λ':>7} "
+               f"{'bᵀHb/‖b‖²':>10}")  # fmt: skip
+    for s in spectra:
+        typer.echo(f"{s.batch:5d} {s.parameters:7d} {s.lam_min:10.4g} {s.lam_max:10.4g} "
+                   f"{s.below_minus_lam:7d} {s.rayleigh:10.4g}")  # fmt: skip
+    typer.echo(f"{'batch':>5} {'solver':13s} {'λ_eff':>8} {'iters':>5} {'trunc':>5} "
+               f"{'res own':>9} {'res true':>9} {'cos own':>8} {'cos true':>8}")  # fmt: skip
+    for r in rows:
+        truncated = "yes" if r.truncated else "no"
+        typer.echo(f"{r.batch:5d} {r.solver:13s} {r.lam_eff:8.4g} {r.iterations:5.0f} "
+                   f"{truncated:>5} {r.residual_own:9.3g} {r.residual_true:9.3g} "
+                   f"{r.cosine_own:8.3f} {r.cosine_true:8.3f}")  # fmt: skip
