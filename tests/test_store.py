@@ -114,4 +114,4 @@ def test_the_committed_stores_of_earlier_releases_key_their_runs_as_today(tmp_pa
                 assert stored <= planned, (committed.parent.name, sweep.name)
                 checked += 1
         engine.dispose()
-    assert checked == 9  # cartpoles (3 sweeps), fencing, hopper, solvers (4 critic remedies)
+    assert checked == 11  # cartpoles (3 sweeps), fencing, hopper, solvers (6: its phases)
