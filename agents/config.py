@@ -67,6 +67,11 @@ class AlgorithmConfig:
             values["hidden"] = tuple(values["hidden"])
         return cls(**values)
 
+    def check_for_game(self, reward_bound: float | None) -> None:
+        """Raise ConfigError for a field this game cannot take; `reward_bound` is the
+        game's bound on |per-step reward| (its `EnvSpec`; None: unbounded). The learner
+        and the sweep's grid (before it stores anything) both call it."""
+
 
 def _check_algo(config: AlgorithmConfig, family: type) -> None:
     """`config.algo` is a registered algorithm whose config class is this one's."""
@@ -180,6 +185,21 @@ class MADDPGConfig(AlgorithmConfig):
 
     def __post_init__(self) -> None:
         check_config(self)
+
+    def return_bound(self, reward_bound: float | None) -> float:
+        """The bound of every discounted return, r_max/(1−γ) (inf where the game declares
+        no reward bound or γ = 1)."""
+        if reward_bound is None or self.gamma >= 1:
+            return math.inf
+        return reward_bound / (1.0 - self.gamma)
+
+    def check_for_game(self, reward_bound: float | None) -> None:
+        if self.critic_head == "bounded" and not math.isfinite(self.return_bound(reward_bound)):
+            raise ConfigError(
+                "critic_head=bounded: this game declares no reward bound (or gamma ≥ 1), so "
+                "no return bound to keep Q inside (use critic_head=linear)",
+                field="critic_head",
+            )
 
 
 def check_config(c: MADDPGConfig) -> None:

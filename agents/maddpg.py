@@ -32,7 +32,6 @@ from stackarena.agents.stackelberg import (
     plain_game_gradients,
     reference_game_gradients,
 )
-from stackarena.platform.core.errors import ConfigError
 
 # Every this many updates, the actors' objective J = E[Q(s, μ0(o0), μ1(o1))] on the batch
 # is logged (`update/actor_objective`: player 0's actor maximizes it, player 1's minimizes
@@ -53,18 +52,9 @@ class MADDPG:
         self.config, self.configs, self.spec = c, configs, spec
         self.members = len(configs)
         self.device = torch.device(c.device)
-        # the bound of every return, r_max/(1−γ) (inf: the game declares no r_max)
-        bound = spec.reward_bound
-        self.return_bound = math.inf if bound is None or c.gamma >= 1 else bound / (1.0 - c.gamma)
-        head_bound = None
-        if c.critic_head == "bounded":
-            if not math.isfinite(self.return_bound):
-                raise ConfigError(
-                    "critic_head=bounded: this game declares no reward bound (or gamma ≥ "
-                    "1), so no return bound to keep Q inside (use critic_head=linear)",
-                    field="critic_head",
-                )
-            head_bound = self.return_bound
+        c.check_for_game(spec.reward_bound)
+        self.return_bound = c.return_bound(spec.reward_bound)  # r_max/(1−γ); inf: none
+        head_bound = self.return_bound if c.critic_head == "bounded" else None
         actors: list[list[Actor]] = [[], []]
         critics: list[Critic] = []
         for member in configs:  # each member initialized from its own seed, as alone

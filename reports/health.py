@@ -21,6 +21,7 @@ CRITIC_METRICS = (
     "update/target_out_of_bound",
 )
 OUTSIDE = 0.10  # a critic whose Q leaves the bound by more than 10% is flagged
+WITHIN_SHARE = 0.95  # a setting whose solves meet a `Diagnostic.within` on fewer is flagged
 
 
 def metric_names() -> list[str]:
@@ -143,6 +144,11 @@ def solve_health(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
             row[d.label] = value
             if d.flag_above is not None and value > d.flag_above:
                 problems.append(f"{d.label} {value:.3g} (above {d.flag_above:g})")
+            if d.within is not None:
+                label = f"log intervals with {d.label} ≤ {d.within:g}"
+                row[label] = within = float((values["value"] <= d.within).mean())
+                if within < WITHIN_SHARE:
+                    problems.append(f"{label}: {within:.0%} (below {WITHIN_SHARE:.0%})")
         rows.append(row)
         if problems:
             warnings.append(

@@ -111,6 +111,9 @@ def test_a_bounded_critic_head_keeps_every_q_inside_the_return_bound() -> None:
     assert error.value.field == "critic_head"
     with pytest.raises(ConfigError, match="no reward bound"):  # a sweep refuses it first
         make_grid("hopper", ("maddpg",), overrides={"critic_head": "bounded"})
+    with pytest.raises(ConfigError, match="no reward bound"):  # as one value of an axis
+        make_grid("hopper", ("maddpg",), axes={"critic_head": ("linear", "bounded")})
+    make_grid("hopper", ("maddpg",), axes={"critic_head": ("linear",)})
     with pytest.raises(ConfigError, match="critic_head must be one of linear, bounded"):
         default_config("cartpoles", "maddpg", critic_head="tanh")
 

@@ -127,6 +127,9 @@ def test_diagnostics_are_flagged_in_words_past_a_threshold(reported: Path) -> No
     first, second = warnings
     assert first.startswith("Warning, st-a:") and f"{truncated} 0.15 (above 0.05)" in first
     assert second.startswith("Warning, st-b:") and "residual, own system 0.155" in second
+    within = "log intervals with residual, own system ≤ 0.1"
+    assert table[within].tolist()[1] == 0.5  # st-b: one interval of two; st-a stored none
+    assert f"{within}: 50% (below 95%)" in second
 
 
 def test_a_critic_past_its_return_bound_is_flagged_with_its_step() -> None:

@@ -51,6 +51,8 @@ class Diagnostic:
     label: str  # axis and column label
     flag_above: float | None = None  # a setting whose median lies above this is flagged
     share: bool = False  # a 0/1 per update: its mean is a share of updates
+    # also shown: the share of log intervals whose mean is at most this (flagged below 95%)
+    within: float | None = None
 
 
 DIAGNOSTICS: tuple[Diagnostic, ...] = (
@@ -58,7 +60,7 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     Diagnostic("truncated", "updates truncated at non-positive curvature", 0.05, share=True),
     Diagnostic("nonpositive", "updates that met non-positive curvature", share=True),
     Diagnostic("residual_estimate", "solver's residual estimate"),
-    Diagnostic("residual_own", "residual, own system", 0.1),
+    Diagnostic("residual_own", "residual, own system", 0.1, within=0.1),
     Diagnostic("residual_true", "residual against H + λI"),
     Diagnostic("rayleigh", "bᵀHb / ‖b‖²"),
     Diagnostic("lam_eff", "λ_eff"),

@@ -291,16 +291,13 @@ def make_grid(
         if key in values or key.removeprefix(ENV_AXIS) in options:
             raise ConfigError(f"--axis {key}: also given a single value (--set/--env-option)")
     check_game_options(env_id, options, spanned)
-    heads = spanned.get("critic_head", (values.get("critic_head", "linear"),))
-    if "bounded" in heads and spec(env_id).reward_bound is None:
-        raise ConfigError(
-            f"critic_head=bounded: {env_id} declares no reward bound, so no return bound "
-            "to keep Q inside (use critic_head=linear)",
-            "critic_head",
-        )
     scheme = "paired" if paired_seeds else "setting"
-    return Grid(env_id, algos, tuple(int(x) for x in leaders), tuple(float(x) for x in lams),
+    grid = Grid(env_id, algos, tuple(int(x) for x in leaders), tuple(float(x) for x in lams),
                 seeds, steps, values, options, spanned, scheme)  # fmt: skip
+    for run in runs(grid, ""):  # the game-dependent checks, before anything is stored
+        if run.seed_index == 0:
+            run.config.check_for_game(spec(env_id).reward_bound)
+    return grid
 
 
 def parse_env_options(pairs: list[str]) -> dict[str, Any]:
