@@ -7,12 +7,12 @@ import shutil
 import sqlite3
 from pathlib import Path
 
-from stackarena.platform.core.store import SCHEMA_VERSION, default_url, open_store
+from stackarena.platform.core.store import HEAD, REVISIONS, default_url, open_store
 
 
 def release_2(url: str) -> None:
     """Turn a store into what release 2 left: its migrations down to v2, then no Alembic
-    revision (release 2 had none) and schema version 2."""
+    revision (release 2 had none) and schema version 2 in `schema_info`."""
     import sqlalchemy as sa
     from alembic import command
 
@@ -47,16 +47,30 @@ def test_a_version_2_store_is_upgraded_with_its_rows_kept(trained: Path, tmp_pat
         before = c.execute("select id, run_id, step, sha256 from checkpoints").fetchall()
     open_store(default_url(root)).dispose()
     with sqlite3.connect(root / "arena.db") as c:
-        assert c.execute("select version from schema_info").fetchone()[0] == SCHEMA_VERSION == 6
+        assert "schema_info" not in {
+            t for (t,) in c.execute("select name from sqlite_master where type='table'")
+        }  # the revision is the one schema version
         columns = {row[1] for row in c.execute("pragma table_info(checkpoints)")}
         assert "state_sha256" in columns
         assert c.execute("select id, run_id, step, sha256 from checkpoints").fetchall() == before
         assert c.execute("select count(*) from leases").fetchone()[0] == 0
-        assert c.execute("select version_num from alembic_version").fetchone()[0] == "v6"
+        assert c.execute("select version_num from alembic_version").fetchone()[0] == HEAD == "v7"
         # the games already stored get their agents as keys, scripted players none
         assert c.execute("select p0_checkpoint_id, p1_checkpoint_id from games").fetchall() == [
             (1, None)
         ]
+
+
+def test_the_named_revisions_are_the_migrations() -> None:
+    """`REVISIONS`, which opening a store reads instead of the migration scripts, lists
+    the scripts' revisions, oldest first."""
+    from alembic.script import ScriptDirectory
+
+    from stackarena.platform.core.store import _alembic
+
+    scripts = ScriptDirectory.from_config(_alembic(None))
+    assert [r.revision for r in scripts.walk_revisions()][::-1] == list(REVISIONS)
+    assert scripts.get_current_head() == HEAD
 
 
 def test_a_newer_store_is_refused(trained: Path, tmp_path: Path) -> None:
@@ -66,7 +80,7 @@ def test_a_newer_store_is_refused(trained: Path, tmp_path: Path) -> None:
 
     root = Path(shutil.copytree(trained, tmp_path / "new"))
     with sqlite3.connect(root / "arena.db") as c:
-        c.execute("update schema_info set version = 99")
+        c.execute("update alembic_version set version_num = 'v99'")
     for create in (True, False):
         with pytest.raises(StoreError, match="newer than this StackArena"):
             open_store(default_url(root), create=create)

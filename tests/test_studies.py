@@ -231,7 +231,6 @@ def test_an_earlier_releases_sweep_keeps_its_seeds(tmp_path) -> None:
     engine = sa.create_engine(url)
     with engine.begin() as c:  # the store as release 5 left it, with a release-3 grid
         command.downgrade(_alembic(c), "v5")
-        c.exec_driver_sql("update schema_info set version = 5")
     grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (0,), (1.0,), 2, 100, {}, {})
     old = {k: v for k, v in grid.to_json().items() if k not in ("axes", "seed_scheme")}
     with Session(engine) as session, session.begin():

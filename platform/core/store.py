@@ -2,8 +2,9 @@
 
 Default: a SQLite file (WAL, foreign keys on, busy timeout) under the run root; any
 SQLAlchemy URL otherwise (PostgreSQL for many machines). The driver is the only
-writer; workers send their records to it. The schema is versioned in `schema_info`
-and created or upgraded once, by the driver, when it opens the store.
+writer; workers send their records to it. The schema's version is its Alembic
+revision (`platform/core/migrations`); the driver creates or upgrades it once, when it
+opens the store.
 """
 
 from __future__ import annotations
@@ -27,18 +28,23 @@ from sqlalchemy import (
     create_engine,
     event,
     inspect,
-    select,
 )
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
-from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from stackarena.platform.core.errors import ArtifactError, NoStoreError, StoreError
 
-# 1: sweeps, runs, checkpoints, metrics; 2: + tournaments, games;
-# 3: + checkpoints.state_sha256, leases; 4: + games.p0_checkpoint_id, p1_checkpoint_id;
-# 5: + runs.pack
-SCHEMA_VERSION = 6
+# The schema's Alembic revisions, oldest first (one module each in migrations/versions;
+# a test checks the two agree): v2 sweeps, runs, checkpoints, metrics, tournaments,
+# games; v3 + checkpoints.state_sha256, leases; v4 + games' checkpoint ids; v5 +
+# runs.pack; v6 explicit grids; v7 no schema_info. Named here so that opening a store
+# reads one row, not the migration scripts.
+REVISIONS = ("v2", "v3", "v4", "v5", "v6", "v7")
+HEAD = REVISIONS[-1]
+# Before migrations shipped, a store numbered its schema in `schema_info` (version N is
+# revision vN); v7 drops that table.
+LEGACY_TABLE = "schema_info"
 
 
 def utcnow() -> dt.datetime:
@@ -47,12 +53,6 @@ def utcnow() -> dt.datetime:
 
 class Base(DeclarativeBase):
     type_annotation_map: ClassVar = {dict[str, Any]: JSON, list[Any]: JSON}
-
-
-class SchemaInfo(Base):
-    __tablename__ = "schema_info"
-    id: Mapped[int] = mapped_column(primary_key=True)
-    version: Mapped[int]
 
 
 class Sweep(Base):
@@ -283,16 +283,13 @@ def open_store(url: str, create: bool = True) -> Engine:
         with guard:
             tables = set(inspect(engine).get_table_names())
             if not create:
-                if "schema_info" not in tables:
+                if not tables & {"alembic_version", LEGACY_TABLE}:
                     engine.dispose()
                     raise NoStoreError(
                         f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
                     )
-                _check_version(engine)
-                with Session(engine) as session:
-                    version = session.scalar(select(SchemaInfo.version))
-                if version is not None and version < SCHEMA_VERSION:  # an earlier release's:
-                    with _schema_lock(engine, backend) as bind:  # its migrations only
+                if _revision(engine, tables) != HEAD:  # an earlier release's (or a newer's:
+                    with _schema_lock(engine, backend) as bind:  # refused there)
                         _create_or_upgrade(bind)
                 return engine
             with _schema_lock(engine, backend) as bind:
@@ -348,19 +345,30 @@ def _file_lock(path: Path) -> Iterator[None]:
             fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
-def _check_version(bind: Any) -> None:
-    """Refuse a store written by a newer StackArena (its schema is unknown here)."""
-    with Session(bind) as session:
-        version = session.scalar(select(SchemaInfo.version))
-    if version is not None and version > SCHEMA_VERSION:
+def _revision(bind: Any, tables: set[str]) -> str:
+    """The store's schema revision (a store of release 2, which had none: its
+    `schema_info` version's); a revision this StackArena does not know is a newer
+    release's, and refused."""
+    if "alembic_version" in tables:
+        revision = _scalar(bind, "SELECT version_num FROM alembic_version")
+    else:
+        revision = f"v{_scalar(bind, f'SELECT version FROM {LEGACY_TABLE}') or 2}"
+    if revision not in REVISIONS:
         raise StoreError(
-            f"the store has schema version {version}, newer than this StackArena's "
-            f"{SCHEMA_VERSION}; upgrade StackArena"
+            f"the store has schema revision {revision}, newer than this StackArena's "
+            f"{HEAD}; upgrade StackArena"
         )
+    return str(revision)
 
 
-# The Alembic revision of each schema version (platform/core/migrations/versions).
-REVISIONS = {2: "v2", 3: "v3", 4: "v4", 5: "v5", 6: "v6"}
+def _scalar(bind: Any, sql: str) -> Any:
+    """The first column of the first row of `sql` on an engine or a connection."""
+    if isinstance(bind, Engine):
+        with bind.connect() as connection:
+            return connection.exec_driver_sql(sql).scalar()
+    return bind.exec_driver_sql(sql).scalar()
+
+
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 
 
@@ -375,24 +383,16 @@ def _alembic(bind: Any) -> Any:
 
 def _create_or_upgrade(bind: Any) -> None:
     """A new store: every table, stamped with the newest revision. A store of an earlier
-    release: its Alembic migrations, from the revision its schema version names."""
+    release: its Alembic migrations, from its revision (release 2's: stamped first)."""
     from alembic import command
 
     tables = set(inspect(bind).get_table_names())
-    if "schema_info" not in tables:
+    if not tables & {"alembic_version", LEGACY_TABLE}:
         Base.metadata.create_all(bind)
-        command.stamp(_alembic(bind), "head")
-    else:
-        _check_version(bind)
-        if "alembic_version" not in tables:  # made before migrations shipped
-            with Session(bind) as session:
-                version = session.scalar(select(SchemaInfo.version)) or 2
-            command.stamp(_alembic(bind), REVISIONS[version])
-        command.upgrade(_alembic(bind), "head")
-    with Session(bind) as session:
-        info = session.get(SchemaInfo, 1)
-        if info is None:
-            session.add(SchemaInfo(id=1, version=SCHEMA_VERSION))
-        else:
-            info.version = SCHEMA_VERSION
-        session.flush()
+        command.stamp(_alembic(bind), HEAD)
+        return
+    revision = _revision(bind, tables)
+    if "alembic_version" not in tables:  # made before migrations shipped
+        command.stamp(_alembic(bind), revision)
+    if revision != HEAD:
+        command.upgrade(_alembic(bind), HEAD)

@@ -34,7 +34,7 @@ def test_two_openers_of_a_fresh_store_never_race_on_the_schema(tmp_path: Path) -
         assert outcomes == ["ok", "ok"], (attempt, outcomes)
         with sqlite3.connect(root / "arena.db") as c:
             assert c.execute("select count(*) from alembic_version").fetchone() == (1,)
-            assert c.execute("select count(*) from schema_info").fetchone() == (1,)
+            assert c.execute("select version_num from alembic_version").fetchone() == ("v7",)
 
 
 def test_a_file_that_is_not_a_store_is_refused_in_one_line(tmp_path: Path) -> None:
