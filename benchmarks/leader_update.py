@@ -9,8 +9,10 @@ critic of `--critic-head` (with `bounded`, the same update through the linear he
 timed too, and the line `critic head bounded: <h>x linear` printed). Plain actor update: the
 gradient of J for one actor + the optimizer step. Batch 100, 2×256 networks, one
 thread, CompetitiveCartpoles-v0 dimensions, a learner of one member (`--members K`: K
-members, times per member). The last line is `solver NAME: <r>x plain, <s>x cg` (goals:
-r ≤ 4 for cg; s ≤ 1.3 for the chosen solver).
+members, times per member). Before it, the arithmetic of each update, counted rather
+than timed: the multiply-adds of its matrix products (read from the profiler's record of
+the operators and their shapes), over the plain update's. The last line is
+`solver NAME: <r>x plain, <s>x cg` (goals: r ≤ 4 for cg; s ≤ 1.3 for the chosen solver).
 """
 
 from __future__ import annotations
@@ -39,6 +41,31 @@ def timed(fn, repeats: int, device: torch.device) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize()
     return (time.perf_counter() - start) / repeats
+
+
+# The matrix-product operators and where their two factors are among the inputs.
+PRODUCTS = {"aten::mm": 0, "aten::bmm": 0, "aten::addmm": 1, "aten::baddbmm": 1,
+            "aten::addmm_": 1, "aten::baddbmm_": 1}  # fmt: skip
+
+
+def multiply_adds(fn) -> int:
+    """The multiply-adds of the matrix products one call of `fn` runs."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        fn()
+    total = 0
+    for event in prof.events():
+        first = PRODUCTS.get(event.name)
+        if first is None:
+            continue
+        a, b = event.input_shapes[first : first + 2]
+        batch = 1
+        for d in a[:-2]:
+            batch *= d
+        total += batch * a[-2] * a[-1] * b[-1]
+    return total
 
 
 def main() -> None:
@@ -106,6 +133,9 @@ def main() -> None:
             f"ST-MADDPG leader update ({name}, {args.products} products): "
             f"{best[name] * 1e3:8.3f} ms"
         )
+    macs = {name: multiply_adds(fns[name]) for name in dict.fromkeys(["plain", "cg", args.solver])}
+    shown = ", ".join(f"{n} {macs[n] / macs['plain']:.2f}x" for n in macs if n != "plain")
+    print(f"multiply-adds in matrix products, over the plain update's: {shown}")
     if "linear head" in best:
         print(f"critic head bounded: {best[args.solver] / best['linear head']:.2f}x linear")
     print(
