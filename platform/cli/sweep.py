@@ -66,76 +66,97 @@ SET_HELP = (
 )
 
 
+# `platform sweep`'s options, each named once (the command's signature lists them)
+EnvArgument = Annotated[
+    str, typer.Argument(help="Game: a short name (cartpoles) or a versioned id.")
+]
+AlgoOption = Annotated[str, typer.Option(help="Algorithms, comma-separated.")]
+LeaderOption = Annotated[str, typer.Option(help="ST-MADDPG leaders, comma-separated (0, 1).")]
+LambdaOption = Annotated[
+    str | None,
+    typer.Option("--lambda", help="λ values, comma-separated (default: the paper's)."),
+]
+SeedsOption = Annotated[int, typer.Option(help="Seeds per setting.")]
+StepsOption = Annotated[int, typer.Option(help="Env steps per run.")]
+SetOption = Annotated[list[str] | None, typer.Option("--set", help=SET_HELP)]
+EnvOption = Annotated[
+    list[str] | None, typer.Option("--env-option", help="Game argument KEY=VALUE (repeatable).")
+]
+AxisOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--axis",
+        help="A grid axis KEY=V1,V2 (repeatable): a config key, or env.OPTION for a game "
+        "option; every setting is trained at each value (hidden=64,64/256,256).",
+    ),
+]
+WorkersOption = Annotated[int, typer.Option(help="Runs trained at once (Ray workers).")]
+AddressOption = Annotated[
+    str | None, typer.Option(help="Address of a running Ray cluster (default: local Ray).")
+]
+DeviceOption = Annotated[str, typer.Option(help="Torch device: cpu or cuda.")]
+NameOption = Annotated[
+    str | None, typer.Option(help="Sweep name (default: the game's short name).")
+]
+DryRunOption = Annotated[bool, typer.Option("--dry-run", help="Print the grid; write nothing.")]
+InitOption = Annotated[
+    str | None, typer.Option(help="Start every run from this pre-training's final pair.")
+]
+NoRayOption = Annotated[
+    bool, typer.Option("--no-ray", help="Train in this process, one run after another (no Ray).")
+]
+CheckpointMinutesOption = Annotated[
+    float,
+    typer.Option(
+        help="Also checkpoint a run after this many minutes of wall time (0: only every "
+        "checkpoint_every steps); bounds the work a crash can lose, never the results."
+    ),
+]
+PairedSeedsOption = Annotated[
+    bool,
+    typer.Option(
+        "--paired-seeds",
+        help="Give seed index i the same seed in every setting, so that settings start "
+        "from identical networks and warm-up data (an ablation; the report adds the "
+        "paired Wilcoxon test).",
+    ),
+]
+PackOption = Annotated[
+    int | None,
+    typer.Option(
+        help="Runs of one setting trained together in one task, as one population "
+        "(stacked networks, batched updates; each run keeps its own files and rows). "
+        "Default: where a population is faster (a GPU; on a CPU, hidden ≤ 128 and batch "
+        "≤ 256), enough to keep every worker busy, at most 8; else 1. A run keeps the "
+        "pack it was first planned in when a sweep resumes (the same numbers)."
+    ),
+]
+
+
 def sweep(
-    env: Annotated[str, typer.Argument(help="Game: a short name (cartpoles) or a versioned id.")],
-    algo: Annotated[str, typer.Option(help="Algorithms, comma-separated.")] = "maddpg,st-maddpg",
-    leader: Annotated[str, typer.Option(help="ST-MADDPG leaders, comma-separated (0, 1).")] = "0,1",
-    lambdas: Annotated[
-        str | None,
-        typer.Option("--lambda", help="λ values, comma-separated (default: the paper's)."),
-    ] = None,
-    seeds: Annotated[int, typer.Option(help="Seeds per setting.")] = 3,
-    steps: Annotated[int, typer.Option(help="Env steps per run.")] = 100_000,
-    set_: Annotated[list[str] | None, typer.Option("--set", help=SET_HELP)] = None,
-    env_option: Annotated[
-        list[str] | None, typer.Option("--env-option", help="Game argument KEY=VALUE (repeatable).")
-    ] = None,
-    axis: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--axis",
-            help="A grid axis KEY=V1,V2 (repeatable): a config key, or env.OPTION for a game "
-            "option; every setting is trained at each value (hidden=64,64/256,256).",
-        ),
-    ] = None,
-    workers: Annotated[int, typer.Option(help="Runs trained at once (Ray workers).")] = 2,
-    address: Annotated[
-        str | None, typer.Option(help="Address of a running Ray cluster (default: local Ray).")
-    ] = None,
-    device: Annotated[str, typer.Option(help="Torch device: cpu or cuda.")] = "cpu",
+    env: EnvArgument,
+    algo: AlgoOption = "maddpg,st-maddpg",
+    leader: LeaderOption = "0,1",
+    lambdas: LambdaOption = None,
+    seeds: SeedsOption = 3,
+    steps: StepsOption = 100_000,
+    set_: SetOption = None,
+    env_option: EnvOption = None,
+    axis: AxisOption = None,
+    workers: WorkersOption = 2,
+    address: AddressOption = None,
+    device: DeviceOption = "cpu",
     root: RootOption = Path("arena"),
     db: DbOption = None,
-    name: Annotated[
-        str | None, typer.Option(help="Sweep name (default: the game's short name).")
-    ] = None,
-    dry_run: Annotated[
-        bool, typer.Option("--dry-run", help="Print the grid; write nothing.")
-    ] = False,
-    init: Annotated[
-        str | None, typer.Option(help="Start every run from this pre-training's final pair.")
-    ] = None,
-    no_ray: Annotated[
-        bool,
-        typer.Option("--no-ray", help="Train in this process, one run after another (no Ray)."),
-    ] = False,
-    checkpoint_minutes: Annotated[
-        float,
-        typer.Option(
-            help="Also checkpoint a run after this many minutes of wall time (0: only every "
-            "checkpoint_every steps); bounds the work a crash can lose, never the results."
-        ),
-    ] = 5.0,
+    name: NameOption = None,
+    dry_run: DryRunOption = False,
+    init: InitOption = None,
+    no_ray: NoRayOption = False,
+    checkpoint_minutes: CheckpointMinutesOption = 5.0,
     gpus_per_task: GpusOption = None,
     task_resource: TaskResourceOption = None,
-    paired_seeds: Annotated[
-        bool,
-        typer.Option(
-            "--paired-seeds",
-            help="Give seed index i the same seed in every setting, so that settings start "
-            "from identical networks and warm-up data (an ablation; the report adds the "
-            "paired Wilcoxon test).",
-        ),
-    ] = False,
-    pack: Annotated[
-        int | None,
-        typer.Option(
-            help="Runs of one setting trained together in one task, as one population "
-            "(stacked networks, batched updates; each run keeps its own files and rows). "
-            "Default: where a population is faster (a GPU; on a CPU, hidden ≤ 128 and batch "
-            "≤ 256), enough to keep every worker busy, at most 8; else 1. A run keeps the "
-            "pack it was first planned in when a sweep resumes (the same numbers)."
-        ),
-    ] = None,
+    paired_seeds: PairedSeedsOption = False,
+    pack: PackOption = None,
 ) -> None:
     """Train seeded agent pairs for MADDPG and each ST-MADDPG leader × λ on Ray.
 
@@ -320,7 +341,7 @@ def pretrain(
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Config override KEY=VALUE (repeatable).")
     ] = None,
-    device: Annotated[str, typer.Option(help="Torch device: cpu or cuda.")] = "cpu",
+    device: DeviceOption = "cpu",
     root: RootOption = Path("arena"),
     db: DbOption = None,
     name: Annotated[str | None, typer.Option(help="Name (default: pretrain-<game>).")] = None,
