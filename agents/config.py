@@ -90,6 +90,17 @@ def _check_algo(config: AlgorithmConfig, family: type) -> None:
         )
 
 
+NEUTRAL = "key_neutral"  # the field metadata `since` writes
+
+
+def since(default: Any) -> Any:
+    """A config field added after runs were first keyed by their config: at `default`
+    (which must be the behaviour of the releases before it) a run's key leaves it out, so
+    that the runs those releases stored keep their keys. Every field a config class gains
+    is declared so; the committed stores' test (`tests/test_store.py`) fails otherwise."""
+    return field(default=default, metadata={NEUTRAL: default})
+
+
 @dataclass(frozen=True)
 class PPOConfig(AlgorithmConfig):
     """PPO and ST-PPO (Spinning Up's defaults)."""
@@ -146,15 +157,15 @@ class MADDPGConfig(AlgorithmConfig):
     algo: str = "maddpg"  # "maddpg" (plain gradients) or "st-maddpg" (leader's total derivative)
     leader: int | None = None  # ST-MADDPG's leader: 0 (player_0) or 1 (player_1)
     lam: float = 1.0  # λ, regularization of the follower's Hessian in the implicit map
-    solver: str = (
-        "cg"  # solver of the leader's system (agents.solvers: cg, minres, damped, gauss-newton)
-    )
+    # solver of the leader's system (agents.solvers: cg, minres, damped, gauss-newton)
+    solver: str = since("cg")
     cg_iters: int = 5  # the solver's budget of Hessian-vector products per leader update
     cg_tol: float = 1e-10  # the solver stops early when its residual is ≤ cg_tol·‖b‖
-    residual_every: int = 10  # measure the solve's residuals every N leader updates (0: never)
+    # measure the solve's residuals every N leader updates (0: never)
+    residual_every: int = since(10)
     # how the leader's total derivative is computed: "fast" (the hand-written MLP passes)
     # or "reference" (autograd's double backward, for any differentiable networks)
-    stackelberg_backend: str = "fast"
+    stackelberg_backend: str = since("fast")
     steps: int = 100_000  # env steps of training
     warmup_steps: int = 10_000  # uniform random actions for the first steps
     update_after: int = 1_000  # env steps before the first update
@@ -162,12 +173,12 @@ class MADDPGConfig(AlgorithmConfig):
     buffer_size: int = 1_000_000  # replay capacity (transitions)
     lr: float = 1e-3  # Adam step size of the actors
     critic_lr: float | None = None  # Adam step size of the critic (None: lr)
-    target_clip: bool = False  # clip TD targets to ±r_max/(1−γ), the game's return bound
-    critic_loss: str = "mse"  # TD loss: "mse" or "huber" (Huber, δ = 1)
-    critic_grad_clip: float = 0.0  # max norm of each member's critic gradient (0: none)
+    target_clip: bool = since(False)  # clip TD targets to ±r_max/(1−γ), the game's return bound
+    critic_loss: str = since("mse")  # TD loss: "mse" or "huber" (Huber, δ = 1)
+    critic_grad_clip: float = since(0.0)  # max norm of each member's critic gradient (0: none)
     # the critic's output: "linear" (the paper's, Q = MLP) or "bounded" (Q = R·tanh(MLP/R),
     # R = r_max/(1−γ) the game's return bound: no Q can leave it; needs a reward bound)
-    critic_head: str = "linear"
+    critic_head: str = since("linear")
     gamma: float = 0.99  # discount
     tau: float = 0.005  # Polyak rate of the target networks (0.995 averaging)
     hidden: tuple[int, ...] = (256, 256)  # hidden units of actors and critic
@@ -382,17 +393,10 @@ def population_key(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k not in MEMBER_FIELDS}
 
 
-# Fields added after runs were first keyed by their config: at these values they are left
-# out of a run's key, so that the runs of earlier releases keep theirs.
-KEY_NEUTRAL = {
-    "stackelberg_backend": "fast",
-    "solver": "cg",
-    "residual_every": 10,
-    "target_clip": False,
-    "critic_loss": "mse",
-    "critic_grad_clip": 0.0,
-    "critic_head": "linear",
-}
+def key_neutral(config: type[AlgorithmConfig]) -> dict[str, Any]:
+    """The fields of `config` declared with `since`, each at the value that a run's key
+    leaves it out at."""
+    return {f.name: f.metadata[NEUTRAL] for f in fields(config) if NEUTRAL in f.metadata}
 
 
 def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:

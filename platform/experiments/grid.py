@@ -21,13 +21,13 @@ from typing import Any
 
 from stackarena.agents.config import (
     ALGORITHM_SPECS,
-    KEY_NEUTRAL,
     AlgorithmConfig,
     algorithm,
     algorithms,
     config_class,
     config_fields,
     default_config,
+    key_neutral,
 )
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.values import parse_assignments
@@ -361,7 +361,7 @@ class RunSpec:
     def key(self) -> str:
         config = self.config.to_dict()
         config.pop("device")  # the same run on CPU or GPU
-        for name, neutral in KEY_NEUTRAL.items():
+        for name, neutral in key_neutral(type(self.config)).items():
             if config.get(name) == neutral:
                 config.pop(name)
         payload = {"env_id": self.env_id, "config": config}
