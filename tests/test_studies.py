@@ -41,11 +41,17 @@ def test_the_shipped_studies_validate_and_make_the_clis_commands(name, scale) ->
 
 def test_the_paper_studies_hold_the_papers_settings() -> None:
     cartpoles = load_study(STUDIES / "cartpoles.toml")
-    symmetric, force30, ablation = cartpoles.sweeps
+    symmetric, force30, ablation, *healthy = cartpoles.sweeps
     assert symmetric.seeds == force30.seeds == 4 and symmetric.steps >= 100_000
     assert symmetric.values["warmup_steps"] == 10_000 and force30.env == {"force_ratio": 0.3}
     assert ablation.axes == {"cg_iters": (5, 20)}
-    assert [t.options["games"] for t in cartpoles.tournaments] == [20, 20, 20]
+    # the reproduction again on the ablation's healthy learners: 8 paired seeds, both games
+    assert [s.env for s in healthy] == [{}, {"force_ratio": 0.3}]
+    for s in healthy:
+        assert s.seeds == 8 and s.paired_seeds and s.steps >= 100_000
+        assert s.values["warmup_steps"] == 10_000 and s.values["critic_head"] == "bounded"
+        assert (s.values["solver"], s.values["cg_iters"]) == ("minres", 10)
+    assert [t.options["games"] for t in cartpoles.tournaments] == [20] * 7
     hopper = load_study(STUDIES / "hopper.toml")
     assert hopper.sweeps[0].algos == ("maddpg", "st-maddpg", "ppo", "st-ppo")
     assert hopper.sweeps[0].lambdas == (5000,) and hopper.sweeps[0].seeds == 20
@@ -141,7 +147,7 @@ def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) 
     code, out, err = cli(capsys, "study", "run", str(study), "--scale", "quick", "--no-ray",
                          "--root", str(root))  # fmt: skip
     assert code == 0, err
-    assert "all 7 steps done" in out
+    assert "all 13 steps done" in out
     report = root / "reports" / "report-cartpoles-quick.html"
     assert report.is_file() and (root / "reports" / "report-cartpoles-quick.pdf").is_file()
     page = report.read_text()
@@ -151,7 +157,9 @@ def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) 
     with sqlite3.connect(root / "arena.db") as c:
         counts = [c.execute(f"select count(*) from {t}").fetchone()[0] for t in
                   ("runs", "checkpoints", "metrics", "games")]  # fmt: skip
-        assert counts[0] == 12 and counts[3] == 3 * 2 * 2 * 2 * 2
+        # 5 sweeps of 2 settings × 2 seeds; 5 round-robins of 2 settings × 2 × 2 seeds × 2
+        # games, 2 cross-setting tournaments of 2 pairings × 2 seeds × 2 games
+        assert counts[0] == 20 and counts[3] == 5 * 2 * 2 * 2 * 2 + 2 * 2 * 2 * 2
     code, out, err = cli(capsys, "study", "run", str(study), "--scale", "quick", "--no-ray",
                          "--root", str(root))  # fmt: skip
     assert code == 0 and "0 runs trained, 4 already done" in out
