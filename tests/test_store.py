@@ -128,4 +128,4 @@ def test_the_committed_stores_of_earlier_releases_key_their_runs_as_today(tmp_pa
                 assert stored <= planned, (committed.parent.name, sweep.name)
                 checked += 1
         engine.dispose()
-    assert checked == 11  # cartpoles (3 sweeps), fencing, hopper, solvers (6: its phases)
+    assert checked == 13  # cartpoles (5 sweeps), fencing, hopper, solvers (6: its phases)
