@@ -85,6 +85,9 @@ def _unwrap_helps(group: typer.Typer) -> None:
             _unwrap_helps(sub_group.typer_instance)
 
 
+INTERRUPTED = "interrupted; rerun the same command to resume"
+
+
 def main(argv: list[str] | None = None) -> None:
     _register()
     try:  # Typer ≥ 0.24 carries its own copy of Click
@@ -105,9 +108,10 @@ def main(argv: list[str] | None = None) -> None:
         typer.echo(f"error: {where}{error.format_message()}", err=True)
         sys.exit(2)
     except typer.Abort:
-        typer.echo("error: interrupted", err=True)
-        sys.exit(130)
+        code = 130
     except NoSpaceError as error:
         typer.echo(f"error: {error.strerror}; free some space and rerun to resume", err=True)
         sys.exit(1)
+    if code == 130:  # Ctrl-C (Click's exit code for it); the lease is released, the rows kept
+        typer.echo(f"error: {INTERRUPTED}", err=True)
     sys.exit(code if isinstance(code, int) else 0)

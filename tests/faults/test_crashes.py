@@ -28,8 +28,12 @@ PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main
 TINY, SWEEP = TINY_SET, TINY_SWEEP
 
 
-def cli(args: list[str], root: Path, failpoint: str | None = None, **kw):
-    env = {**os.environ, "STACKARENA_FAILPOINT": failpoint or ""}
+def cli(args: list[str], root: Path, failpoint: str | None = None, signal_: str = "", **kw):
+    env = {
+        **os.environ,
+        "STACKARENA_FAILPOINT": failpoint or "",
+        "STACKARENA_FAILPOINT_SIGNAL": signal_,
+    }
     return subprocess.run(
         [*PLATFORM, *args, "--root", str(root)], capture_output=True, text=True, env=env, **kw
     )
@@ -267,6 +271,31 @@ def _resumes_to(reference: dict, root: Path) -> None:
     """The rerun completes, and its store equals the uninterrupted one."""
     assert cli([*SWEEP, "--no-ray"], root).returncode == 0
     assert stored(root) == reference
+
+
+@pytest.mark.parametrize("point", ["train:metrics@4", "tournament:stored@1"])
+def test_ctrl_c_stops_in_one_line_and_the_rerun_resumes(
+    point: str, reference: dict, played_reference: dict, reference_root: Path, tmp_path: Path
+) -> None:
+    """SIGINT, as Ctrl-C sends it, mid-training or mid-tournament: exit code 130 and one
+    line saying how to resume, the lease released; the rerun ends with what the
+    uninterrupted command stores."""
+    if point.startswith("train"):
+        root, command, expected = tmp_path, [*SWEEP, "--no-ray"], reference
+    else:
+        root = Path(shutil.copytree(reference_root, tmp_path / "r"))
+        command = ["tournament", "round-robin", "k", "--games", "3", "--no-ray"]
+        expected = played_reference
+    stopped = cli(command, root, failpoint=point, signal_="INT")
+    assert stopped.returncode == 130, stopped.stderr
+    assert stopped.stderr.strip().splitlines()[-1] == (
+        "error: interrupted; rerun the same command to resume"
+    )
+    with sqlite3.connect(root / "arena.db") as c:
+        assert c.execute("select count(*) from leases").fetchone()[0] == 0
+    again = cli(command, root)
+    assert again.returncode == 0, again.stderr
+    assert stored(root) == expected
 
 
 def test_a_corrupt_state_file_fails_its_run_then_resumes_from_a_good_state(
