@@ -197,20 +197,20 @@ class MADDPGConfig(AlgorithmConfig):
     def __post_init__(self) -> None:
         check_config(self)
 
-    def return_bound(self, reward_bound: float | None) -> float:
-        """The bound of every discounted return, r_max/(1−γ) (inf where the game declares
-        no reward bound or γ = 1)."""
-        if reward_bound is None or self.gamma >= 1:
-            return math.inf
-        return reward_bound / (1.0 - self.gamma)
-
     def check_for_game(self, reward_bound: float | None) -> None:
-        if self.critic_head == "bounded" and not math.isfinite(self.return_bound(reward_bound)):
+        bound = return_bound(reward_bound, self.gamma)
+        if self.critic_head == "bounded" and not math.isfinite(bound):
             raise ConfigError(
                 "critic_head=bounded: this game declares no reward bound (or gamma ≥ 1), so "
                 "no return bound to keep Q inside (use critic_head=linear)",
                 field="critic_head",
             )
+
+
+def return_bound(reward_bound: float | None, gamma: float) -> float:
+    """The bound of every discounted return, r_max/(1−γ) (inf where the game declares no
+    per-step reward bound or γ = 1)."""
+    return math.inf if reward_bound is None or gamma >= 1 else reward_bound / (1.0 - gamma)
 
 
 def check_config(c: MADDPGConfig) -> None:

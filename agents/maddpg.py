@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from stackarena.agents.config import MADDPGConfig, population_key
+from stackarena.agents.config import MADDPGConfig, population_key, return_bound
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic, per_member
 from stackarena.agents.protocols import GameSpec, Learner, StartsFromPair
 from stackarena.agents.solvers import solver
@@ -53,7 +53,7 @@ class MADDPG:
         self.members = len(configs)
         self.device = torch.device(c.device)
         c.check_for_game(spec.reward_bound)
-        self.return_bound = c.return_bound(spec.reward_bound)  # r_max/(1−γ); inf: none
+        self.return_bound = return_bound(spec.reward_bound, c.gamma)  # inf: none
         head_bound = self.return_bound if c.critic_head == "bounded" else None
         actors: list[list[Actor]] = [[], []]
         critics: list[Critic] = []

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from stackarena.agents.config import return_bound as bound_of_returns
 from stackarena.agents.solvers import DIAGNOSTICS, LEGACY_NAMES
 from stackarena.envs import spec
 
@@ -43,9 +44,7 @@ def with_current_names(metrics: pd.DataFrame) -> pd.DataFrame:
 
 def return_bound(env_id: str, config: dict) -> float:
     """r_max/(1−γ) of a run (inf where its game declares no per-step bound)."""
-    r_max = spec(env_id).reward_bound
-    gamma = float(config.get("gamma", 0.99))
-    return math.inf if r_max is None or gamma >= 1 else r_max / (1 - gamma)
+    return bound_of_returns(spec(env_id).reward_bound, float(config.get("gamma", 0.99)))
 
 
 def critic_health(
