@@ -138,6 +138,34 @@ def load_many(
         data = load(engine, sweeps[0], tournament_ids)
         data.baseline = baseline_of(set(data.runs["setting"]))
         return data
+    parts = _load_parts(engine, sweeps, tournament_ids)
+    for p in parts:
+        _prefix_settings(p)
+    first = parts[0]
+    rated, pools, rated_agents = _merged_ratings(parts)
+    return ReportData(
+        sweep=first.sweep,
+        runs=pd.concat([p.runs for p in parts], ignore_index=True),
+        metrics=pd.concat([p.metrics for p in parts], ignore_index=True),
+        tournaments=_pooled_tournaments(parts, tournament_ids),
+        queries=first.queries,
+        baseline=baseline_of(set(first.runs["setting"]), first.sweep["name"] + ":"),
+        extra_provenance=[
+            f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
+        ],
+        paired_seeds=all(p.paired_seeds for p in parts),
+        rated=rated,
+        pools=pools,
+        rated_agents=rated_agents,
+        exploit=_merged_exploit(parts),
+    )
+
+
+def _load_parts(
+    engine: Engine, sweeps: list[str], tournament_ids: list[int] | None
+) -> list[ReportData]:
+    """Each named sweep's data, checked to be of one game and to hold the tournaments
+    asked for (ConfigError, one line)."""
     if len(set(sweeps)) != len(sweeps):
         raise ConfigError(f"a sweep is named twice in {', '.join(sweeps)}")
     parts = []
@@ -155,16 +183,26 @@ def load_many(
     missing = set(tournament_ids or []) - known
     if missing:
         raise ConfigError(f"--tournament: no tournament {sorted(missing)} of these sweeps")
-    first = parts[0]
-    for p in parts:
-        prefix = p.sweep["name"] + ":"
-        p.runs["setting"] = prefix + p.runs["setting"]
-        p.metrics["setting"] = prefix + p.metrics["setting"]
-        for t in p.tournaments:
-            for column in ("setting", "p0_setting", "p1_setting"):
-                t.games[column] = prefix + t.games[column]
-    # Tournaments of the same kind and parameters in several sweeps pool their games,
-    # so that the sweeps' settings are compared with each other.
+    return parts
+
+
+def _prefix_settings(part: ReportData) -> None:
+    """Name every setting of one sweep's data `<sweep>:<setting>`, in place."""
+    prefix = part.sweep["name"] + ":"
+    part.runs["setting"] = prefix + part.runs["setting"]
+    part.metrics["setting"] = prefix + part.metrics["setting"]
+    for t in part.tournaments:
+        for column in ("setting", "p0_setting", "p1_setting"):
+            t.games[column] = prefix + t.games[column]
+    for role, frame in part.exploit.items():
+        part.exploit[role] = frame.assign(setting=prefix + frame["setting"])
+
+
+def _pooled_tournaments(
+    parts: list[ReportData], tournament_ids: list[int] | None
+) -> list[TournamentData]:
+    """Tournaments of the same kind and parameters in several sweeps, one each with
+    their games pooled, so that the sweeps' settings are compared with each other."""
     pooled: dict[str, TournamentData] = {}
     for t in (t for p in parts for t in p.tournaments):
         if tournament_ids and t.id not in tournament_ids:
@@ -178,34 +216,17 @@ def load_many(
         into.command += f" ; {t.command}"
         into.games_expected += t.games_expected
         into.games = pd.concat([into.games, t.games], ignore_index=True)
-    tournaments = list(pooled.values())
-    settings = set(first.runs["setting"])
-    rated, pools, rated_agents = _merged_ratings(parts)
+    return list(pooled.values())
+
+
+def _merged_exploit(parts: list[ReportData]) -> dict[int, pd.DataFrame]:
+    """Each role's exploitability rows of every sweep (settings already prefixed)."""
     exploit: dict[int, pd.DataFrame] = {}
     for role in (0, 1):
-        frames = [
-            p.exploit[role].assign(setting=p.sweep["name"] + ":" + p.exploit[role]["setting"])
-            for p in parts
-            if role in p.exploit
-        ]
+        frames = [p.exploit[role] for p in parts if role in p.exploit]
         if frames:
             exploit[role] = pd.concat(frames, ignore_index=True)
-    return ReportData(
-        sweep=first.sweep,
-        runs=pd.concat([p.runs for p in parts], ignore_index=True),
-        metrics=pd.concat([p.metrics for p in parts], ignore_index=True),
-        tournaments=tournaments,
-        queries=first.queries,
-        baseline=baseline_of(settings, first.sweep["name"] + ":"),
-        extra_provenance=[
-            f"Also sweep {p.sweep['name']}: {p.sweep['command'] or '-'}" for p in parts[1:]
-        ],
-        paired_seeds=all(p.paired_seeds for p in parts),
-        rated=rated,
-        pools=pools,
-        rated_agents=rated_agents,
-        exploit=exploit,
-    )
+    return exploit
 
 
 def _merged_ratings(

@@ -5,6 +5,7 @@ a solve — read through the solver registry's `DIAGNOSTICS`, never by a solver'
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -47,6 +48,17 @@ def return_bound(env_id: str, config: dict) -> float:
     return bound_of_returns(spec(env_id).reward_bound, float(config.get("gamma", 0.99)))
 
 
+class RunHealth(NamedTuple):
+    """One run's critic against its return bound."""
+
+    run_id: int
+    bound: float
+    worst: float  # the largest |Q| of a batch extreme
+    first: int | None  # the first step a batch extreme was past the bound by > OUTSIDE
+    q_out: float  # the mean share of Q values outside the bound
+    target_out: float  # the mean share of TD targets outside it
+
+
 def critic_health(
     metrics: pd.DataFrame, runs: pd.DataFrame, env_id: str
 ) -> tuple[pd.DataFrame, list[str], list[str]]:
@@ -59,64 +71,77 @@ def critic_health(
     bounds = {int(r.id): return_bound(env_id, r.config) for r in runs.itertuples()}
     rows, warnings, notes = [], [], []
     for setting, frame in part.groupby("setting"):
-        per_run = []
-        for run_id, run in frame.groupby("run_id"):
-            bound = bounds.get(int(run_id), math.inf)
-            by = {n: f.sort_values("step") for n, f in run.groupby("name")}
-            low, high = by.get("update/q_min"), by.get("update/q_max")
-            if low is None or high is None:
-                continue
-            worst = max(-float(low["value"].min()), float(high["value"].max()))
-            out = pd.concat(
-                [
-                    low[low["value"] < -(1 + OUTSIDE) * bound]["step"],
-                    high[high["value"] > (1 + OUTSIDE) * bound]["step"],
-                ]
-            )
-            first = int(out.min()) if not out.empty else None
-            shares = {
-                n: float(by[n]["value"].mean()) if n in by else np.nan
-                for n in ("update/q_out_of_bound", "update/target_out_of_bound")
-            }
-            per_run.append((run_id, bound, worst, first, shares))
-            if first is not None:
-                seed = runs.loc[runs["id"] == run_id, "seed_index"]
-                which = f"seed {int(seed.iloc[0])}" if not seed.empty else f"run {run_id}"
+        per_run = [
+            health
+            for run_id, run in frame.groupby("run_id")
+            if (health := _run_health(int(run_id), run, bounds.get(int(run_id), math.inf)))
+        ]
+        for r in per_run:
+            if r.first is not None:
+                seed = runs.loc[runs["id"] == r.run_id, "seed_index"]
+                which = f"seed {int(seed.iloc[0])}" if not seed.empty else f"run {r.run_id}"
                 notes.append(
-                    f"{setting} {which}: its critic left the return bound ±{bound:g} by more "
-                    f"than {OUTSIDE:.0%} from step {first} (|Q| up to {worst:.4g})."
+                    f"{setting} {which}: its critic left the return bound ±{r.bound:g} by more "
+                    f"than {OUTSIDE:.0%} from step {r.first} (|Q| up to {r.worst:.4g})."
                 )
         if not per_run:
             continue
-        bound = per_run[0][1]
-        out = [r for r in per_run if r[3] is not None]
+        bound = per_run[0].bound
+        out = [r for r in per_run if r.first is not None]
         if out:
-            steps = sorted(int(r[3]) for r in out)
+            steps = sorted(int(r.first) for r in out if r.first is not None)
             warnings.append(
                 f"Warning, {setting}: the critics of {len(out)} of {len(per_run)} runs left the "
                 f"return bound ±{bound:g} by more than {OUTSIDE:.0%} (first from step "
                 f"{steps[0]}, the last from step {steps[-1]}; |Q| up to "
-                f"{max(r[2] for r in out):.4g}): their Q values, and every gradient taken "
+                f"{max(r.worst for r in out):.4g}): their Q values, and every gradient taken "
                 "through them, are not returns."
             )
         rows.append(
             {
                 "setting": setting,
                 "runs": len(per_run),
-                "critic left the bound (runs)": sum(r[3] is not None for r in per_run),
+                "critic left the bound (runs)": len(out),
                 "return bound": bound,
-                "largest |Q| / bound (median over runs)": float(
-                    np.median([r[2] / bound for r in per_run]) if math.isfinite(bound) else np.nan
+                "largest |Q| / bound (median over runs)": (
+                    float(np.median([r.worst / bound for r in per_run]))
+                    if math.isfinite(bound)
+                    else np.nan
                 ),
-                "Q outside (share, mean)": float(
-                    np.nanmean([r[4]["update/q_out_of_bound"] for r in per_run])
-                ),
+                "Q outside (share, mean)": float(np.nanmean([r.q_out for r in per_run])),
                 "TD targets outside (share, mean)": float(
-                    np.nanmean([r[4]["update/target_out_of_bound"] for r in per_run])
+                    np.nanmean([r.target_out for r in per_run])
                 ),
             }
         )
     return pd.DataFrame(rows), warnings, notes
+
+
+def _run_health(run_id: int, run: pd.DataFrame, bound: float) -> RunHealth | None:
+    """One run's critic metrics against its bound (None: it logged no batch extremes)."""
+    by = {n: f.sort_values("step") for n, f in run.groupby("name")}
+    low, high = by.get("update/q_min"), by.get("update/q_max")
+    if low is None or high is None:
+        return None
+    worst = max(-float(low["value"].min()), float(high["value"].max()))
+    out = pd.concat(
+        [
+            low[low["value"] < -(1 + OUTSIDE) * bound]["step"],
+            high[high["value"] > (1 + OUTSIDE) * bound]["step"],
+        ]
+    )
+
+    def share(name: str) -> float:
+        return float(by[name]["value"].mean()) if name in by else np.nan
+
+    return RunHealth(
+        run_id,
+        bound,
+        worst,
+        int(out.min()) if not out.empty else None,
+        share("update/q_out_of_bound"),
+        share("update/target_out_of_bound"),
+    )
 
 
 def solve_health(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:

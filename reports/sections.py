@@ -447,6 +447,28 @@ def exploit_section(data: ReportData, baseline: str) -> Section | None:
     return section
 
 
+# The training figures of the runs section: metrics, title, caption.
+TRAINING_FIGURES = (
+    (
+        ["episode/score", "update/critic_loss"],
+        "Training: player 0's episode return and the critic's TD loss",
+        "Training curves (mean over a setting's runs; band: min–max)",
+    ),
+    (
+        ["update/q_min", "update/q_max", "update/target_out_of_bound"],
+        "Critic health: each log interval's extreme Q values and TD targets outside the "
+        "return bound",
+        "Critic health (mean over a setting's runs; band: min–max)",
+    ),
+    (
+        ["update/truncated", "update/residual_own", "update/residual_true",
+         "update/implicit_ratio"],
+        "The Stackelberg solve: truncation, residuals (own system, H + λI), implicit/direct",
+        "Stackelberg diagnostics of the Stackelberg runs",
+    ),
+)  # fmt: skip
+
+
 def runs_section(data: ReportData) -> tuple[Section, list[str], pd.DataFrame]:
     """The runs by status, the training curves, the failed runs named, the critics' and
     the Stackelberg solves' health; with the health warnings and the solve diagnostics
@@ -454,44 +476,14 @@ def runs_section(data: ReportData) -> tuple[Section, list[str], pd.DataFrame]:
     runs = Section("Runs")
     status = data.runs.groupby(["setting", "status"]).size().unstack(fill_value=0).reset_index()
     runs.tables.append(("Runs by setting and status", status, data.queries["runs"]))
-    for names, title, caption in (
-        (
-            ["episode/score", "update/critic_loss"],
-            "Training: player 0's episode return and the critic's TD loss",
-            "Training curves (mean over a setting's runs; band: min–max)",
-        ),
-        (
-            ["update/q_min", "update/q_max", "update/target_out_of_bound"],
-            "Critic health: each log interval's extreme Q values and TD targets outside the "
-            "return bound",
-            "Critic health (mean over a setting's runs; band: min–max)",
-        ),
-        (
-            ["update/truncated", "update/residual_own", "update/residual_true",
-             "update/implicit_ratio"],
-            "The Stackelberg solve: truncation, residuals (own system, H + λI), implicit/direct",
-            "Stackelberg diagnostics of the Stackelberg runs",
-        ),
-    ):  # fmt: skip
-        curves = figures.training_curves(with_current_names(data.metrics), names, title)
+    metrics = with_current_names(data.metrics)
+    for names, title, caption in TRAINING_FIGURES:
+        curves = figures.training_curves(metrics, names, title)
         if curves is not None:
             runs.figures.append((caption, curves))
     if data.metrics.empty:
         runs.notes.append("No metrics stored yet.")
-    failed = data.runs[data.runs["status"] == "failed"]
-    for r in failed.itertuples():
-        played = sum(
-            int(_involving(t.games, r.setting, r.seed_index).sum()) for t in data.tournaments
-        )
-        where = (
-            f" {played} games of its agents, played before it failed, are in the comparisons."
-            if played
-            else " It has no final agents, so it plays in no comparison."
-        )
-        runs.notes.append(
-            f"Run {r.id} ({r.setting}, seed {r.seed_index}) failed: "
-            f"{reason_of(r.error) or 'no reason kept'}.{where}"
-        )
+    runs.notes += _failed_runs(data)
     health, critic_warnings, critic_notes = critic_health(
         data.metrics, data.runs, data.sweep["env_id"]
     )
@@ -507,7 +499,6 @@ def runs_section(data: ReportData) -> tuple[Section, list[str], pd.DataFrame]:
             )
         )
     diagnostics, warnings = solve_health(data.metrics)
-    warnings = critic_warnings + warnings
     if not diagnostics.empty:
         runs.tables.append(
             (
@@ -516,7 +507,26 @@ def runs_section(data: ReportData) -> tuple[Section, list[str], pd.DataFrame]:
                 data.queries["metrics"],
             )
         )
-    return runs, warnings, diagnostics
+    return runs, critic_warnings + warnings, diagnostics
+
+
+def _failed_runs(data: ReportData) -> list[str]:
+    """A note per failed run: why, and whether its agents' games are in the comparisons."""
+    notes = []
+    for r in data.runs[data.runs["status"] == "failed"].itertuples():
+        played = sum(
+            int(_involving(t.games, r.setting, r.seed_index).sum()) for t in data.tournaments
+        )
+        where = (
+            f" {played} games of its agents, played before it failed, are in the comparisons."
+            if played
+            else " It has no final agents, so it plays in no comparison."
+        )
+        notes.append(
+            f"Run {r.id} ({r.setting}, seed {r.seed_index}) failed: "
+            f"{reason_of(r.error) or 'no reason kept'}.{where}"
+        )
+    return notes
 
 
 def tournament_sections(data: ReportData) -> tuple[list[Section], list[Finding]]:

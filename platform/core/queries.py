@@ -8,7 +8,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from stackarena.platform.core.errors import ConfigError
-from stackarena.platform.core.store import Checkpoint, Metric, Sweep, open_store
+from stackarena.platform.core.store import Checkpoint, Metric, Run, Sweep, open_store
 
 SCORE_EPISODES = 10  # `runs` shows the mean score of each run's last this many episodes
 
@@ -26,64 +26,72 @@ def run_table(url: str, sweep_name: str | None = None) -> list[dict[str, Any]]:
         if sweep_name is not None and not sweeps:
             known = ", ".join(session.scalars(select(Sweep.name))) or "none"
             raise ConfigError(f"no sweep named {sweep_name!r} (sweeps: {known})")
-        last_step = (
-            select(Metric.run_id, Metric.name, func.max(Metric.step).label("step"))
-            .group_by(Metric.run_id, Metric.name)
-            .subquery()
-        )
-        latest: dict[int, dict[str, float]] = {}
-        for run_id, name, value in session.execute(
-            select(Metric.run_id, Metric.name, Metric.value).join(
-                last_step,
-                (Metric.run_id == last_step.c.run_id)
-                & (Metric.name == last_step.c.name)
-                & (Metric.step == last_step.c.step),
-            )
-        ):
-            latest.setdefault(run_id, {})[name] = value
-        rows = []
-        for sweep in sweeps:
-            for run in sweep.runs:
-                scores = session.scalars(
-                    select(Metric.value)
-                    .where(Metric.run_id == run.id, Metric.name == "episode/score")
-                    .order_by(Metric.step.desc(), Metric.id.desc())
-                    .limit(SCORE_EPISODES)
-                ).all()
-                final = session.scalar(
-                    select(Checkpoint.path)
-                    .where(Checkpoint.run_id == run.id)
-                    .order_by(Checkpoint.step.desc())
-                    .limit(1)
-                )
-                rows.append(
-                    {
-                        "sweep": sweep.name,
-                        "env_id": sweep.env_id,
-                        "run_id": run.id,
-                        "key": run.key,
-                        "setting": run.setting,
-                        "algo": run.algo,
-                        "leader": run.leader,
-                        "lam": run.lam,
-                        "seed_index": run.seed_index,
-                        "seed": run.seed,
-                        "status": run.status,
-                        "steps_done": run.steps_done,
-                        "steps": run.config["steps"],
-                        "attempts": run.attempts,
-                        "seconds": run.seconds,
-                        "steps_per_s": run.steps_done / run.seconds if run.seconds else None,
-                        f"score_last{SCORE_EPISODES}": (
-                            sum(scores) / len(scores) if scores else None
-                        ),
-                        "error": reason_of(run.error),
-                        "actors": final if run.status == "done" else None,
-                        "last_metrics": latest.get(run.id, {}),
-                    }
-                )
+        latest = _latest_metrics(session)
+        rows = [
+            _run_row(session, sweep, run, latest.get(run.id, {}))
+            for sweep in sweeps
+            for run in sweep.runs
+        ]
     engine.dispose()
     return rows
+
+
+def _latest_metrics(session: Session) -> dict[int, dict[str, float]]:
+    """Each run's last value of each metric, by run id."""
+    last_step = (
+        select(Metric.run_id, Metric.name, func.max(Metric.step).label("step"))
+        .group_by(Metric.run_id, Metric.name)
+        .subquery()
+    )
+    latest: dict[int, dict[str, float]] = {}
+    for run_id, name, value in session.execute(
+        select(Metric.run_id, Metric.name, Metric.value).join(
+            last_step,
+            (Metric.run_id == last_step.c.run_id)
+            & (Metric.name == last_step.c.name)
+            & (Metric.step == last_step.c.step),
+        )
+    ):
+        latest.setdefault(run_id, {})[name] = value
+    return latest
+
+
+def _run_row(session: Session, sweep: Sweep, run: Run, last: dict[str, float]) -> dict[str, Any]:
+    """One run's row of `run_table`."""
+    scores = session.scalars(
+        select(Metric.value)
+        .where(Metric.run_id == run.id, Metric.name == "episode/score")
+        .order_by(Metric.step.desc(), Metric.id.desc())
+        .limit(SCORE_EPISODES)
+    ).all()
+    final = session.scalar(
+        select(Checkpoint.path)
+        .where(Checkpoint.run_id == run.id)
+        .order_by(Checkpoint.step.desc())
+        .limit(1)
+    )
+    return {
+        "sweep": sweep.name,
+        "env_id": sweep.env_id,
+        "run_id": run.id,
+        "key": run.key,
+        "setting": run.setting,
+        "algo": run.algo,
+        "leader": run.leader,
+        "lam": run.lam,
+        "seed_index": run.seed_index,
+        "seed": run.seed,
+        "status": run.status,
+        "steps_done": run.steps_done,
+        "steps": run.config["steps"],
+        "attempts": run.attempts,
+        "seconds": run.seconds,
+        "steps_per_s": run.steps_done / run.seconds if run.seconds else None,
+        f"score_last{SCORE_EPISODES}": sum(scores) / len(scores) if scores else None,
+        "error": reason_of(run.error),
+        "actors": final if run.status == "done" else None,
+        "last_metrics": last,
+    }
 
 
 def reason_of(error: str | None) -> str | None:
@@ -107,8 +115,6 @@ def flat_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def probe_target(url: str, sweep_name: str, run_id: int, step: int | None) -> dict[str, Any]:
     """What `platform probe` reads of a run: its config, game and the checkpoint at
     `step` (None: its last) whose resumable state is kept (path relative to the root)."""
-    from stackarena.platform.core.store import Run
-
     engine = open_store(url, create=False)
     try:
         with Session(engine) as session:
