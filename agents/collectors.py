@@ -172,6 +172,10 @@ class ReplayCollector:
         }
 
 
+# An episode piece of a member's rollout: (start, end, terminated, the observations after).
+Segment = tuple[int, int, bool, dict[str, np.ndarray]]
+
+
 class RolloutCollector:
     """PPO's collector, for K members: a rollout of `rollout_steps` env steps of each
     member's game a call (fewer at the end), with GAE advantages and returns per member
@@ -209,16 +213,23 @@ class RolloutCollector:
         self.step = games[0][1]
 
     def collect(self) -> list[dict[str, torch.Tensor]]:
-        c, spec, learner = self.c, self.spec, self.learner
+        """The next rollout of every member: one batch per player."""
+        n = min(self.c.rollout_steps, self.c.steps - self.step)
+        rows, segments = self._rollout(n)
+        return [
+            self._batch(i, agent, rows[i], segments, n) for i, agent in enumerate(self.spec.agents)
+        ]
+
+    def _rollout(self, n: int) -> tuple[list[dict[str, list]], list[list[Segment]]]:
+        """n env steps of every member's game: per player the (obs, act, logp, value,
+        reward) rows, each (n, K, ·), and each member's episode pieces."""
+        spec, learner = self.spec, self.learner
         a0, a1 = spec.agents
         members = range(len(self.envs))
-        n = min(c.rollout_steps, c.steps - self.step)
-        # per player: (obs, act, logp, value, reward), each (n, K, ·)
         rows: list[dict[str, list]] = [
             {k: [] for k in ("o", "a", "logp", "v", "r")} for _ in range(2)
         ]
-        # Episode pieces of each member's rollout: (start, end, terminated, obs after).
-        segments: list[list[tuple[int, int, bool, dict[str, np.ndarray]]]] = [[] for _ in members]
+        segments: list[list[Segment]] = [[] for _ in members]
         seg_start = [0 for _ in members]
         obs = self.obs
         for t in range(n):
@@ -245,32 +256,30 @@ class RolloutCollector:
             rows[1]["r"].append(-reward)
             self.step += 1
         self.obs = obs
-        batches = []
-        for i, agent in enumerate(spec.agents):
-            o, a, logp, v, rew = (np.array(rows[i][key], dtype=np.float64).swapaxes(0, 1)
-                                  for key in ("o", "a", "logp", "v", "r"))  # fmt: skip
-            adv, ret = np.zeros((len(self.envs), n)), np.zeros((len(self.envs), n))
-            for k in members:
-                for s, e, terminated, after in segments[k]:
-                    bootstrap = 0.0 if terminated else self._value(i, k, after[agent])
-                    dones = np.zeros(e - s)
-                    dones[-1] = float(terminated)
-                    adv[k, s:e], ret[k, s:e] = gae(
-                        rew[k, s:e], v[k, s:e], bootstrap, dones, c.gamma, c.lam_gae
-                    )
-            batches.append(
-                {
-                    key: torch.as_tensor(val, dtype=torch.float32, device=learner.device)
-                    for key, val in [
-                        ("obs", o),
-                        ("act", a),
-                        ("logp", logp),
-                        ("adv", adv),
-                        ("ret", ret),
-                    ]
-                }
-            )
-        return batches
+        return rows, segments
+
+    def _batch(
+        self, i: int, agent: str, rows: dict[str, list], segments: list[list[Segment]], n: int
+    ) -> dict[str, torch.Tensor]:
+        """Player i's batch of a rollout, with each member's GAE advantages and returns
+        (an episode piece cut by the rollout's end bootstraps from the value after it)."""
+        c = self.c
+        o, a, logp, v, rew = (np.array(rows[key], dtype=np.float64).swapaxes(0, 1)
+                              for key in ("o", "a", "logp", "v", "r"))  # fmt: skip
+        adv, ret = np.zeros((len(self.envs), n)), np.zeros((len(self.envs), n))
+        for k, pieces in enumerate(segments):
+            for s, e, terminated, after in pieces:
+                bootstrap = 0.0 if terminated else self._value(i, k, after[agent])
+                dones = np.zeros(e - s)
+                dones[-1] = float(terminated)
+                adv[k, s:e], ret[k, s:e] = gae(
+                    rew[k, s:e], v[k, s:e], bootstrap, dones, c.gamma, c.lam_gae
+                )
+        values = {"obs": o, "act": a, "logp": logp, "adv": adv, "ret": ret}
+        return {
+            key: torch.as_tensor(val, dtype=torch.float32, device=self.learner.device)
+            for key, val in values.items()
+        }
 
     def _value(self, player: int, k: int, obs: np.ndarray) -> float:
         """Member k's value of `obs` (each member's own network, one row at a time)."""

@@ -119,58 +119,14 @@ class FencingEnv(MujocoParallelEnv):
             max_steps=max_steps,
             render_mode=render_mode,
         )
-        m = self.model
         self.max_delta, self.target_radius = max_delta, target_radius
         self.camp_limit, self.reset_noise = camp_limit, reset_noise
-        self.qpos_index = {
-            r: np.array(
-                [m.jnt_qposadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")] for j in JOINTS]
-            )
-            for r in AGENTS
-        }
-        self.dof_index = {
-            r: np.array(
-                [m.jnt_dofadr[name_id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{r}_{j}")] for j in JOINTS]
-            )
-            for r in AGENTS
-        }
-        self.servo_index = {
-            r: np.array(
-                [name_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{r}_{j}_servo") for j in JOINTS]
-            )
-            for r in AGENTS
-        }
-        site = lambda n: name_id(m, mujoco.mjtObj.mjOBJ_SITE, n)  # noqa: E731
-        self.bat_sites = {r: (site(f"{r}_bat_base"), site(f"{r}_bat_tip")) for r in AGENTS}
-        self.bat_geoms = {r: name_id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{r}_bat") for r in AGENTS}
-        self.target = m.site_pos[site(TARGET)].copy()
-        self.bat_length = float(
-            np.linalg.norm(
-                m.site_pos[self.bat_sites["protector"][1]]
-                - m.site_pos[self.bat_sites["protector"][0]]
-            )
-        )
-        self.ranges = {r: m.jnt_range[[m.dof_jntid[d] for d in self.dof_index[r]]] for r in AGENTS}
-        # The MJCF lists the protector's joints and servos, then the attacker's: the hot
-        # path reads and writes views of MjData, not gathers.
-        for index in (self.qpos_index, self.dof_index, self.servo_index):
-            order = np.concatenate([index[r] for r in AGENTS])
-            assert np.array_equal(order, np.arange(14)), "joint and servo order in fencing.xml"
-        # The world is centred on the target: site positions are relative to it.
-        assert not self.target.any(), "the target sits at the origin in fencing.xml"
-        (p_base, p_tip), (a_base, a_tip) = (self.bat_sites[r] for r in AGENTS)
-        ends = [p_base, p_tip, a_base, a_tip]
-        assert ends == list(range(p_base, p_base + 4)), "consecutive bat ends in fencing.xml"
-        # MuJoCo integrates the actions itself: each servo's activation is its target
-        # angle over `servo_scale` = max_delta / dt, so that act' = ctrl = the action,
-        # clamped to ctrlrange [-1, 1], moves the target by action · max_delta a step,
-        # and actrange keeps the targets inside the joint ranges.
-        self.servo_scale = max_delta / self.dt
-        m.actuator_gainprm[:, 0] *= self.servo_scale
-        m.actuator_actrange[:] /= self.servo_scale
+        self._find_parts()
+        self._servos_integrate(max_delta)
         d = self.data
         self._ctrl = (d.ctrl[:7], d.ctrl[7:])
         self._joints = (d.qpos[:14], d.qvel[:14])
+        p_base = self.bat_sites[AGENTS[0]][0]
         self._bat_ends = d.site_xpos.reshape(-1)[3 * p_base : 3 * p_base + 12]  # a view
         # The attacker's observation is the protector's with the two arms' parts swapped.
         swap = [(7, 14), (0, 7), (21, 28), (14, 21), (34, 40), (28, 34), (40, 41)]
@@ -183,6 +139,47 @@ class FencingEnv(MujocoParallelEnv):
         self._camp_unit = 1.0 / max(camp_limit, 1)  # the camp clock's observed unit
         self._attacks = 0
         self._attacker_in = False
+
+    def _find_parts(self) -> None:
+        """The model's joints, servos, bat sites and target, by name, with the layout
+        the hot path relies on checked."""
+        m = self.model
+
+        def ids(kind: mujoco.mjtObj, pattern: str, role: str) -> list[int]:
+            return [name_id(m, kind, pattern.format(role=role, joint=j)) for j in JOINTS]
+
+        joint = mujoco.mjtObj.mjOBJ_JOINT
+        self.qpos_index = {r: m.jnt_qposadr[ids(joint, "{role}_{joint}", r)] for r in AGENTS}
+        self.dof_index = {r: m.jnt_dofadr[ids(joint, "{role}_{joint}", r)] for r in AGENTS}
+        self.servo_index = {
+            r: np.array(ids(mujoco.mjtObj.mjOBJ_ACTUATOR, "{role}_{joint}_servo", r))
+            for r in AGENTS
+        }
+        site = lambda n: name_id(m, mujoco.mjtObj.mjOBJ_SITE, n)  # noqa: E731
+        self.bat_sites = {r: (site(f"{r}_bat_base"), site(f"{r}_bat_tip")) for r in AGENTS}
+        self.bat_geoms = {r: name_id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{r}_bat") for r in AGENTS}
+        self.target = m.site_pos[site(TARGET)].copy()
+        base, tip = self.bat_sites["protector"]
+        self.bat_length = float(np.linalg.norm(m.site_pos[tip] - m.site_pos[base]))
+        self.ranges = {r: m.jnt_range[[m.dof_jntid[d] for d in self.dof_index[r]]] for r in AGENTS}
+        # The MJCF lists the protector's joints and servos, then the attacker's: the hot
+        # path reads and writes views of MjData, not gathers.
+        for index in (self.qpos_index, self.dof_index, self.servo_index):
+            order = np.concatenate([index[r] for r in AGENTS])
+            assert np.array_equal(order, np.arange(14)), "joint and servo order in fencing.xml"
+        # The world is centred on the target: site positions are relative to it.
+        assert not self.target.any(), "the target sits at the origin in fencing.xml"
+        ends = [end for r in AGENTS for end in self.bat_sites[r]]
+        assert ends == list(range(ends[0], ends[0] + 4)), "consecutive bat ends in fencing.xml"
+
+    def _servos_integrate(self, max_delta: float) -> None:
+        """MuJoCo integrates the actions itself: each servo's activation is its target
+        angle over `servo_scale` = max_delta / dt, so that act' = ctrl = the action,
+        clamped to ctrlrange [-1, 1], moves the target by action · max_delta a step, and
+        actrange keeps the targets inside the joint ranges."""
+        self.servo_scale = max_delta / self.dt
+        self.model.actuator_gainprm[:, 0] *= self.servo_scale
+        self.model.actuator_actrange[:] /= self.servo_scale
 
     # Geometry -------------------------------------------------------------------------
     def bat(self, role: str) -> tuple[np.ndarray, np.ndarray]:
