@@ -54,7 +54,7 @@ def test_a_version_2_store_is_upgraded_with_its_rows_kept(trained: Path, tmp_pat
         assert "state_sha256" in columns
         assert c.execute("select id, run_id, step, sha256 from checkpoints").fetchall() == before
         assert c.execute("select count(*) from leases").fetchone()[0] == 0
-        assert c.execute("select version_num from alembic_version").fetchone()[0] == HEAD == "v7"
+        assert c.execute("select version_num from alembic_version").fetchone()[0] == HEAD == "v8"
         # the games already stored get their agents as keys, scripted players none
         assert c.execute("select p0_checkpoint_id, p1_checkpoint_id from games").fetchall() == [
             (1, None)
@@ -129,3 +129,46 @@ def test_the_committed_stores_of_earlier_releases_key_their_runs_as_today(tmp_pa
                 checked += 1
         engine.dispose()
     assert checked == 13  # cartpoles (5 sweeps), fencing, hopper, solvers (6: its phases)
+
+
+def test_a_release_7_tournament_is_found_again_after_its_record_loses_the_legacy_keys(
+    trained: Path, tmp_path: Path
+) -> None:
+    """Release 7 stored `opponent`, `role`, `forces` and `max_steps` in every tournament's
+    record and hashed them into its name; migration v8 drops those a kind does not take
+    and names the tournament again, so that rerunning the command plays nothing."""
+    import hashlib
+    import json
+
+    import sqlalchemy as sa
+    from alembic import command
+
+    from stackarena.platform.core.store import _alembic
+    from stackarena.tournaments.run import TournamentRequest, run_tournament
+
+    root = Path(shutil.copytree(trained, tmp_path / "r7"))
+    request = TournamentRequest.of("tiny", "round-robin", root, default_url(root), games=2)
+    first = run_tournament(request, use_ray=False)
+    engine = sa.create_engine(default_url(root))
+    with engine.begin() as c:
+        command.downgrade(_alembic(c), "v7")
+    engine.dispose()
+    with sqlite3.connect(root / "arena.db") as c:
+        name, config = c.execute("select name, config from tournaments").fetchone()
+        agents = sorted(
+            f"{key}@{step}"
+            for key, step in c.execute("select key, max(step) from runs r join checkpoints k "
+                                       "on k.run_id = r.id group by r.id")
+        )  # fmt: skip
+    record = json.loads(config)
+    assert record == {"sweep": "tiny", "kind": "round-robin", "games": 2, "settings": [],
+                      "opponent": None, "role": 0, "forces": [], "max_steps": 3000}  # fmt: skip
+    text = json.dumps({**record, "agents": agents}, sort_keys=True)
+    assert name == f"tiny/round-robin/{hashlib.sha256(text.encode()).hexdigest()[:10]}"
+    again = run_tournament(request, use_ray=False)  # opening the store upgrades it
+    assert (again.tournament_id, again.name) == (first.tournament_id, first.name)
+    assert (again.played, again.skipped) == (0, first.played)
+    with sqlite3.connect(root / "arena.db") as c:
+        assert json.loads(c.execute("select config from tournaments").fetchone()[0]) == {
+            "sweep": "tiny", "kind": "round-robin", "games": 2, "settings": []
+        }  # fmt: skip

@@ -83,11 +83,6 @@ class Params:
     )  # fmt: skip
 
 
-# A tournament's stored record names these for every kind, as the first release's request
-# carried them, so that a stored tournament keeps its name (a hash of the record).
-FIRST_RECORD: dict[str, Any] = {"opponent": None, "role": 0, "forces": [], "max_steps": 3000}
-
-
 class Kind:
     """A tournament kind. `players` picks what plays (by default the final agents of the
     chosen settings), `schedule` makes the matches; both see the checked parameters. The
@@ -131,11 +126,10 @@ class Kind:
 
     def record(self, params: Params) -> dict[str, Any]:
         """The parameters as stored with the tournament (and hashed into its name)."""
-        values = {
+        return {
             k: sorted(v) if k == "settings" else list(v) if isinstance(v, tuple) else v
             for k, v in dataclasses.asdict(params).items()
         }
-        return {**FIRST_RECORD, **values}
 
     def params_of(self, record: dict[str, Any]) -> Params:
         """A stored tournament's parameters, from its record."""

@@ -38,9 +38,10 @@ from stackarena.platform.core.errors import ArtifactError, NoStoreError, StoreEr
 # The schema's Alembic revisions, oldest first (one module each in migrations/versions;
 # a test checks the two agree): v2 sweeps, runs, checkpoints, metrics, tournaments,
 # games; v3 + checkpoints.state_sha256, leases; v4 + games' checkpoint ids; v5 +
-# runs.pack; v6 explicit grids; v7 no schema_info. Named here so that opening a store
-# reads one row, not the migration scripts.
-REVISIONS = ("v2", "v3", "v4", "v5", "v6", "v7")
+# runs.pack; v6 explicit grids; v7 no schema_info; v8 tournament records of their own
+# kind's parameters. Named here so that opening a store reads one row, not the
+# migration scripts.
+REVISIONS = ("v2", "v3", "v4", "v5", "v6", "v7", "v8")
 HEAD = REVISIONS[-1]
 # Before migrations shipped, a store numbered its schema in `schema_info` (version N is
 # revision vN); v7 drops that table.
