@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from stackarena.agents.solvers import SOLVERS
+from stackarena.envs import spec as env_spec
 from stackarena.platform.core.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -405,8 +406,6 @@ def default_config(env_id: str, algo: str = "maddpg", **overrides: Any) -> Any:
 
     `overrides` may name fields of either config class; each config takes its own.
     """
-    from stackarena.envs import spec as env_spec
-
     a = algorithm(algo)
     own = {f.name for f in fields(a.config)}
     values: dict[str, Any] = {"algo": algo, **a.on_games.get(env_spec(env_id).id, {})}
@@ -430,8 +429,6 @@ def config_sources(
     on this game: the registry entry's `on_games`) or the name of each of `layers`
     ((source, values), applied in order: a study's `set`, then `--set`). The result is
     checked as a config is."""
-    from stackarena.envs import spec as env_spec
-
     a = algorithm(algo)
     source = {f.name: "default" for f in fields(a.config)}
     values: dict[str, Any] = {}

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from stackarena.agents.config import PPOConfig
+from stackarena.agents.maddpg import load_optim, member_optim
 from stackarena.agents.networks import Actor, StackedActor, StackedMLP, mlp, per_member
 from stackarena.agents.protocols import Learner
 
@@ -191,8 +192,6 @@ class PPO:
         return [p.actor.net.member_state(k) for p in self.players]
 
     def member_state(self, k: int) -> dict:
-        from stackarena.agents.maddpg import member_optim
-
         return {
             "players": [p.member_state(k) for p in self.players],
             "pi_optims": [member_optim(o, k) for o in self.pi_optims],
@@ -201,8 +200,6 @@ class PPO:
         }
 
     def load_member_states(self, states: Sequence[dict]) -> None:
-        from stackarena.agents.maddpg import load_optim
-
         steps = {tuple(int(x) for x in s["policy_steps"]) for s in states}
         if len(steps) != 1:
             raise ValueError("a population resumes from one update")

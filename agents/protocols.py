@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from stackarena.envs import UnknownEnvError, spec
+
 if TYPE_CHECKING:
     import torch
 
@@ -55,8 +57,6 @@ class GameSpec:
 
 def _reward_bound(env) -> float | None:
     """The game's declared per-step reward bound (its EnvSpec's), None where unknown."""
-    from stackarena.envs import UnknownEnvError, spec
-
     try:
         return spec(str(getattr(env, "metadata", {}).get("name", ""))).reward_bound
     except UnknownEnvError:

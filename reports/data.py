@@ -9,9 +9,13 @@ import pandas as pd
 from sqlalchemy import text
 from sqlalchemy.engine import Engine
 
+from stackarena.agents.config import baselines
+from stackarena.envs import spec
 from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.store import open_store
 from stackarena.reports.health import metric_names
 from stackarena.reports.parts import json_dict
+from stackarena.reports.ratings import ratings
 from stackarena.tournaments.kinds import KINDS, SelfPlay
 
 SWEEP_SQL = (
@@ -69,8 +73,6 @@ class ReportData:
 
 
 def baseline_of(settings: set[str], prefix: str = "") -> str:
-    from stackarena.agents.config import baselines
-
     for name in baselines():
         if prefix + name in settings:
             return prefix + name
@@ -284,8 +286,6 @@ def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str
     (player 0's agent), `second`, `score`; each agent's pool (its role where roles
     differ); and who each agent is (setting, seed_index, role, step, and whether it is
     its run's final agent; none if scripted)."""
-    from stackarena.envs import spec
-
     with engine.connect() as c:
         sweep_id, env_id = _sweep_id(c, sweep)
         names = agent_names(c, sweep_id)
@@ -320,9 +320,6 @@ def rated_games(engine: Engine, sweep: str) -> tuple[pd.DataFrame, dict[str, str
 
 def sweep_ratings(url: str, sweep: str, resamples: int = 200) -> pd.DataFrame:
     """Bradley–Terry ratings of every agent in the sweep's stored games."""
-    from stackarena.platform.core.store import open_store
-    from stackarena.reports.ratings import ratings
-
     engine = open_store(url, create=False)
     try:
         games, pools, agents = rated_games(engine, sweep)

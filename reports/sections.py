@@ -18,6 +18,7 @@ from stackarena.reports import figures
 from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, with_agents
 from stackarena.reports.health import OUTSIDE, critic_health, solve_health, with_current_names
 from stackarena.reports.parts import Section, TournamentView, num
+from stackarena.reports.ratings import ratings
 from stackarena.reports.stats import (
     UTest,
     comparisons,
@@ -334,7 +335,6 @@ def paired_section(
 def ratings_section(data: ReportData) -> Section | None:
     if data.rated is None or data.rated.empty:
         return None
-    from stackarena.reports.ratings import ratings
 
     table = with_agents(ratings(data.rated, data.pools), data.rated_agents)
     pooled = any(data.pools.values())  # else one scale: no pool column, always "-"

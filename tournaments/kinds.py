@@ -18,9 +18,12 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from sqlalchemy.orm import Session
 
+from stackarena.envs import make, spec
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import Sweep
+from stackarena.platform.core.values import parse_number_list
 from stackarena.tournaments import schedule as sched
+from stackarena.tournaments.entrants import run_checkpoints
 from stackarena.tournaments.schedule import agent_name
 
 if TYPE_CHECKING:
@@ -65,8 +68,6 @@ def _settings(values: list[str] | None) -> tuple[str, ...]:
 
 
 def _forces(text: str | list[float]) -> tuple[float, ...]:
-    from stackarena.platform.core.values import parse_number_list
-
     if isinstance(text, list | tuple):
         return tuple(float(x) for x in text)
     return tuple(parse_number_list(text, "--forces"))
@@ -203,6 +204,7 @@ class Heuristic(Kind):
     parameters = HeuristicParams
 
     def check(self, params, sweep):
+        # (imported here: it imports torch, which `platform --help` does without)
         from stackarena.agents.scripted import scripted_names
 
         names = scripted_names(sweep.env_id)
@@ -226,8 +228,6 @@ class Heuristic(Kind):
     def report(self, view):
         """Where the game reports statistics of a game (its EnvSpec's `episode_stats`;
         fencing: attacks), each agent's score against each of them."""
-        from stackarena.envs import spec
-
         game = spec(view.env_id)
         games, agent = view.games, view.trained
         for stat in game.episode_stats:
@@ -253,8 +253,6 @@ class Heuristic(Kind):
 def _strength(games: pd.DataFrame, env_id: str) -> pd.Series:
     """Each disturbance trial's strength F, from the game arguments stored with it (the
     argument its EnvSpec names as its `disturbance`)."""
-    from stackarena.envs import spec
-
     option = spec(env_id).disturbance or ""
     return games["stats"].map(lambda s: float(s.get(option, 0.0)))
 
@@ -288,8 +286,6 @@ class Disturbance(Kind):
     rated = False  # the opponent is a force, not an agent
 
     def check(self, params, sweep):
-        from stackarena.envs import make, spec
-
         if spec(sweep.env_id).disturbance is None:
             raise ConfigError(
                 f"{sweep.env_id} has no disturbance force: disturbance tournaments are for "
@@ -308,8 +304,6 @@ class Disturbance(Kind):
                 raise ConfigError(f"--forces: {error}") from None
 
     def players(self, params, session, sweep, agents, files):
-        from stackarena.envs import spec
-
         chosen, files, identities = super().players(params, session, sweep, agents, files)
         return Disturbed(chosen, spec(sweep.env_id).disturbance or ""), files, identities
 
@@ -425,8 +419,6 @@ class Ladder(Kind):
             raise ConfigError(f"--every must be ≥ 0, got {params.every}")
 
     def players(self, params, session, sweep, agents, files):
-        from stackarena.tournaments.entrants import run_checkpoints
-
         ladders, files = run_checkpoints(session, sweep, params.every)
         ladders = [r for r in ladders if not params.settings or r[0].setting in params.settings]
         return ladders, files, sorted(a.identity for r in ladders for a in r)

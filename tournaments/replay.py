@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
+from stackarena.envs import arguments, env_class, make
 from stackarena.platform.core.errors import ArtifactError, ConfigError
 from stackarena.platform.core.store import Game, confined, open_store
 
@@ -38,8 +39,6 @@ class StoredGame:
 
 def load_game(url: str, root: Path, game_id: int) -> StoredGame:
     """A stored game's trajectory (its sha256 checked) and what is needed to replay it."""
-    from stackarena.envs import arguments
-
     engine = open_store(url, create=False)
     with Session(engine) as session:
         game = session.get(Game, game_id)
@@ -80,8 +79,6 @@ def check_trajectory(
     """Refuse, in one line, a trajectory that is not one game of `env_id` as `play`
     writes it: its keys, float dtypes, shapes (T steps of the game's state, actions and
     player 0's rewards) and finite values."""
-    from stackarena.envs import make
-
     missing = [k for k in TRAJECTORY_KEYS if k not in arrays]
     if missing:
         raise ArtifactError(f"trajectory {path} lacks {', '.join(missing)}")
@@ -129,8 +126,6 @@ def draw_game(game: StoredGame, out: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stackarena.envs import env_class
-
     state, reward = game.arrays["state"], game.arrays["reward"]
     cls = env_class(game.env_id)
     labels = getattr(cls, "state_labels", None) or [f"state[{i}]" for i in range(state.shape[1])]
@@ -155,8 +150,6 @@ def replay_frames(game: StoredGame, width: int = 480, height: int = 360):
     """Re-play the game in MuJoCo and yield one RGB frame per step (the first: the start).
 
     Raises ConfigError if the replay leaves the stored states (a changed game or file)."""
-    from stackarena.envs import make
-
     env = make(game.env_id, render_mode="rgb_array", **game.env_options)
     env.width, env.height = width, height
     a0, a1 = env.possible_agents
@@ -188,8 +181,6 @@ def write_video(game: StoredGame, out: Path, fps: float | None = None) -> Path:
     """An .mp4 (H.264 through the ffmpeg that imageio-ffmpeg ships) or a .gif."""
     import imageio.v2 as imageio
     import imageio.v3 as iio
-
-    from stackarena.envs import env_class
 
     dt = env_class(game.env_id)(**game.env_options).dt
     every, fps = video_rate(1.0 / dt, fps)

@@ -20,7 +20,7 @@ from sqlalchemy import func, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
-from stackarena.agents.checkpoint import write_atomic
+from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint, write_atomic
 from stackarena.agents.failpoints import failpoint
 from stackarena.platform.core.driver import Workers, holding, run_tasks
 from stackarena.platform.core.errors import ArtifactError, ConfigError
@@ -216,8 +216,6 @@ def read_files(
     """The bytes of every actors file that loads, and {label: reason} for every one that
     is missing, does not match its sha256 or is no checkpoint that loads without
     executing code."""
-    from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
-
     good, bad = {}, {}
     for label, (path, sha) in files.items():
         try:
@@ -272,7 +270,7 @@ def _drive_tournament(
         progress.begin(total=len(matches), done=skipped)
 
     def ray_task() -> Any:
-        from stackarena.tournaments.ray_tasks import play_task
+        from stackarena.tournaments.ray_tasks import play_task  # Ray: only if used
 
         return play_task
 

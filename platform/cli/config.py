@@ -8,7 +8,11 @@ from typing import Annotated, Any
 
 import typer
 
+from stackarena.agents.config import algorithms, config_sources
+from stackarena.envs import UnknownEnvError, spec
+from stackarena.platform.cli.common import UsageError
 from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.experiments.grid import parse_overrides
 
 
 def register(app: typer.Typer) -> None:
@@ -40,11 +44,6 @@ def config(
 
     Example: platform config cartpoles --algo st-maddpg --set lr=3e-4
     """
-    from stackarena.agents.config import algorithms, config_sources
-    from stackarena.envs import UnknownEnvError, spec
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.experiments.grid import parse_overrides
-
     try:
         env_id = spec(game).id
         if algo not in algorithms():
@@ -72,7 +71,7 @@ def config(
 def _study_layer(
     path: Path, scale: str, name: str | None, env_id: str, algo: str
 ) -> tuple[str, dict[str, Any]]:
-    from stackarena.envs import spec
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.platform.studies.study import load_study
 
     loaded = load_study(path, scale)

@@ -7,6 +7,8 @@ from typing import Annotated
 import typer
 
 from stackarena.envs import UnknownEnvError, make, spec
+from stackarena.platform.cli.common import UsageError
+from stackarena.platform.experiments.grid import ConfigError, parse_env_options
 
 
 def register(app: typer.Typer) -> None:
@@ -27,9 +29,8 @@ def demo(
     random pushes on its foot; fencing: the heuristic protector against the straight-in
     attacker. Example: platform demo cartpoles --games 2 --env-option force_ratio=0.3
     """
+    # (loads PyTorch: imported here so that --help does without)
     from stackarena.agents.scripted import make_scripted  # imports torch: not for --help
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.experiments.grid import ConfigError, parse_env_options
 
     try:
         env_spec = spec(env)

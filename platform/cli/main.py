@@ -16,6 +16,8 @@ from typing import Annotated
 import typer
 
 from stackarena.platform.cli.common import UsageError, unwrap
+from stackarena.platform.core.errors import ArtifactError, ConfigError, NoSpaceError, StoreError
+from stackarena.platform.core.ray_session import RayStartError
 
 app = typer.Typer(
     name="platform",
@@ -94,9 +96,6 @@ def main(argv: list[str] | None = None) -> None:
         from typer._click import exceptions as click_errors
     except ImportError:  # pragma: no cover - older Typer on the real Click
         from click import exceptions as click_errors  # type: ignore[no-redef]
-
-    from stackarena.platform.core.errors import ArtifactError, ConfigError, NoSpaceError, StoreError
-    from stackarena.platform.core.ray_session import RayStartError
 
     try:
         code = app(args=argv, standalone_mode=False)

@@ -8,9 +8,16 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from stackarena.agents.config import config_from_dict
+from stackarena.agents.protocols import GameSpec
+from stackarena.envs import make
+from stackarena.platform.cli.common import UsageError
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.launch import existing_store
+from stackarena.platform.core.queries import probe_target
 from stackarena.platform.core.store import StoreError, confined
+from stackarena.platform.core.values import check_name
 
 if TYPE_CHECKING:
     from stackarena.agents.probe import SolverRow, Spectrum
@@ -45,17 +52,11 @@ def probe(
 
     Example: platform probe demo --run 1 --batches 2
     """
+    # (loads PyTorch: imported here so that --help does without)
     from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
-    from stackarena.agents.config import config_from_dict
     from stackarena.agents.maddpg import MADDPG
     from stackarena.agents.probe import probe as dense_probe
     from stackarena.agents.probe import sample_batches
-    from stackarena.agents.protocols import GameSpec
-    from stackarena.envs import make
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.core.launch import existing_store
-    from stackarena.platform.core.queries import probe_target
-    from stackarena.platform.core.values import check_name
     from stackarena.reports.figures import probe_figure
 
     try:

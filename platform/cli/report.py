@@ -7,9 +7,12 @@ from typing import Annotated
 
 import typer
 
+from stackarena.platform.cli.common import UsageError
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.errors import ArtifactError, ConfigError
+from stackarena.platform.core.launch import existing_store
 from stackarena.platform.core.store import StoreError, confined
+from stackarena.platform.core.values import check_name
 
 
 def register(app: typer.Typer) -> None:
@@ -54,9 +57,7 @@ def report(
 
     Example: platform report demo --format html
     """
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.core.launch import existing_store
-    from stackarena.platform.core.values import check_name
+    # (loads pandas, Matplotlib: imported here so that --help does without)
     from stackarena.reports.build import make_report, make_study_report
 
     try:

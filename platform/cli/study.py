@@ -8,7 +8,9 @@ from typing import Annotated, Any
 
 import typer
 
+from stackarena.platform.cli.common import UsageError
 from stackarena.platform.cli.sweep import DbOption, RootOption
+from stackarena.platform.core.store import StoreError, default_url
 
 study_app = typer.Typer(
     help="The paper's experiments as study files (studies/*.toml): one resumable command each.",
@@ -29,7 +31,7 @@ def register(app: typer.Typer) -> None:
 
 
 def _load(file: Path, scale: str):
-    from stackarena.platform.cli.common import UsageError
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.platform.studies.study import StudyError, load_study
 
     try:
@@ -66,6 +68,7 @@ def run(
 
     Example: platform study run studies/cartpoles.toml --scale quick --no-ray
     """
+    # (loads PyTorch, Ray, pandas, Matplotlib: imported here so that --help does without)
     from stackarena.platform.studies.execute import Running, StepFailed, run_study
     from stackarena.platform.studies.study import commands
 
@@ -95,6 +98,7 @@ def _print_estimate(study: Any, workers: int | None) -> None:
     """The study's training time on this machine, sweep by sweep (a measured probe)."""
     import os
 
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.platform.studies.estimate import (
         _duration,
         describe,
@@ -131,8 +135,7 @@ def status(
     from rich.console import Console
     from rich.table import Table
 
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.core.store import StoreError, default_url
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.platform.studies.study import study_status
 
     study = _load(file, scale)
@@ -151,6 +154,7 @@ def status(
 
 def _point_to_other_scales(file: Path, scale: str, url: str, root: Path) -> None:
     """Nothing of SCALE is stored: name the scales of this study that are."""
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.platform.studies.study import SCALES, study_status
 
     stored = [
@@ -174,6 +178,7 @@ def check(file: StudyFile, scale: Scale = "paper") -> None:
 
     Example: platform study check studies/hopper.toml
     """
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.platform.studies.study import SCALES, commands
 
     for other in SCALES:  # a mistake in any scale's table is a mistake in the file

@@ -12,8 +12,10 @@ import typer
 
 from stackarena.agents.config import config_fields
 from stackarena.envs import UnknownEnvError, spec
+from stackarena.platform.cli.common import UsageError
 from stackarena.platform.core.launch import existing_store, placement_from
 from stackarena.platform.core.progress import Progress
+from stackarena.platform.core.queries import SCORE_EPISODES, flat_rows, run_table
 from stackarena.platform.core.ray_session import RayStartError
 from stackarena.platform.core.store import StoreError
 from stackarena.platform.core.values import check_name, parse_number_list
@@ -168,7 +170,7 @@ def sweep(
 
     Example: platform sweep cartpoles --seeds 8 --pack 8 --steps 2000 --name packed
     """
-    from stackarena.platform.cli.common import UsageError
+    # (loads PyTorch: imported here so that --help does without)
     from stackarena.platform.experiments.prepare import (
         announce,
         check_running,
@@ -257,9 +259,6 @@ def list_runs(
 ) -> None:
     """List runs: id, setting, seed, status, steps reported, the mean score of the last
     10 training episodes, and the final actors file (done) or the failure reason."""
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.core.queries import flat_rows, run_table
-
     try:
         if export is not None and export.suffix not in (".csv", ".parquet"):
             raise ConfigError(f"--export: use a .csv or .parquet file, got {export}")
@@ -286,8 +285,6 @@ def list_runs(
 def _print_runs(rows: list[dict[str, Any]]) -> None:
     from rich.console import Console
     from rich.table import Table
-
-    from stackarena.platform.core.queries import SCORE_EPISODES
 
     table = Table(show_edge=False)
     score = f"score_last{SCORE_EPISODES}"
@@ -349,7 +346,7 @@ def pretrain(
     """Make one starting pair by alternating best responses with MADDPG (each stage trains
     one player against the other, frozen; 10⁴ random steps, lr 8e-4, batch 100).
     Resumable; feed it to a sweep with `platform sweep ENV --init NAME`."""
-    from stackarena.platform.cli.common import UsageError
+    # (loads PyTorch: imported here so that --help does without)
     from stackarena.platform.experiments.prepare import pretrain_request, pretrain_summary
     from stackarena.platform.experiments.pretrain import run_pretrain
 

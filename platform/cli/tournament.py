@@ -11,6 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
+from stackarena.platform.cli.common import UsageError, aligned
 from stackarena.platform.cli.sweep import (
     DbOption,
     GpusOption,
@@ -18,8 +19,12 @@ from stackarena.platform.cli.sweep import (
     TaskResourceOption,
 )
 from stackarena.platform.core.errors import ConfigError
-from stackarena.platform.core.launch import existing_store
+from stackarena.platform.core.launch import existing_store, placement_from
+from stackarena.platform.core.progress import CountProgress
+from stackarena.platform.core.ray_session import RayStartError
 from stackarena.platform.core.store import StoreError
+from stackarena.tournaments.kinds import KINDS, REQUIRED, Params
+from stackarena.tournaments.replay import replay as replay_game
 
 tournament_app = typer.Typer(
     help="Play tournaments of a sweep's agents into the store.", no_args_is_help=True
@@ -48,10 +53,7 @@ def register(app: typer.Typer) -> None:
 
 
 def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **options) -> None:
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.platform.core.launch import placement_from
-    from stackarena.platform.core.progress import CountProgress
-    from stackarena.platform.core.ray_session import RayStartError
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.tournaments.run import run_tournament, summary, tournament_request
 
     try:
@@ -77,8 +79,6 @@ def kind_command(k: Any) -> Any:
     (`Kind.parameters`: required ones, its own, then games and settings), then the
     options every kind takes."""
     from inspect import Parameter, Signature
-
-    from stackarena.tournaments.kinds import REQUIRED, Params
 
     arg = Parameter.POSITIONAL_OR_KEYWORD
     params = [
@@ -114,8 +114,6 @@ def kind_command(k: Any) -> Any:
     params += [Parameter(n, arg, default=d, annotation=a) for n, a, d in common]
 
     def command(**values: Any) -> None:
-        from stackarena.platform.cli.common import UsageError
-
         sweep, root, db = values.pop("sweep"), values.pop("root"), values.pop("db")
         no_ray = values.pop("no_ray")
         chosen: dict[str, Any] = {}
@@ -136,8 +134,6 @@ def kind_command(k: Any) -> Any:
 
 
 def _register_kinds() -> None:
-    from stackarena.tournaments.kinds import KINDS
-
     for k in KINDS.values():
         if k.on_cli:
             tournament_app.command(k.name)(kind_command(k))
@@ -150,7 +146,7 @@ def list_tournaments(
     db: DbOption = None,
 ) -> None:
     """Tournaments with their kind, settings, games expected and stored, space used."""
-    from stackarena.platform.cli.common import UsageError
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.tournaments.run import tournament_table
 
     try:
@@ -163,7 +159,6 @@ def list_tournaments(
     if not rows:
         typer.echo("no tournaments yet (platform tournament round-robin SWEEP)")
         return
-    from stackarena.platform.cli.common import aligned
 
     header = ["id", "kind", "sweep", "games", "trajectories", "settings"]
     cells = [
@@ -186,7 +181,7 @@ def list_games(
 ) -> None:
     """A tournament's games: id, pairing, setting, score, length, outcome, and whether a
     trajectory is stored (those can be replayed: platform replay GAME --out game.mp4)."""
-    from stackarena.platform.cli.common import UsageError
+    # (loads PyTorch, Ray: imported here so that --help does without)
     from stackarena.tournaments.run import game_table
 
     try:
@@ -199,7 +194,6 @@ def list_games(
     if as_json:
         typer.echo(json.dumps(shown, indent=2))
         return
-    from stackarena.platform.cli.common import aligned
 
     header = ["game", "player 0", "player 1", "setting", "#", "score", "length", "outcome",
               "trajectory"]  # fmt: skip
@@ -232,9 +226,6 @@ def replay(
 ) -> None:
     """Replay one stored game: a video of the scene, re-played in MuJoCo from the game's
     seed and stored actions, or a picture of its state over time and player 0's score."""
-    from stackarena.platform.cli.common import UsageError
-    from stackarena.tournaments.replay import replay as replay_game
-
     try:
         if fps is not None and not fps > 0:
             raise ConfigError(f"--fps must be > 0, got {fps}")

@@ -29,6 +29,7 @@ from stackarena.agents.config import (
     default_config,
     key_neutral,
 )
+from stackarena.envs import make, spec
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.values import parse_assignments
 
@@ -235,8 +236,6 @@ def check_game_options(
 ) -> None:
     """The game options (`--env-option`) and each value of a game-option axis
     (`--axis env.NAME=…`) as the game itself checks them, in one line."""
-    from stackarena.envs import make
-
     trials = [("--env-option", options)]
     for key, values in (axes or {}).items():
         if key.startswith(ENV_AXIS):
@@ -263,8 +262,6 @@ def make_grid(
     """A sweep's grid from typed values, every value checked (one ConfigError, or
     UnknownEnvError for the game, naming the option): what `platform sweep` parses its
     options into and a study's sweep gives. `lambdas` None: the game's (the paper's)."""
-    from stackarena.envs import spec
-
     env_id = spec(game).id
     for algo in algos:
         if algo not in algorithms():

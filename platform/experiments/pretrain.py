@@ -32,6 +32,7 @@ from stackarena.platform.experiments.grid import (
 )
 from stackarena.platform.experiments.sweep import (
     Driver,
+    SweepRequest,
     attach_files,
     register_sweep,
     run_dir_of,
@@ -115,8 +116,6 @@ def run_pretrain(request: PretrainRequest, progress: Progress | None = None) -> 
 def _drive_pretrain(
     request: PretrainRequest, engine: Engine, specs: list[RunSpec], progress: Progress | None
 ) -> tuple[str, str]:
-    from stackarena.platform.experiments.sweep import SweepRequest
-
     as_sweep = SweepRequest(
         request.grid(),
         request.name,

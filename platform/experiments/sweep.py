@@ -21,7 +21,15 @@ from sqlalchemy import delete, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
+from stackarena.agents.checkpoint import (
+    CorruptCheckpointError,
+    load_checkpoint,
+    sha256_file,
+    write_atomic,
+)
+from stackarena.agents.config import population_key
 from stackarena.agents.failpoints import failpoint
+from stackarena.agents.run_files import KEEP_STATES, state_files
 from stackarena.platform.core.driver import Workers, holding, run_tasks
 from stackarena.platform.core.progress import Progress
 from stackarena.platform.core.ray_session import Placement
@@ -33,6 +41,7 @@ from stackarena.platform.core.store import (
     confined,
     utcnow,
 )
+from stackarena.platform.core.version import code_version
 from stackarena.platform.experiments.grid import ConfigError, Grid, RunSpec, merge_grids, runs
 from stackarena.platform.experiments.worker import execute_pack
 
@@ -75,8 +84,6 @@ def run_dir_of(root: Path, sweep: str, run_key: str) -> Path:
 
 def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]) -> Sweep:
     """The sweep row with its runs; refuse a name reused with another grid."""
-    from stackarena.platform.core.version import code_version
-
     grid_json = request.grid.to_json()
     sweep = session.scalar(select(Sweep).where(Sweep.name == request.name))
     if sweep is None:
@@ -240,9 +247,6 @@ class Driver:
         sha256; then the states before the last KEEP_STATES are removed."""
         import hashlib
 
-        from stackarena.agents.checkpoint import write_atomic
-        from stackarena.agents.run_files import KEEP_STATES, state_files
-
         assert self.root is not None, "a driver that receives files needs a root"
         actors = confined(self.root, record["path"])
         state = actors.with_name(f"state-{record['step']:09d}.pt")
@@ -376,8 +380,6 @@ def _state_problem(run_dir: Path, step: int, sha256: str) -> str | None:
     """Why a run's state file cannot be resumed from (None: it can): missing, not the
     stored bytes, or bytes that do not load as a checkpoint (weights_only refuses them,
     whatever their hash says)."""
-    from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint, sha256_file
-
     path = run_dir / f"state-{step:09d}.pt"
     if not path.is_file():
         return f"{path} is missing"
@@ -531,8 +533,6 @@ def plan_packs(engine: Engine, ids: list[int], pack: int | None, workers: int) -
     arithmetic depends on its members, so a resumed run trains beside the members it
     started with, whatever `pack` and `workers` the rerun is given, and ends with the
     numbers of an uninterrupted sweep."""
-    from stackarena.agents.config import population_key
-
     with Session(engine) as session, session.begin():
         runs = {r.id: r for r in session.scalars(select(Run).where(Run.id.in_(ids)))}
         kept: dict[int, list[int]] = {}

@@ -9,7 +9,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from stackarena.agents.config import config_from_dict
 from stackarena.agents.failpoints import failpoint
+from stackarena.agents.train import Member, train_population
+from stackarena.envs import make
 
 Report = Callable[[str, dict[str, Any]], "int | None"]
 
@@ -37,10 +40,6 @@ def execute_pack(jobs: list[dict[str, Any]], report: Report) -> list[dict]:
     import tempfile
 
     import torch
-
-    from stackarena.agents.config import config_from_dict
-    from stackarena.agents.train import Member, train_population
-    from stackarena.envs import make
 
     torch.set_num_threads(1)
     resume_steps = {job["resume_step"] for job in jobs}

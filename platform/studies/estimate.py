@@ -15,6 +15,12 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from stackarena.agents.config import default_config
+from stackarena.agents.train import Member, train_population
+from stackarena.envs import make, spec
+from stackarena.platform.experiments.sweep import AUTO_PACK, packs_well
+from stackarena.platform.studies.study import _sweep_runs
+
 PROBE_STEPS = 300  # env steps of each probe population, all with updates
 
 
@@ -32,9 +38,6 @@ def _probe_rate(config: Any, env_id: str, members: int) -> float:
     """Env steps/s of one member of a population of `members` of `config`, updating from
     the first steps (a few hundred steps, one thread)."""
     import torch
-
-    from stackarena.agents.train import Member, train_population
-    from stackarena.envs import make
 
     probe = config.replace(steps=PROBE_STEPS + 50, checkpoint_every=0, device="cpu")
     if hasattr(probe, "warmup_steps"):
@@ -56,9 +59,6 @@ def _probe_rate(config: Any, env_id: str, members: int) -> float:
 
 def estimate_sweep(step: Any, workers: int) -> SweepEstimate:
     """The training time of one study sweep (`study.SweepStep`) with `workers` tasks."""
-    from stackarena.platform.experiments.sweep import AUTO_PACK, packs_well
-    from stackarena.platform.studies.study import _sweep_runs
-
     specs = _sweep_runs(step)
     auto = min(AUTO_PACK, max(1, -(-len(specs) // workers)))
 
@@ -67,10 +67,10 @@ def estimate_sweep(step: Any, workers: int) -> SweepEstimate:
         return min(size, step.seeds)
 
     rates: dict[str, float] = {}
-    for spec in specs:
-        algo = spec.config.algo
+    for run in specs:
+        algo = run.config.algo
         if algo not in rates:
-            rates[algo] = _probe_rate(spec.config, spec.env_id, pack_of(spec.config))
+            rates[algo] = _probe_rate(run.config, run.env_id, pack_of(run.config))
     task_seconds = []
     for setting in dict.fromkeys(s.setting for s in specs):
         members = [s for s in specs if s.setting == setting]
@@ -86,9 +86,6 @@ def estimate_sweep(step: Any, workers: int) -> SweepEstimate:
 def estimate_pretrain(step: Any) -> SweepEstimate:
     """The training time of one study pre-training (`study.PretrainStep`): its 2·rounds
     stages one after another, each a MADDPG run of `steps`."""
-    from stackarena.agents.config import default_config
-    from stackarena.envs import spec
-
     config = default_config(spec(step.game).id, "maddpg", **step.values)
     rate = _probe_rate(config, spec(step.game).id, 1)
     stages = 2 * step.rounds

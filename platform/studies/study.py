@@ -57,7 +57,21 @@ from typing import Any
 
 import tomllib
 
+from stackarena.agents.config import algorithms
+from stackarena.envs import UnknownEnvError, spec
 from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.store import NoStoreError, Run, Sweep, open_store
+from stackarena.platform.core.values import check_name
+from stackarena.platform.experiments.grid import (
+    check_axes,
+    check_game_options,
+    check_overrides,
+    make_grid,
+    runs,
+    tuple_keys,
+)
+from stackarena.tournaments.kinds import KINDS, REQUIRED
+from stackarena.tournaments.run import tournament_table
 
 SCALES = ("paper", "quick", "machine")
 
@@ -246,7 +260,6 @@ def schema_of(table: str) -> dict[str, tuple[type | tuple[type, ...], Any]]:
 def reference_markdown() -> str:
     """The study-file reference: every table's keys, types, defaults and meaning, and
     each tournament kind's own keys (the README shows this; its test checks it)."""
-    from stackarena.tournaments.kinds import KINDS, REQUIRED
 
     def row(name: str, types: str, default: Any, meaning: str) -> str:
         shown = "required" if default in (_REQUIRED, REQUIRED) else f"`{default!r}`"
@@ -425,8 +438,6 @@ class _Reader:
 
 
 def _name(where: _Where, value: str, table: str, index: int | None) -> str:
-    from stackarena.platform.core.values import check_name
-
     try:
         return check_name(value)
     except ConfigError as error:
@@ -434,8 +445,6 @@ def _name(where: _Where, value: str, table: str, index: int | None) -> str:
 
 
 def _game(where: _Where, value: str, table: str, index: int) -> str:
-    from stackarena.envs import UnknownEnvError, spec
-
     try:
         return spec(value).id
     except UnknownEnvError as error:
@@ -451,8 +460,6 @@ def _positive(where: _Where, table: str, index: int, **values: int) -> None:
 def _split_axes(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, tuple[Any, ...]]]:
     """Values and axes: a list is an axis, except a list of numbers for a tuple-valued
     key (hidden = [64, 64]), whose axis is a list of lists."""
-    from stackarena.platform.experiments.grid import tuple_keys
-
     single, axes = {}, {}
     for key, value in values.items():
         if key in tuple_keys():
@@ -489,8 +496,6 @@ def _check_values(
 ) -> None:
     """Each `set` value and axis as the library checks it, one key at a time, so that an
     error is reported at the key's own line."""
-    from stackarena.platform.experiments.grid import check_axes, check_overrides
-
     for key, value in values.items():
         try:
             check_overrides({key: value}, algos)
@@ -509,9 +514,6 @@ def _check_sweep(
     where: _Where, index: int, step: SweepStep, scale_keys: set[str], scale_table: str
 ) -> None:
     """The sweep's values as the library checks a sweep's grid, before anything runs."""
-    from stackarena.agents.config import algorithms
-    from stackarena.platform.experiments.grid import check_axes, check_game_options
-
     for algo in step.algos:
         if algo not in algorithms():
             raise where.error(f"unknown algorithm {algo!r}; known: {', '.join(algorithms())}",
@@ -545,8 +547,6 @@ def _check_sweep(
 def _check_tournament(
     where: _Where, index: int, kind_name: str, options: dict[str, Any], shrink: dict[str, Any]
 ) -> dict[str, Any]:
-    from stackarena.tournaments.kinds import KINDS
-
     kind = KINDS.get(kind_name)
     if kind is None or not kind.on_cli:
         known = ", ".join(k for k, v in KINDS.items() if v.on_cli)
@@ -593,8 +593,6 @@ def _cli_axis(values: tuple[Any, ...]) -> str:
 def command_line(step: PretrainStep | SweepStep | TournamentStep | ReportStep) -> list[str]:
     """A step as the `platform` command line that does the same (without --root, --db and
     the options of how it runs): what `study check` and `--dry-run` show."""
-    from stackarena.envs import spec
-
     if isinstance(step, PretrainStep):
         return ["pretrain", spec(step.game).short_name, "--name", step.name, "--rounds",
                 str(step.rounds), "--steps", str(step.steps),
@@ -639,8 +637,6 @@ def study_status(study: Study, url: str | None, root: Path) -> list[dict[str, An
     """Each step: what it is, and how far the store has it (nothing is written)."""
     from sqlalchemy import select
     from sqlalchemy.orm import Session
-
-    from stackarena.platform.core.store import NoStoreError, Run, Sweep, open_store
 
     engine = None
     if url is not None:
@@ -693,8 +689,6 @@ def _row(step: str, what: str, done: int, total: int, unit: str) -> dict[str, An
 def grid_of(step: SweepStep) -> Any:
     """The sweep's grid (`make_grid`: checked as `platform sweep` checks its own); its
     seed scheme and starting pair are the store's (`sweep_request`)."""
-    from stackarena.platform.experiments.grid import make_grid
-
     return make_grid(step.game, step.algos, step.leaders, step.lambdas, step.seeds, step.steps,
                      step.values, step.env, step.axes, step.paired_seeds)  # fmt: skip
 
@@ -702,12 +696,8 @@ def grid_of(step: SweepStep) -> Any:
 def _sweep_runs(step: SweepStep) -> list[Any]:
     """The runs `platform sweep` makes of this step (a run is known here by its setting
     and seed index: its seed scheme and starting pair are the store's)."""
-    from stackarena.platform.experiments.grid import runs
-
     return runs(grid_of(step), step.name)
 
 
 def _tournaments(url: str | None) -> list[dict[str, Any]]:
-    from stackarena.tournaments.run import tournament_table
-
     return tournament_table(url) if url is not None else []
