@@ -1,4 +1,5 @@
-"""The `Policy` interface: trained actors and scripted players, interchangeable.
+"""The `Policy` interface: trained actors (`actor_policy.ActorPolicy`) and scripted
+players, interchangeable; and the two scripted players every game has.
 
 A policy maps a batch of one player's observations to a batch of its actions,
 deterministically unless it is a random player with its own seeded generator.
@@ -6,15 +7,10 @@ deterministically unless it is a random player with its own seeded generator.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-import torch
 from gymnasium import spaces
-
-from stackarena.agents.checkpoint import load_checkpoint
-from stackarena.agents.networks import Actor
 
 
 @runtime_checkable
@@ -24,46 +20,6 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray) -> np.ndarray:
         """(B, obs_dim) observations → (B, act_dim) actions."""
         ...
-
-
-class ActorPolicy:
-    """A trained deterministic actor (no exploration noise)."""
-
-    def __init__(self, actor: Actor, name: str, device: str = "cpu") -> None:
-        self.actor = actor.to(device).eval().requires_grad_(False)
-        self.name = name
-        self.device = torch.device(device)
-
-    @torch.inference_mode()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        return self.actor(x).cpu().numpy()
-
-    @classmethod
-    def from_checkpoint(
-        cls,
-        path: str | Path,
-        player: int,
-        sha256: str | None = None,
-        device: str = "cpu",
-        data: bytes | None = None,
-    ) -> ActorPolicy:
-        payload = load_checkpoint(path, sha256, data)
-        players = len(payload["actor_arch"])
-        if player not in range(players):
-            raise ValueError(
-                f"player must be 0 … {players - 1} in {Path(path).name}, got {player!r}"
-            )
-        arch = payload["actor_arch"][player]
-        actor = Actor(
-            arch["obs_dim"],
-            arch["act_dim"],
-            tuple(arch["hidden"]),
-            arch["act_limit"],
-            arch["activation"],
-        )
-        actor.load_state_dict(payload["learner"]["actors"][player])
-        return cls(actor, name=f"{Path(path).name}:player_{player}", device=device)
 
 
 class RandomPolicy:

@@ -12,6 +12,7 @@ import numpy as np
 from gymnasium import spaces
 
 from stackarena.agents.policies import Policy, RandomPolicy, ZeroPolicy
+from stackarena.envs import spec
 
 
 class CartpoleBalancer:
@@ -48,8 +49,6 @@ def _fencing():  # imported when first asked for: it loads a MuJoCo model per pl
 
 
 def scripted_names(env_id: str) -> list[str]:
-    from stackarena.envs import spec
-
     return [*GENERIC, *spec(env_id).opponents]
 
 

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stackarena.agents.actor_policy import ActorPolicy
 from stackarena.agents.checkpoint import save_checkpoint
 from stackarena.agents.networks import Actor
-from stackarena.agents.policies import ActorPolicy
 from stackarena.envs import make
 from stackarena.tournaments import schedule as sched
 from stackarena.tournaments.play import checkpoint_loader, play_chunk

@@ -16,7 +16,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from stackarena.agents.policies import ActorPolicy, Policy
+from stackarena.agents.actor_policy import ActorPolicy
+from stackarena.agents.policies import Policy
 from stackarena.envs import make, spec
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import Checkpoint, Run, Sweep, confined, default_url, open_store

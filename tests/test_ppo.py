@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from stackarena.agents.actor_policy import ActorPolicy
 from stackarena.agents.checkpoint import load_checkpoint
-from stackarena.agents.policies import ActorPolicy
 from stackarena.agents.ppo import PPOConfig, clipped_objective, gae
 from stackarena.agents.train import train
 from stackarena.envs import make

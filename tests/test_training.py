@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from stackarena.agents.actor_policy import ActorPolicy
 from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
 from stackarena.agents.config import MADDPGConfig, default_config
-from stackarena.agents.policies import ActorPolicy, Policy, RandomPolicy, ZeroPolicy
+from stackarena.agents.policies import Policy, RandomPolicy, ZeroPolicy
 from stackarena.agents.train import train
 from stackarena.envs import make
 

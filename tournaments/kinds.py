@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from sqlalchemy.orm import Session
 
+from stackarena.agents.scripted import scripted_names
 from stackarena.envs import make, spec
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.store import Sweep
@@ -204,9 +205,6 @@ class Heuristic(Kind):
     parameters = HeuristicParams
 
     def check(self, params, sweep):
-        # (imported here: it imports torch, which `platform --help` does without)
-        from stackarena.agents.scripted import scripted_names
-
         names = scripted_names(sweep.env_id)
         if params.opponent not in names:
             raise ConfigError(

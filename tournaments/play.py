@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from stackarena.agents.policies import ActorPolicy, Policy
+from stackarena.agents.actor_policy import ActorPolicy
+from stackarena.agents.policies import Policy
 from stackarena.agents.scripted import make_scripted
 from stackarena.envs import make, spec
 from stackarena.tournaments.schedule import AgentRef, Match

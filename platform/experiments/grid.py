@@ -510,6 +510,10 @@ def derive_seed(*parts: object) -> int:
 
 
 def runs(grid: Grid, sweep_name: str, device: str = "cpu") -> list[RunSpec]:
+    """Every run of the grid: each setting × seed index, with its seed drawn by the
+    grid's seed scheme ("setting": from the setting and the index; "paired": from the
+    index alone, the same in every setting; "sweep": also from the sweep's name, as the
+    sweeps of the first releases drew theirs) and its full config."""
     out = []
     for setting in grid.settings():
         config_axes = {k: v for k, v in setting.extra if not k.startswith(ENV_AXIS)}
