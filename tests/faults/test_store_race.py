@@ -6,7 +6,7 @@ import multiprocessing
 import sqlite3
 from pathlib import Path
 
-from stackarena.platform.core.store import default_url, open_store
+from stackarena.platform.core.store import HEAD, default_url, open_store
 
 
 def _open(url: str, barrier, results) -> None:
@@ -34,7 +34,7 @@ def test_two_openers_of_a_fresh_store_never_race_on_the_schema(tmp_path: Path) -
         assert outcomes == ["ok", "ok"], (attempt, outcomes)
         with sqlite3.connect(root / "arena.db") as c:
             assert c.execute("select count(*) from alembic_version").fetchone() == (1,)
-            assert c.execute("select version_num from alembic_version").fetchone() == ("v7",)
+            assert c.execute("select version_num from alembic_version").fetchone() == (HEAD,)
 
 
 def test_a_file_that_is_not_a_store_is_refused_in_one_line(tmp_path: Path) -> None:
