@@ -39,22 +39,23 @@ TOURNAMENTS = sa.table(
     sa.column("kind", sa.String),
     sa.column("config", sa.JSON),
 )
+# Every checkpoint that played in a tournament, in either role.
 PLAYERS = sa.text(
-    "select r.key, c.step from games g join checkpoints c on c.id = g.{role}_checkpoint_id "
+    "select r.key, c.step from games g join checkpoints c "
+    "on c.id in (g.p0_checkpoint_id, g.p1_checkpoint_id) "
     "join runs r on r.id = c.run_id where g.tournament_id = :tournament"
 )
 
 
 def _agents(bind: sa.Connection, tournament: int) -> list[str]:
     """`<run key>@<step>` of every checkpoint that played in the tournament, sorted."""
-    out = set()
-    for role in ("p0", "p1"):
-        query = sa.text(PLAYERS.text.format(role=role))
-        out |= {f"{key}@{step}" for key, step in bind.execute(query, {"tournament": tournament})}
-    return sorted(out)
+    rows = bind.execute(PLAYERS, {"tournament": tournament})
+    return sorted({f"{key}@{step}" for key, step in rows})
 
 
 def _name(record: dict[str, Any], agents: list[str]) -> str:
+    """The name `tournaments.run.tournament_name` gives (written out here: a migration
+    keeps the rule of its release, whatever the code later does)."""
     text = json.dumps({**record, "agents": agents}, sort_keys=True)
     return f"{record['sweep']}/{record['kind']}/{hashlib.sha256(text.encode()).hexdigest()[:10]}"
 
