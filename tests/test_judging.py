@@ -58,6 +58,21 @@ def test_ratings_centre_each_pool_and_count_games() -> None:
     assert dict(zip(table["agent"], table["games"], strict=True)) == counts.to_dict()
 
 
+def test_agents_of_equal_rating_keep_one_order_whatever_the_order_of_the_games() -> None:
+    """b and c have the same record against a (and draw each other): equal ratings, which
+    the order of the games moves in the last digits; the table orders them by name."""
+    rows = [("b", "a", 1), ("c", "a", 1), ("a", "b", -1), ("a", "c", -1), ("b", "c", 0)] * 6
+    rows += [("a", "b", 1), ("a", "c", 1)]
+    games = pd.DataFrame(rows, columns=["first", "second", "score"])
+    orders = set()
+    for seed in range(40):  # (the float order of b and c flips in 5 of the first 40)
+        shuffled = games.sample(frac=1.0, random_state=seed).reset_index(drop=True)
+        table = ratings(shuffled, resamples=2)
+        assert table["rating"].iloc[0] == pytest.approx(table["rating"].iloc[1], abs=1e-3)
+        orders.add(tuple(table["agent"]))
+    assert orders == {("b", "c", "a")}
+
+
 @pytest.fixture(scope="module")
 def checkpointed(tmp_path_factory) -> Path:
     """One run with three checkpoints (200, 400, 600 steps)."""

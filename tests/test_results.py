@@ -5,7 +5,10 @@ tournament …`, `platform replay` and `platform report` work from a fresh clone
 from __future__ import annotations
 
 import hashlib
+import shlex
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,7 +17,8 @@ from sqlalchemy.orm import Session
 
 from stackarena.platform.core.store import Checkpoint, Run, Sweep, default_url, open_store
 
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "docs" / "results"
 ROOTS = sorted(p.parent.name for p in RESULTS.glob("*/arena.db"))
 
 
@@ -61,8 +65,6 @@ def _documented(command: str) -> list[tuple[str, str]]:
 
 
 def _run_here(line: str, name: str, root: Path, capsys) -> tuple[int, str]:
-    import shlex
-
     from stackarena.platform.cli.main import main
 
     argv = shlex.split(line)[1:]
@@ -96,3 +98,54 @@ def test_a_documented_listing_or_replay_runs_on_the_committed_root(
     assert code == 0, printed
     if "replay" in line:
         assert (tmp_path / "game.png").stat().st_size > 0
+
+
+def _documented_tools() -> list[tuple[str, str]]:
+    """(result page, command line) of every `python tools/…` line of the results pages."""
+    return [
+        (page.stem, line.strip())
+        for page in sorted(RESULTS.glob("*.md"))
+        for line in page.read_text(encoding="utf-8").splitlines()
+        if line.startswith("python tools/")
+    ]
+
+
+@pytest.mark.parametrize(("page", "line"), _documented_tools())
+def test_a_documented_tool_line_runs_on_the_committed_root_and_gives_the_pages_numbers(
+    page, line, tmp_path
+) -> None:
+    """The results pages quote `tools/study_table.py` (tables) and draw with
+    `tools/sweep_figures.py` (figures): each line runs on a copy of its committed root;
+    its tables name every sweep asked for and the page states every mean score they
+    print, and its figures are the files the page shows."""
+    name = line.split("--root docs/results/")[1].split()[0]
+    root = Path(shutil.copytree(RESULTS / name, tmp_path / name))
+    argv = shlex.split(line)[1:]
+    argv = [str(root) if a == f"docs/results/{name}" else a for a in argv]
+    out = tmp_path / "figures"
+    if "--out" in argv:
+        argv[argv.index("--out") + 1] = str(out)
+    done = subprocess.run(
+        [sys.executable, *argv], cwd=REPO, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    text = (RESULTS / f"{page}.md").read_text(encoding="utf-8")
+    if argv[0] == "tools/sweep_figures.py":
+        suffix = argv[-1]
+        drawn = sorted(p.name for p in out.glob("*.png"))
+        assert drawn == [f"{kind}-{suffix}.png" for kind in ("critic", "diagnostics",
+                                                             "scores", "training")]  # fmt: skip
+        for png in drawn:
+            assert (out / png).stat().st_size > 10_000, png
+            assert f"{name}/{png}" in text, png
+        return
+    printed = done.stdout.splitlines()
+    sweeps = [a for a in argv[1:] if not a.startswith("--") and a != str(root)]
+    for sweep in sweeps:
+        assert any(line.startswith(f"| {sweep} |") for line in printed), sweep
+    # the first table (scores per setting): every mean it prints is on the page
+    page_text = text.replace("\u2212", "-")
+    for row in printed:
+        if row.startswith("| ") and row.split(" | ")[0][2:] in sweeps:
+            mean = row.split(" | ")[3]
+            assert mean in page_text, (row, "its mean is not on the page")
