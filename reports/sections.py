@@ -135,8 +135,10 @@ class Finding:
 def main_findings(findings: list[Finding], baseline: str) -> list[Finding]:
     """The comparisons an experiment is about: each setting against the baseline (at the
     same level, where a tournament groups by one: `maddpg @ 10 N`), and leader 0 against
-    leader 1 of otherwise equal settings, each once (from the tournament with the most
-    games of the pair). The others stay in their tournaments' tables."""
+    leader 1 of otherwise equal settings, each once: from the tournament with the most
+    games of the pair, the latest of equally many (a grown sweep's round-robin over all
+    its settings, whose games the docs' tables read too). The others stay in their
+    tournaments' tables."""
 
     def main(f: Finding) -> bool:
         (a, _, level_a), (b, _, level_b) = f.a.partition(" @ "), f.b.partition(" @ ")
@@ -150,7 +152,7 @@ def main_findings(findings: list[Finding], baseline: str) -> list[Finding]:
     for f in filter(main, findings):
         games = f.per_game.n_a + f.per_game.n_b
         kept = best.get((f.a, f.b))
-        if kept is None or games > kept.per_game.n_a + kept.per_game.n_b:
+        if kept is None or games >= kept.per_game.n_a + kept.per_game.n_b:
             best[(f.a, f.b)] = f
     return list(best.values())
 

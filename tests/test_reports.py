@@ -381,3 +381,23 @@ def test_a_rating_outside_its_bootstrap_interval_is_still_drawn() -> None:
     (ax,) = figure.axes
     lows = sorted(y for line in ax.collections for (_, y), _ in line.get_segments())
     assert lows == [1200.0, 1500.0]
+
+
+def test_a_grown_sweeps_headline_reads_its_round_robin_over_all_settings(tmp_path) -> None:
+    """The solver ablation's target-clip sweep grew twice, and a round-robin was played at
+    each size: every comparison with the baseline has as many games in each, and the
+    headline judges all of them on the latest, the one over all nine settings (as the
+    docs' tables do), not each on the first tournament it appeared in."""
+    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / "solvers" / "arena.db"
+    shutil.copy(committed, tmp_path / "arena.db")
+    engine = open_store(default_url(tmp_path), create=False)
+    data = load(engine, "solvers-critic-clip")
+    engine.dispose()
+    round_robins = [t for t in data.tournaments if t.kind == "round-robin"]
+    assert len(round_robins) >= 3
+    latest = max(round_robins, key=lambda t: len(t.games))
+    assert latest.id == max(t.id for t in round_robins)
+    (headline, *_) = build(data)
+    verdicts = [n for n in headline.notes if n.startswith("Tournament ")]
+    assert len(verdicts) == 8, verdicts  # each ST setting against MADDPG, once
+    assert all(v.startswith(f"Tournament {latest.id} (round-robin)") for v in verdicts), verdicts
