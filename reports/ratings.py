@@ -129,7 +129,7 @@ def ratings(
     tail = (1 - level) / 2 * 100
     low, high = np.percentile(np.array(draws), [tail, 100 - tail], axis=0)
     played = pd.concat([games["first"], games["second"]]).value_counts()
-    table = pd.DataFrame(
+    return pd.DataFrame(
         {
             "agent": point.agents,
             "pool": pool,
@@ -138,8 +138,9 @@ def ratings(
             "ci95_low": low,
             "ci95_high": high,
         }
+    ).sort_values(  # best first; ratings equal to a thousandth of a point (the fit's own
+        # precision, which the order of the games can move) by name: one store, one order
+        ["pool", "rating", "agent"],
+        key=lambda column: -column.round(3) if column.name == "rating" else column,
+        ignore_index=True,
     )
-    # best first; ratings equal to a thousandth of a point (the fit's own precision, which
-    # the order of the games can move) by name, so that a report of one store is one order
-    table["_order"] = -table["rating"].round(3)
-    return table.sort_values(["pool", "_order", "agent"], ignore_index=True).drop(columns="_order")

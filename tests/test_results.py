@@ -53,22 +53,34 @@ def test_a_committed_root_holds_each_finished_runs_final_actors(name: str, tmp_p
         assert hashlib.sha256(stored.read_bytes()).hexdigest() == sha, (sweep, path)
 
 
+def _lines(prefix: str) -> list[tuple[str, str]]:
+    """(result page, command line) of every line of the results pages that starts with
+    `prefix`, without its trailing comment."""
+    return [
+        (page.stem, line.split("   #")[0].strip())
+        for page in sorted(RESULTS.glob("*.md"))
+        for line in page.read_text(encoding="utf-8").splitlines()
+        if line.startswith(prefix)
+    ]
+
+
 def _documented(command: str) -> list[tuple[str, str]]:
-    """(result page, command line) of every `platform <command>` line of the results
-    pages' shell blocks, without its trailing comment."""
-    found = []
-    for page in sorted(RESULTS.glob("*.md")):
-        for line in page.read_text(encoding="utf-8").splitlines():
-            if line.startswith(f"platform {command} "):
-                found.append((page.stem, line.split("   #")[0].strip()))
-    return found
+    """Every `platform <command>` line of the results pages' shell blocks."""
+    return _lines(f"platform {command} ")
 
 
-def _run_here(line: str, name: str, root: Path, capsys) -> tuple[int, str]:
+def _on_a_copy(line: str, tmp_path: Path) -> tuple[str, Path, list[str]]:
+    """The root a documented line names (docs/results/NAME), copied under `tmp_path`, and
+    the line's arguments after its program, pointed at the copy."""
+    name = line.split("--root docs/results/")[1].split()[0]
+    root = Path(shutil.copytree(RESULTS / name, tmp_path / name))
+    argv = shlex.split(line)[1:]
+    return name, root, [str(root) if a == f"docs/results/{name}" else a for a in argv]
+
+
+def _run_here(argv: list[str], capsys) -> tuple[int, str]:
     from stackarena.platform.cli.main import main
 
-    argv = shlex.split(line)[1:]
-    argv = [str(root) if a == f"docs/results/{name}" else a for a in argv]
     try:
         main(argv)
         code = 0
@@ -80,9 +92,7 @@ def _run_here(line: str, name: str, root: Path, capsys) -> tuple[int, str]:
 
 @pytest.mark.parametrize(("page", "line"), _documented("tournament"))
 def test_a_documented_tournament_has_no_game_left_to_play(page, line, tmp_path, capsys) -> None:
-    name = line.split("--root docs/results/")[1].split()[0]
-    root = Path(shutil.copytree(RESULTS / name, tmp_path / name))
-    code, printed = _run_here(line, name, root, capsys)
+    code, printed = _run_here(_on_a_copy(line, tmp_path)[2], capsys)
     assert code == 0, printed
     assert " 0 games played" in printed, printed
 
@@ -91,26 +101,14 @@ def test_a_documented_tournament_has_no_game_left_to_play(page, line, tmp_path, 
 def test_a_documented_listing_or_replay_runs_on_the_committed_root(
     page, line, tmp_path, capsys
 ) -> None:
-    name = line.split("--root docs/results/")[1].split()[0]
-    root = Path(shutil.copytree(RESULTS / name, tmp_path / name))
     line = line.replace("--out game.mp4", f"--out {tmp_path / 'game.png'}")
-    code, printed = _run_here(line, name, root, capsys)
+    code, printed = _run_here(_on_a_copy(line, tmp_path)[2], capsys)
     assert code == 0, printed
     if "replay" in line:
         assert (tmp_path / "game.png").stat().st_size > 0
 
 
-def _documented_tools() -> list[tuple[str, str]]:
-    """(result page, command line) of every `python tools/…` line of the results pages."""
-    return [
-        (page.stem, line.strip())
-        for page in sorted(RESULTS.glob("*.md"))
-        for line in page.read_text(encoding="utf-8").splitlines()
-        if line.startswith("python tools/")
-    ]
-
-
-@pytest.mark.parametrize(("page", "line"), _documented_tools())
+@pytest.mark.parametrize(("page", "line"), _lines("python tools/"))
 def test_a_documented_tool_line_runs_on_the_committed_root_and_gives_the_pages_numbers(
     page, line, tmp_path
 ) -> None:
@@ -118,10 +116,7 @@ def test_a_documented_tool_line_runs_on_the_committed_root_and_gives_the_pages_n
     `tools/sweep_figures.py` (figures): each line runs on a copy of its committed root;
     its tables name every sweep asked for and the page states every mean score they
     print, and its figures are the files the page shows."""
-    name = line.split("--root docs/results/")[1].split()[0]
-    root = Path(shutil.copytree(RESULTS / name, tmp_path / name))
-    argv = shlex.split(line)[1:]
-    argv = [str(root) if a == f"docs/results/{name}" else a for a in argv]
+    name, root, argv = _on_a_copy(line, tmp_path)
     out = tmp_path / "figures"
     if "--out" in argv:
         argv[argv.index("--out") + 1] = str(out)
