@@ -27,6 +27,7 @@ from stackarena.agents.protocols import GameSpec, Learner, StartsFromPair
 from stackarena.agents.solvers import solver
 from stackarena.agents.stackelberg import (
     LeaderSolve,
+    Workspace,
     check_fast_path,
     critic_game_gradients,
     plain_game_gradients,
@@ -101,6 +102,7 @@ class MADDPG:
         ]
         self.updates = 0
         self.solver_state = solver(c.solver).initial_state(self.members, c.lam)
+        self._workspace = Workspace()  # the leader update's blocks, kept between updates
 
     @classmethod
     def for_game(cls, configs: Sequence[MADDPGConfig], spec: GameSpec) -> MADDPG:
@@ -136,7 +138,9 @@ class MADDPG:
                 else critic_game_gradients
             )
             check = c.residual_every > 0 and self.updates % c.residual_every == 0
-            request = LeaderSolve(c.lam, c.cg_iters, c.cg_tol, c.solver, self.solver_state, check)
+            request = LeaderSolve(
+                c.lam, c.cg_iters, c.cg_tol, c.solver, self.solver_state, check, self._workspace
+            )
             (g0, g1), diag = total(self.critic, actors, state, obs, c.leader, request)
             self.solver_state = request.state
             metrics.update(diag)

@@ -20,7 +20,7 @@ networks are small and each call's overhead dominates.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -77,6 +77,26 @@ def _times(a: Tensor, d: Tensor | None) -> Tensor:
 def _affine(b: Tensor, x: Tensor, w: Tensor) -> Tensor:
     """x Wᵀ + b per member: (K, B, in) → (K, B, out)."""
     return torch.baddbmm(b.unsqueeze(1), x, _t(w))
+
+
+def _outer(a: Tensor, h: Tensor, out: Tensor | None = None) -> Tensor:
+    """Σ_b aᵀ h per member, (..., K, B, O) and (K, B, I) → (..., K, O, I), into `out`
+    where given. Each leading index of `a` is one batched product: a broadcast product
+    would first copy h for every one of them."""
+    if a.dim() == 3:
+        return torch.bmm(_t(a), h, out=out)
+    result = a.new_empty(*a.shape[:-2], a.shape[-1], h.shape[-1]) if out is None else out
+    for a_j, out_j in zip(a, result, strict=True):
+        _outer(a_j, h, out_j)
+    return result
+
+
+def _product(a: Tensor, w: Tensor) -> Tensor:
+    """a W per member, (..., K, B, O) and (K, O, I) → (..., K, B, I), one batched product
+    per leading index of `a` (as `_outer`)."""
+    if a.dim() == 3:
+        return torch.bmm(a, w)
+    return torch.stack([_product(a_j, w) for a_j in a])
 
 
 class MLPPoint:
@@ -141,12 +161,14 @@ class MLPPoint:
         """The parameters in gradient order (W_1, b_1, W_2, ...): shapes to flatten by."""
         return [t for w, b in self.layers for t in (w, b)]
 
-    def backward(self, g_out: Tensor) -> list[Tensor]:
-        """Parameter gradients of ⟨g_out, output⟩ (per member, summed over samples).
+    def backward(self, g_out: Tensor, out: Sequence[Tensor] | None = None) -> list[Tensor]:
+        """Parameter gradients of ⟨g_out, output⟩ (per member, summed over samples),
+        written into `out` where given (e.g. views of one block of rows).
 
         With one cotangent ((K, B, out)) the adjoints are kept for `ParameterHessian`:
         that `g_out` is its base point."""
         n = len(self.layers)
+        slots: Sequence[Tensor | None] = [None] * (2 * n) if out is None else out
         gz: list[Tensor | None] = [None] * n  # a rank-one tail's layer a keeps None: its
         gh: list[Tensor | None] = [None] * n + [g_out]  # factors are in `tail_adjoint`
         grads: list[Tensor] = [g_out] * (2 * n)
@@ -158,10 +180,10 @@ class MLPPoint:
                 mask = self.d1[i]
                 assert s is not None and mask is not None
                 sm = s * mask
-                g_fixed = _t(sm) @ self.h[i]  # G = (s M)ᵀ h_a: ∂W_a = wᵀ ⊙ G
+                g_fixed = _outer(sm, self.h[i])  # G = (s M)ᵀ h_a: ∂W_a = wᵀ ⊙ G
                 m_bar = sm.sum(-2)
-                grads[2 * i] = g_fixed * _t(w)
-                grads[2 * i + 1] = m_bar * w[..., 0, :]
+                grads[2 * i] = torch.mul(g_fixed, _t(w), out=slots[2 * i])
+                grads[2 * i + 1] = torch.mul(m_bar, w[..., 0, :], out=slots[2 * i + 1])
                 if g_out.dim() == 3:
                     self.tail_adjoint = (sm, g_fixed, m_bar)
                 if i > 0:
@@ -171,10 +193,10 @@ class MLPPoint:
                     gh[i] = g
                 continue
             gz[i] = z = _times(g, self.d1[i])
-            grads[2 * i] = _t(z) @ self.h[i]
-            grads[2 * i + 1] = z.sum(-2)
+            grads[2 * i] = _outer(z, self.h[i], slots[2 * i])
+            grads[2 * i + 1] = torch.sum(z, -2, out=slots[2 * i + 1])
             if i > 0 and not (self.rank_one and i == n - 1):  # (the tail needs no s w)
-                g = z @ self.layers[i][0]
+                g = _product(z, self.layers[i][0])
                 gh[i] = g
         if g_out.dim() == 3:
             self._gz, self._gh = gz, gh
@@ -272,6 +294,12 @@ class ParameterHessian:
     at one point, per member (g the last `backward`'s `g_out`, C the per-sample output
     curvature, (K, B, d, d)), and the output's directional derivative J v with it.
 
+    What does not depend on v is taken once per point: the transposes, the scratch
+    buffers (R{h_i} in place of R{z_i} where a piecewise-linear layer needs R{z_i} no
+    more; R{gh_i} in place of R{h_i}), and the views of the last direction and output
+    lists (a solver applies one direction updated in place), so that `apply` runs its
+    products and allocates nothing.
+
     One output unit over a piecewise-linear last hidden layer (a ReLU actor with a 1-D
     action, as in the cartpoles) has a rank-one tail: that layer's adjoints are its 0/1
     slope scaled per sample, and its products factor (`_RankOneTail`: two products of
@@ -279,25 +307,40 @@ class ParameterHessian:
 
     def __init__(self, point: MLPPoint, out_curvature: Tensor, lam: float) -> None:
         self.point, self.lam = point, lam
-        self.curvature = point.curvature()
+        self.curvature = curvature = point.curvature()
         # R{gz} of the output layer is K R{z}, K = σ' C σ' + diag(σ'' g) per sample.
         k, d1 = out_curvature, point.d1[-1]
         if d1 is not None:
             k = d1.unsqueeze(-1) * k * d1.unsqueeze(-2)
-        if self.curvature[-1] is not None:
-            k = k + torch.diag_embed(self.curvature[-1])
+        if curvature[-1] is not None:
+            k = k + torch.diag_embed(curvature[-1])
         self.k = k
         self._k1 = k.squeeze(-1) if k.shape[-1] == 1 else None  # 1-D output: a product is a mul
         self.tail = _RankOneTail(point) if point.rank_one else None
-        self._kept: dict[str, Tensor] = {}
+        n, h = len(point.layers), point.h
+        self.w_t = [_t(w) for w, _ in point.layers]
+        self.rz = [torch.empty_like(h[i + 1]) for i in range(n)]
+        self.rh: list[Tensor | None] = [None]  # R{h_0} = 0: the input does not move
+        for i in range(n):
+            shared = point.d1[i] is None or (curvature[i] is None and i < n - 1)
+            self.rh.append(self.rz[i] if shared else torch.empty_like(self.rz[i]))
+        self.r_out = torch.empty_like(h[-1])  # R{gz} of the output layer
+        # R{gz_i} lives in R{h_{i+1}}'s buffer (the output layer's in its own)
+        self.rg = [*self.rh[1:n], self.r_out]
+        self.rg_t = [_t(t) for t in self.rg if t is not None]
+        d = k.shape[-1]  # per-sample (d, d) · (d, 1) products as one batch of K·B
+        self._k_flat = k.reshape(-1, d, d)
+        self._rz_col, self._r_out_col = (t.view(-1, d, 1) for t in (self.rz[-1], self.r_out))
+        last_a = n - 2 if self.tail is not None else None
+        self.adj = [point.adjoint(i) if 0 < i != last_a else None for i in range(n)]
+        self.adj_t = [None if a is None else _t(a) for a in self.adj]
+        self._v: tuple[Sequence[Tensor], _Direction] | None = None
+        self._out: tuple[Sequence[Tensor], list[Tensor]] | None = None
 
-    def _buffer(self, name: str, like: Tensor) -> Tensor:
-        """A scratch tensor shaped as `like`, made once per point and reused by every
-        `apply` (the CG loop's products allocate nothing after the first)."""
-        kept = self._kept.get(name)
-        if kept is None:
-            kept = self._kept[name] = torch.empty_like(like)
-        return kept
+    def _direction(self, v: Sequence[Tensor]) -> _Direction:
+        if self._v is None or self._v[0] is not v:
+            self._v = (v, _Direction(v, self.tail))
+        return self._v[1]
 
     def apply(
         self, v: Sequence[Tensor], out: Sequence[Tensor] | None = None
@@ -306,53 +349,65 @@ class ParameterHessian:
         given, are the tensors to write the products to (e.g. views of one flat row per
         member); both results are overwritten by the next `apply`."""
         p, lam, n = self.point, self.lam, len(self.point.layers)
+        d = self._direction(v)
         if out is None:
-            out = [self._buffer(f"o{j}", t) for j, t in enumerate(v)]
+            if self._out is None:
+                self._out = (v, [torch.empty_like(t) for t in v])
+            out = self._out[1]
         slots = list(out)
-        rz: list[Tensor] = []
-        rh: list[Tensor | None] = [None]  # R{h_0} = 0: the input does not move
-        for i, (w, _) in enumerate(p.layers):
-            z = self._buffer(f"rz{i}", p.h[i + 1])
-            torch.baddbmm(v[2 * i + 1].unsqueeze(1), p.h[i], _t(v[2 * i]), out=z)
-            previous = rh[-1]
+        rz, rh = self.rz, self.rh
+        for i in range(n):
+            z = torch.baddbmm(d.b_row[i], p.h[i], d.w_t[i], out=rz[i])
+            previous = rh[i]
             if previous is not None:
-                z.baddbmm_(previous, _t(w))
-            rz.append(z)
-            d1 = p.d1[i]
-            rh.append(z if d1 is None else torch.mul(z, d1, out=self._buffer(f"rh{i}", z)))
+                z.baddbmm_(previous, self.w_t[i])
+            d1, r_h = p.d1[i], rh[i + 1]
+            if d1 is not None:
+                torch.mul(z, d1, out=r_h) if r_h is not z else z.mul_(d1)
         jv = rh[-1]
         assert jv is not None
         # R{gz} of the output layer
         if self._k1 is not None:
-            r_g = torch.mul(self._k1, rz[-1], out=self._buffer("rg", rz[-1]))
+            r_g = torch.mul(self._k1, rz[-1], out=self.r_out)
         else:
-            r_g = (self.k @ rz[-1].unsqueeze(-1)).squeeze(-1)
+            torch.bmm(self._k_flat, self._rz_col, out=self._r_out_col)  # per sample
+            r_g = self.r_out
         tail = self.tail
         for i in reversed(range(n)):
             if tail is not None and i == n - 2:  # r_g is still R{gz} of the output layer
-                r_g = tail.apply(v, rh[i], r_g, slots, lam, self._buffer)  # R{gh_a}
+                r_g = tail.apply(d, rh[i], r_g, slots, lam)  # R{gh_a}, in R{h_a}'s buffer
                 continue
-            if i < n - 1:  # R{gz_i} = R{gh_{i+1}} ⊙ σ' + gh_{i+1} ⊙ σ'' ⊙ R{z_i}
+            if i < n - 1:  # R{gz_i} = R{gh_{i+1}} ⊙ σ' + gh_{i+1} ⊙ σ'' ⊙ R{z_i}, in place
                 d1 = p.d1[i]
                 if d1 is not None:
-                    r_g = torch.mul(r_g, d1, out=self._buffer(f"rgz{i}", r_g))
+                    r_g.mul_(d1)
                 curvature = self.curvature[i]
                 if curvature is not None:
-                    r_g = (
-                        r_g.addcmul(curvature, rz[i])
-                        if d1 is None
-                        else r_g.addcmul_(curvature, rz[i])
-                    )
+                    r_g.addcmul_(curvature, rz[i])
             # R{∂W_i} = gz_iᵀ R{h_i} + R{gz_i}ᵀ h_i; R{∂b_i} = Σ_b R{gz_i}; + λ v.
-            o_w = torch.baddbmm(v[2 * i], _t(r_g), p.h[i], beta=lam, out=slots[2 * i])
-            r_h = rh[i]
-            if r_h is not None:
-                o_w.baddbmm_(_t(p.adjoint(i)), r_h)
-            torch.add(r_g.sum(-2), v[2 * i + 1], alpha=lam, out=slots[2 * i + 1])
-            if i > 0 and not (tail is not None and i == n - 1):
-                r_gh = torch.bmm(p.adjoint(i), v[2 * i], out=self._buffer(f"rgh{i}", p.h[i]))
-                r_g = r_gh.baddbmm_(r_g, p.layers[i][0])  # R{gh_i}
+            o_w = torch.baddbmm(d.w[i], self.rg_t[i], p.h[i], beta=lam, out=slots[2 * i])
+            r_h, adj, adj_t = rh[i], self.adj[i], self.adj_t[i]
+            if r_h is not None and adj_t is not None:  # (layers above the input)
+                o_w.baddbmm_(adj_t, r_h)
+            torch.sum(r_g, -2, out=slots[2 * i + 1]).add_(d.b[i], alpha=lam)
+            if adj is not None and not (tail is not None and i == n - 1):
+                assert r_h is not None  # R{gh_i} = gz_i R{W_i} + R{gz_i} W_i, in R{h_i}'s
+                r_g = torch.bmm(adj, d.w[i], out=r_h).baddbmm_(r_g, p.layers[i][0])
         return slots, jv
+
+
+class _Direction:
+    """The views of a direction v (W_1, b_1, ...) that `ParameterHessian.apply` takes:
+    each W transposed, each b as a row to broadcast over the batch, and the tail's."""
+
+    def __init__(self, v: Sequence[Tensor], tail: _RankOneTail | None) -> None:
+        self.w, self.b = list(v[0::2]), list(v[1::2])
+        self.w_t = [_t(w) for w in self.w]
+        self.b_row = [b.unsqueeze(1) for b in self.b]
+        if tail is not None:
+            u = self.w[tail.a + 1]  # the output row's direction, (K, 1, H)
+            self.u_t, self.u_row = _t(u), u[:, 0]
+            self.b_col = self.b[tail.a].unsqueeze(-1)
 
 
 class _RankOneTail:
@@ -379,28 +434,26 @@ class _RankOneTail:
         self.ms, self.g, self.m_bar = point.tail_adjoint
         m_w, self.f = point.tail_fixed()  # F: (K, B, H_in)
         self.m_w_t = _t(m_w)  # (K, H, B)
+        self.y = torch.empty_like(self.h)
+        self.t = torch.empty_like(self.w_a)
+        self._out: tuple[Tensor, Tensor] | None = None
 
     def apply(
-        self,
-        v: Sequence[Tensor],
-        r_h: Tensor | None,
-        r: Tensor,
-        out: list[Tensor],
-        lam: float,
-        buffer: Callable[[str, Tensor], Tensor],
+        self, d: _Direction, r_h: Tensor | None, r: Tensor, out: list[Tensor], lam: float
     ) -> Tensor:
-        """Layer a's (H + λI) v into `out`; returns R{gh_a} (r where a is the first).
-        `buffer(name, like)` gives the scratch tensors."""
+        """Layer a's (H + λI) v into `out`; returns R{gh_a}, written into `r_h` (r where
+        a is the first layer)."""
         a = self.a
-        dw, db, u_t = v[2 * a], v[2 * a + 1], _t(v[2 * a + 2])  # u_t (K, H, 1)
-        y = torch.mul(r, self.h, out=buffer("tail y", self.h))
+        dw = d.w[a]
+        y = torch.mul(r, self.h, out=self.y)
         if r_h is not None:
             y.addcmul_(self.s, r_h)
-        torch.baddbmm(dw, self.m_w_t, y, beta=lam, out=out[2 * a]).addcmul_(u_t, self.g)
-        torch.baddbmm(db.unsqueeze(-1), self.m_w_t, r, beta=lam, out=out[2 * a + 1].unsqueeze(-1))
-        out[2 * a + 1].addcmul_(u_t.squeeze(-1), self.m_bar)
-        if self.f is None:
+        torch.baddbmm(dw, self.m_w_t, y, beta=lam, out=out[2 * a]).addcmul_(d.u_t, self.g)
+        if self._out is None or self._out[0] is not out[2 * a + 1]:
+            self._out = (out[2 * a + 1], out[2 * a + 1].unsqueeze(-1))
+        torch.baddbmm(d.b_col, self.m_w_t, r, beta=lam, out=self._out[1])
+        out[2 * a + 1].addcmul_(d.u_row, self.m_bar)
+        if self.f is None or r_h is None:
             return r
-        t = torch.mul(self.w_a, u_t, out=buffer("tail t", self.w_a)).addcmul_(dw, self.w_t)
-        rgh = torch.mul(r, self.f, out=buffer("tail rgh", self.f))
-        return rgh.baddbmm_(self.ms, t)
+        t = torch.mul(self.w_a, d.u_t, out=self.t).addcmul_(dw, self.w_t)
+        return torch.mul(r, self.f, out=r_h).baddbmm_(self.ms, t)

@@ -72,6 +72,32 @@ class LeaderSolve:
     solver: str = "cg"
     state: dict[str, Tensor] = field(default_factory=dict)
     check: bool = False
+    workspace: Workspace = field(default_factory=lambda: Workspace())
+
+
+class Workspace:
+    """Blocks of rows that the fast path writes gradients and products into, kept from
+    one leader update to the next (by name and shapes) with their views: after the
+    first update nothing of the parameters' size is allocated or viewed again, and the
+    solver's working set stays where the caches hold it. What is taken from a workspace
+    is overwritten by its next use: a learner keeps one and consumes each update's
+    gradients before the next."""
+
+    def __init__(self) -> None:
+        self._kept: dict[tuple[Any, ...], tuple[Tensor, list[Tensor]]] = {}
+
+    def rows(
+        self, name: str, like: Params, lead: tuple[int, ...] = ()
+    ) -> tuple[Tensor, list[Tensor]]:
+        """A (*lead, K, N) block for tensors shaped as `like` ((K, ...) each, N their
+        sizes per member) and its views shaped (*lead, K, ...) as they are."""
+        key = (name, lead, *((t.shape, t.dtype, t.device) for t in like))
+        kept = self._kept.get(key)
+        if kept is None:
+            width = sum(t[0].numel() for t in like)
+            block = like[0].new_empty(*lead, like[0].shape[0], width)
+            kept = self._kept[key] = (block, unflat(block, like))
+        return kept
 
 
 def flat(tensors: Sequence[Tensor], members: int = 1) -> Tensor:
@@ -80,11 +106,12 @@ def flat(tensors: Sequence[Tensor], members: int = 1) -> Tensor:
 
 
 def unflat(rows: Tensor, like: Params) -> list[Tensor]:
-    """Views of `rows`, (K, N), shaped as `like` (whose first axis is the member axis)."""
+    """Views of `rows`, (..., K, N), shaped as `like` (whose first axis is the member
+    axis): (..., K, *shape) each."""
     out, i = [], 0
     for t in like:
         n = t[0].numel()
-        out.append(rows[:, i : i + n].view(rows.shape[0], *t.shape[1:]))
+        out.append(rows[..., i : i + n].unflatten(-1, t.shape[1:]))
         i += n
     return out
 
@@ -344,10 +371,10 @@ def critic_game_gradients(
     point_l, point_f = points[leader], points[follower]
 
     # ∇θF f_F = −sign_l ∇θF J, through the follower's actor with cotangent −sign_l q_F / B,
-    # as one row per member; ∇θF f_L is its negative.
-    grads_f = point_f.backward(deriv.q[follower] * (-sign_l / batch))
-    like_f = point_f.parameters_like()
-    grad_f = flat(grads_f, members)
+    # into one row per member; ∇θF f_L is its negative.
+    ws, like_f = request.workspace, point_f.parameters_like()
+    grad_f, grads_f = ws.rows("follower gradient", like_f)
+    point_f.backward(deriv.q[follower] * (-sign_l / batch), out=grads_f)
 
     # (∇²θF f_F + λI) p by an R-pass through the follower's actor: the objective's
     # curvature in a_F is −sign_l Q_FF / B, its slope the cotangent above (module doc).
@@ -356,10 +383,9 @@ def critic_game_gradients(
     curvature = deriv.q_ff * (-sign_l / batch)
     width = grad_f.shape[1]
 
-    def operator(hessian: ParameterHessian) -> Operator:
-        product = torch.empty_like(grad_f)  # the products go straight into its rows
-        parts = unflat(product, like_f)
-        directions: list[Any] = [None, None]  # the last direction and its views
+    def operator(curvature: str, hessian: ParameterHessian) -> Operator:
+        product, parts = ws.rows(f"{curvature} product", like_f)  # straight into its rows
+        directions: list[Any] = [grad_f, grads_f]  # the last direction and its views
 
         def op(p: Tensor) -> tuple[Tensor, Tensor]:
             if directions[0] is not p:  # CG updates one direction in place: its views stay
@@ -373,13 +399,20 @@ def critic_game_gradients(
     def gauss_newton() -> Operator:
         point = _actor_point(actors[follower], obs[follower])  # its own adjoints: zero,
         point.backward(torch.zeros_like(point.output))  # so only J_Fᵀ C₊ J_F is left
-        return operator(ParameterHessian(point, psd_part(curvature), request.lam))
+        return operator("gauss-newton", ParameterHessian(point, psd_part(curvature), request.lam))
 
     curvatures = {
-        "hessian": lambda: operator(ParameterHessian(point_f, curvature, request.lam)),
+        "hessian": lambda: operator("hessian", ParameterHessian(point_f, curvature, request.lam)),
         "gauss-newton": gauss_newton,
     }
-    system = System(grad_f, request.lam, request.iters, request.tol, curvatures)
+    system = System(
+        grad_f,
+        request.lam,
+        request.iters,
+        request.tol,
+        curvatures,
+        scratch=lambda name: ws.rows(f"solver {name}", like_f)[0],
+    )
     split = width if request.check else None
     out, found, request.state = solve(request.solver, system, request.state, request.check, split)
     u = torch.zeros_like(point_f.output)
@@ -389,11 +422,11 @@ def critic_game_gradients(
     # are backward passes through the leader's actor, taken together along a leading axis,
     # with cotangents q_L and Q_LF u.
     cotangents = torch.stack((deriv.q[leader], _batched_matvec(deriv.q_lf, u)))
-    parts = point_l.backward(cotangents.mul_(sign_l / batch))  # (2, K, ...) each
-    norms = torch.linalg.vector_norm(
-        torch.cat([t.reshape(2, members, -1) for t in parts], dim=2), dim=2
-    )
-    grads_l = [t[0] + t[1] for t in parts]
+    rows, parts = ws.rows("leader gradients", point_l.parameters_like(), lead=(2,))
+    point_l.backward(cotangents.mul_(sign_l / batch), out=parts)  # (2, K, ...) each
+    norms = torch.linalg.vector_norm(rows, dim=2)
+    rows[0].add_(rows[1])
+    grads_l = [t[0] for t in parts]
     metrics = diagnostics(found, norms[0], norms[1])
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics

@@ -10,10 +10,11 @@ J_F v when the fast path needs only J_F x. Every solver builds its answer as a l
 combination of the vectors it applies the operator to, so it returns out(x) whatever
 out is, and one interface serves both.
 
-Per-member scalars (dot products, step sizes, masks) live in a `Scalars` seam: numpy
-arrays on the host, where each torch operation on a (K,) tensor would cost more than
-the arithmetic (a CPU with few members), (K,) tensors on the device otherwise. The
-solvers are written once against it.
+Per-member scalars (dot products, step sizes, masks) live in a `Scalars` seam: on the
+host, where each torch operation on a (K,) tensor would cost more than the arithmetic (a
+CPU with few members), numpy arrays, or numpy scalars for one member (a one-element
+array costs about 1 µs an operation, a scalar a tenth of that); (K,) tensors on the
+device otherwise. The solvers are written once against it.
 """
 
 from __future__ import annotations
@@ -33,45 +34,89 @@ HOST_MEMBERS = 2  # up to this many members on a CPU, per-member scalars live on
 
 
 class Scalars:
-    """Per-member scalar arithmetic for the solvers, on the host (numpy) or beside the
-    vectors (torch): the same steps, and the same numbers up to rounding."""
+    """Per-member scalar arithmetic for the solvers, on the host (numpy arrays; numpy
+    scalars for one member) or beside the vectors (torch): the same steps, and the same
+    numbers up to rounding."""
 
     def __init__(self, like: Tensor) -> None:
         self.members, self.dtype, self.device = like.shape[0], like.dtype, like.device
         self.host = like.device.type == "cpu" and like.shape[0] <= HOST_MEMBERS
+        self.scalar = self.host and self.members == 1  # one member: numpy scalars
         self.xp: Any = np if self.host else torch
 
     def dots(self, a: Tensor, b: Tensor) -> Vector:
         """Each member's dot product of two (K, N) blocks' rows. On a CPU one BLAS dot
         per row (a batched product of vectors is 6× slower at K = 8); on a GPU one
         reduction."""
+        if self.scalar:  # the block is the row: no views to take
+            return np.float64(float(torch.dot(a.view(-1), b.view(-1))))
         if self.host:
             return np.array([float(torch.dot(x, y)) for x, y in zip(a, b, strict=True)])
         if a.is_cuda:
             return torch.linalg.vecdot(a, b, dim=1)
         return torch.stack([torch.dot(x, y) for x, y in zip(a, b, strict=True)])
 
+    def add(self, y: Tensor, a: Vector, x: Tensor, out: Tensor | None = None) -> Tensor:
+        """y + a_k x_k for each member's row k of (K, N) blocks, into `out` (y itself:
+        in place; None: a new block). On the host each row is one BLAS axpy with a
+        Python float (a (K, 1) tensor of scalars costs a conversion and a broadcast)."""
+        if self.scalar:
+            return torch.add(y, x, alpha=float(a), out=out)
+        if not self.host:
+            return torch.addcmul(y, self.column(a), x, out=out)
+        out = torch.empty_like(y) if out is None else out
+        for k in range(self.members):
+            torch.add(y[k], x[k], alpha=float(a[k]), out=out[k])
+        return out
+
+    def scaled(self, x: Tensor, a: Vector, out: Tensor | None = None) -> Tensor:
+        """a_k x_k for each member's row k, into `out` (None: a new block)."""
+        if self.scalar:
+            return torch.mul(x, float(a), out=out)
+        if not self.host:
+            return torch.mul(x, self.column(a), out=out)
+        out = torch.empty_like(x) if out is None else out
+        for k in range(self.members):
+            torch.mul(x[k], float(a[k]), out=out[k])
+        return out
+
     def full(self, value: float) -> Vector:
+        if self.scalar:
+            return np.float64(value)
         if self.host:
             return np.full(self.members, value, dtype=np.float64)
         return torch.full((self.members,), value, dtype=self.dtype, device=self.device)
 
+    def vector(self, t: Tensor) -> Vector:
+        """Per-member scalars from a (K,) tensor (e.g. a solver's saved state)."""
+        if self.scalar:
+            return np.float64(float(t[0]))
+        if self.host:
+            return t.detach().cpu().to(torch.float64).numpy()
+        return t.to(self.device)
+
     def column(self, s: Vector) -> Tensor:
         """(K, 1) tensor of scalars, to scale each member's row of a (K, N) block."""
         if self.host:
-            return torch.from_numpy(np.asarray(s, dtype=np.float64)).to(self.dtype).unsqueeze(1)
+            host = np.asarray(s, dtype=np.float64).reshape(-1)
+            return torch.from_numpy(host).to(self.dtype).unsqueeze(1)
         return s.to(self.dtype).unsqueeze(1)
 
-    def tensor(self, s: Vector) -> Tensor:
-        """(K,) tensor of the solver's dtype, beside the vectors (the stats returned)."""
+    def tensor(self, s: Vector, dtype: torch.dtype | None = None) -> Tensor:
+        """(K,) tensor beside the vectors, of the solver's dtype unless `dtype` says."""
+        dtype = dtype or self.dtype
         if self.host:
-            return torch.as_tensor(np.asarray(s, dtype=np.float64), dtype=self.dtype)
-        return torch.as_tensor(s, device=self.device).to(self.dtype)
+            return torch.as_tensor(np.asarray(s, dtype=np.float64).reshape(-1), dtype=dtype)
+        return torch.as_tensor(s, device=self.device).to(dtype)
 
     def where(self, mask: Vector, a: Vector, b: Vector | float) -> Vector:
+        if self.scalar:
+            return np.float64(a if mask else b)
         return self.xp.where(mask, a, b)
 
     def minimum(self, a: Vector, b: Vector) -> Vector:
+        if self.scalar:
+            return np.fmin(a, b) if a != a else (a if a <= b else b)  # (NaN as np.minimum)
         return self.xp.minimum(a, b)
 
     def sqrt(self, a: Vector) -> Vector:
@@ -82,10 +127,12 @@ class Scalars:
 
     def safe(self, a: Vector) -> Vector:
         """`a` where it is non-zero, 1 elsewhere: a denominator that is never 0."""
+        if self.scalar:
+            return a if a != 0 else np.float64(1.0)
         return self.xp.where(a != 0, a, 1.0)
 
     def any(self, mask: Vector) -> bool:
-        return bool(mask.any())
+        return bool(mask) if self.scalar else bool(mask.any())
 
     def rows(self, mask: Vector) -> Tensor:
         """(K, 1) boolean column of `mask`, to select members' rows of a block."""
@@ -102,7 +149,20 @@ class System:
     iters: int  # the budget of operator products
     tol: float  # stop where the residual estimate is ≤ tol·‖b‖
     curvatures: dict[str, Callable[[], Operator]]  # "hessian", "gauss-newton": makers
+    # scratch(name): a (K, N) block shaped as b that the solver may overwrite, the same
+    # one for a name through the solve (a caller may keep them from one solve to the next:
+    # fresh blocks of the parameters' size each update cost page faults and cache misses)
+    scratch: Callable[[str], Tensor] | None = None
     _built: dict[str, Operator] = field(default_factory=dict)
+    _blocks: dict[str, Tensor] = field(default_factory=dict)
+
+    def block(self, name: str) -> Tensor:
+        """The solver's scratch block `name` (its contents undefined)."""
+        kept = self._blocks.get(name)
+        if kept is None:
+            make = self.scratch
+            kept = self._blocks[name] = torch.empty_like(self.b) if make is None else make(name)
+        return kept
 
     def operator(self, curvature: str) -> Operator:
         """(C + λI) for the curvature named, C the follower's Hessian or its Gauss–Newton
@@ -168,4 +228,8 @@ def stats(
         "lam_eff": lam_eff,
         **extra,
     }
-    return {k: s.tensor(v) for k, v in values.items()}
+    if not s.host:
+        return {k: s.tensor(v) for k, v in values.items()}
+    # on the host: one conversion for them all, a row each
+    rows = np.array([np.asarray(v, dtype=np.float64).reshape(-1) for v in values.values()])
+    return dict(zip(values, torch.as_tensor(rows, dtype=s.dtype).unbind(0), strict=True))

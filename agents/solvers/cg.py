@@ -40,6 +40,7 @@ def conjugate_gradient(
     shift: Vector | None = None,
     restart: Restart | None = None,
     lam: float = 0.0,
+    blocks: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Solution, Vector]:
     """Solve (A_k + shift_k I) x_k = b_k per member from x = 0, A the operator's; returns
     out(x) with the stats, and the final shifts.
@@ -48,11 +49,13 @@ def conjugate_gradient(
     `restart`); a stopped member's step size is 0 from then on, so its x and r stay as
     they were. `lam` is the shift the operator already holds (reported in `lam_eff`
     beside the extra shift). x = Σ αₖ pₖ, each pₖ a vector the operator was applied to, so out(x) =
-    Σ αₖ out(pₖ) whatever linear map out is."""
+    Σ αₖ out(pₖ) whatever linear map out is. `blocks`: where r and p go after the first
+    step (`System.block`; new blocks where None)."""
     s = Scalars(b)
     shift = s.full(0.0) if shift is None else shift
     x: Tensor | None = None
-    r, p = b.clone(), b.clone()
+    r, p = b, b  # r₀ = p₀ = b, only read: the first step writes r and p to their blocks
+    r_block, p_block = blocks if blocks is not None else (None, None)
     rs0 = s.dots(b, b)
     rs, pp = rs0, rs0
     b_norm = s.sqrt(rs0)
@@ -65,7 +68,7 @@ def conjugate_gradient(
             break
         ap, out_p = op(p)
         if s.any(shift != 0):
-            ap = ap.addcmul(s.column(shift), p)  # (not in place: the operator's buffer)
+            ap = s.add(ap, shift, p)  # (not in place: the operator's buffer)
         products = products + active
         p_ap = s.dots(p, ap)
         curvature = p_ap / s.safe(pp)
@@ -87,12 +90,11 @@ def conjugate_gradient(
                     x = torch.where(rows, 0.0, x)
                 rs = s.where(bad, rs0, rs)
         alpha = s.where(going, rs / s.safe(p_ap), 0.0)
-        column = s.column(alpha)
-        x = out_p * column if x is None else x.addcmul_(column, out_p)
-        r.addcmul_(column, ap, value=-1.0)
+        x = s.scaled(out_p, alpha) if x is None else s.add(x, alpha, out_p, out=x)
+        r = s.add(r, -alpha, ap, out=r_block if r is b else r)
         rs_new = s.where(going, s.dots(r, r), rs)
         beta = s.where(going, rs_new / s.safe(rs), 0.0)  # 0 where restarted: p = r = b
-        p.mul_(s.column(beta)).add_(r)
+        p = s.add(r, beta, p, out=p_block if p is b else p)
         pp = s.where(going, rs_new + beta * beta * pp, s.where(bad, rs0, pp))
         rs = rs_new
         active = active & (rs > stop)
@@ -126,5 +128,6 @@ class ConjugateGradient(Solver):
             system.iters,
             system.tol,
             lam=system.lam,
+            blocks=(system.block("r"), system.block("p")),
         )
         return solution

@@ -38,7 +38,7 @@ class Damped(Solver):
     def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
         s = Scalars(system.b)
         mu = state["shift"].to(torch.float64)
-        start = mu.numpy() if s.host else mu.to(system.b.device)
+        start = s.vector(mu)
         margin = max(system.lam, MIN_MARGIN)
         solution, shift = conjugate_gradient(
             system.operator(self.curvature),
@@ -48,9 +48,10 @@ class Damped(Solver):
             shift=start,
             restart=Restart(margin),
             lam=system.lam,
+            blocks=(system.block("r"), system.block("p")),
         )
         met = solution.stats["nonpositive"] > 0
-        raised = torch.as_tensor(shift, dtype=torch.float64).to(mu.device)  # μ, without λ
+        raised = s.tensor(shift, torch.float64).to(mu.device)  # μ, without λ
         decayed = torch.where(raised * DECAY < FLOOR * system.lam, 0.0, raised * DECAY)
         new_mu = torch.where(met.to(mu.device), raised, decayed)
         return Solution(solution.out, solution.stats, {"shift": new_mu.cpu()})

@@ -21,7 +21,8 @@ def minres(system: System) -> Solution:
     active = beta1 > 0
     beta, oldb, dbar, epsln, phibar = beta1, s.full(0.0), s.full(0.0), s.full(0.0), beta1
     cs, sn = s.full(-1.0), s.full(0.0)
-    y, r1, r2 = b.clone(), b.clone(), b.clone()
+    y, r1, r2 = b, b, b  # only read: the Lanczos vectors go to three scratch blocks
+    v_block = system.block("v")
     x: Tensor | None = None
     w: Tensor | None = None
     w2: Tensor | None = None
@@ -30,11 +31,13 @@ def minres(system: System) -> Solution:
     for step in range(1, system.iters + 1):
         if not s.any(active):
             break
-        v = y * s.column(s.where(active, 1.0 / s.safe(beta), 0.0))  # unit where active
-        av, out_v = op(v)
-        y = av - r1 * s.column(s.where(active & (step > 1), beta / s.safe(oldb), 0.0))
+        v = s.scaled(y, s.where(active, 1.0 / s.safe(beta), 0.0), out=v_block)  # unit
+        av, out_v = op(v)  # (av: the operator's buffer, not to be written)
+        # y ← av − (β/β_old) r1 into r1's block (r1 is not needed after; b is only read)
+        target = r1 if r1 is not b else system.block("y" if r2 is b else "y2")
+        y = s.add(av, -s.where(active & (step > 1), beta / s.safe(oldb), 0.0), r1, out=target)
         alfa = s.dots(v, y)
-        y = y - r2 * s.column(s.where(active, alfa / s.safe(beta), 0.0))
+        y = s.add(y, -s.where(active, alfa / s.safe(beta), 0.0), r2, out=y)
         r1, r2 = r2, y
         products = products + active
         min_curvature = s.where(active, s.minimum(min_curvature, alfa), min_curvature)
@@ -49,14 +52,14 @@ def minres(system: System) -> Solution:
         phi = new_cs * phibar
         denom = s.where(active, 1.0 / gamma, 0.0)
         # w = (v − ε w₁ − δ w₂)/γ over the out images, and x += φ w
-        w_new = out_v * s.column(denom)
+        w_new = s.scaled(out_v, denom)
         if w2 is not None:
-            w_new = w_new.addcmul_(w2, s.column(-oldeps * denom))
+            w_new = s.add(w_new, -oldeps * denom, w2, out=w_new)
         if w is not None:
-            w_new = w_new.addcmul_(w, s.column(-delta * denom))
+            w_new = s.add(w_new, -delta * denom, w, out=w_new)
         w2, w = w, w_new
-        step_size = s.column(s.where(active, phi, 0.0))
-        x = w_new * step_size if x is None else x.addcmul_(w_new, step_size)
+        step_size = s.where(active, phi, 0.0)
+        x = s.scaled(w_new, step_size) if x is None else s.add(x, step_size, w_new, out=x)
         epsln = s.where(active, sn * beta_new, epsln)
         dbar = s.where(active, -cs * beta_new, dbar)
         cs, sn = s.where(active, new_cs, cs), s.where(active, new_sn, sn)
