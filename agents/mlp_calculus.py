@@ -435,7 +435,6 @@ class _RankOneTail:
         m_w, self.f = point.tail_fixed()  # F: (K, B, H_in)
         self.m_w_t = _t(m_w)  # (K, H, B)
         self.y = torch.empty_like(self.h)
-        self.t = torch.empty_like(self.w_a)
         self._out: tuple[Tensor, Tensor] | None = None
 
     def apply(
@@ -444,16 +443,17 @@ class _RankOneTail:
         """Layer a's (H + λI) v into `out`; returns R{gh_a}, written into `r_h` (r where
         a is the first layer)."""
         a = self.a
-        dw = d.w[a]
+        dw, o_w = d.w[a], out[2 * a]
         y = torch.mul(r, self.h, out=self.y)
-        if r_h is not None:
+        r_gh = r
+        if r_h is not None and self.f is not None:  # a > 0
             y.addcmul_(self.s, r_h)
-        torch.baddbmm(dw, self.m_w_t, y, beta=lam, out=out[2 * a]).addcmul_(d.u_t, self.g)
+            t = torch.mul(self.w_a, d.u_t, out=o_w)  # o_w holds uᵀ ⊙ W_a + wᵀ ⊙ R{W_a} first
+            t.addcmul_(dw, self.w_t)
+            r_gh = torch.bmm(self.ms, t, out=r_h).addcmul_(r, self.f)  # where R{h_a} was
+        torch.baddbmm(dw, self.m_w_t, y, beta=lam, out=o_w).addcmul_(d.u_t, self.g)
         if self._out is None or self._out[0] is not out[2 * a + 1]:
             self._out = (out[2 * a + 1], out[2 * a + 1].unsqueeze(-1))
         torch.baddbmm(d.b_col, self.m_w_t, r, beta=lam, out=self._out[1])
         out[2 * a + 1].addcmul_(d.u_row, self.m_bar)
-        if self.f is None or r_h is None:
-            return r
-        t = torch.mul(self.w_a, d.u_t, out=self.t).addcmul_(dw, self.w_t)
-        return torch.mul(r, self.f, out=r_h).baddbmm_(self.ms, t)
+        return r_gh

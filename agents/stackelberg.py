@@ -91,7 +91,7 @@ class Workspace:
     ) -> tuple[Tensor, list[Tensor]]:
         """A (*lead, K, N) block for tensors shaped as `like` ((K, ...) each, N their
         sizes per member) and its views shaped (*lead, K, ...) as they are."""
-        key = (name, lead, *((t.shape, t.dtype, t.device) for t in like))
+        key = (name, lead, like[0].dtype, like[0].device, *(t.shape for t in like))
         kept = self._kept.get(key)
         if kept is None:
             width = sum(t[0].numel() for t in like)
@@ -121,15 +121,12 @@ def diagnostics(
 ) -> dict[str, Tensor]:
     """Per-member diagnostics of the leader's update, (K,) each: the solver's stats and
     the norms of the direct and implicit parts."""
-    positive = direct_norm > 0
     dtype = direct_norm.dtype
     return {
-        **{name: value.to(dtype) for name, value in found.items()},
+        **{name: v if v.dtype == dtype else v.to(dtype) for name, v in found.items()},
         "direct_grad_norm": direct_norm,
         "implicit_norm": implicit_norm,
-        "implicit_ratio": torch.where(
-            positive, implicit_norm / torch.where(positive, direct_norm, 1.0), 0.0
-        ),
+        "implicit_ratio": torch.where(direct_norm > 0, implicit_norm / direct_norm, 0.0),
     }
 
 
@@ -386,12 +383,15 @@ def critic_game_gradients(
     def operator(curvature: str, hessian: ParameterHessian) -> Operator:
         product, parts = ws.rows(f"{curvature} product", like_f)  # straight into its rows
         directions: list[Any] = [grad_f, grads_f]  # the last direction and its views
+        images: list[Any] = [None, None]  # J v (the same buffer each product) as rows
 
         def op(p: Tensor) -> tuple[Tensor, Tensor]:
             if directions[0] is not p:  # CG updates one direction in place: its views stay
                 directions[:] = [p, unflat(p, like_f)]
             _, jv = hessian.apply(directions[1], out=parts)
-            image = jv.reshape(members, -1)
+            if images[0] is not jv:
+                images[:] = [jv, jv.reshape(members, -1)]
+            image = images[1]
             return product, torch.cat((p, image), dim=1) if request.check else image
 
         return op
@@ -425,8 +425,8 @@ def critic_game_gradients(
     rows, parts = ws.rows("leader gradients", point_l.parameters_like(), lead=(2,))
     point_l.backward(cotangents.mul_(sign_l / batch), out=parts)  # (2, K, ...) each
     norms = torch.linalg.vector_norm(rows, dim=2)
-    rows[0].add_(rows[1])
-    grads_l = [t[0] for t in parts]
+    total, grads_l = ws.rows("leader gradient", point_l.parameters_like())
+    torch.add(rows[0], rows[1], out=total)
     metrics = diagnostics(found, norms[0], norms[1])
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics

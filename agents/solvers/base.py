@@ -43,13 +43,22 @@ class Scalars:
         self.host = like.device.type == "cpu" and like.shape[0] <= HOST_MEMBERS
         self.scalar = self.host and self.members == 1  # one member: numpy scalars
         self.xp: Any = np if self.host else torch
+        self._rows: dict[int, tuple[Tensor, Tensor]] = {}  # one member: block → its row
+
+    def _row(self, block: Tensor) -> Tensor:
+        """A one-member block's row as a 1-D view, taken once per block and solve (the
+        solvers take dot products of the same few blocks at every step)."""
+        kept = self._rows.get(id(block))
+        if kept is None or kept[0] is not block:
+            kept = self._rows[id(block)] = (block, block.view(-1))
+        return kept[1]
 
     def dots(self, a: Tensor, b: Tensor) -> Vector:
         """Each member's dot product of two (K, N) blocks' rows. On a CPU one BLAS dot
         per row (a batched product of vectors is 6× slower at K = 8); on a GPU one
         reduction."""
-        if self.scalar:  # the block is the row: no views to take
-            return np.float64(float(torch.dot(a.view(-1), b.view(-1))))
+        if self.scalar:  # the block is the row
+            return np.float64(float(torch.dot(self._row(a), self._row(b))))
         if self.host:
             return np.array([float(torch.dot(x, y)) for x, y in zip(a, b, strict=True)])
         if a.is_cuda:

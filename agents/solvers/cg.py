@@ -93,9 +93,10 @@ def conjugate_gradient(
         x = s.scaled(out_p, alpha) if x is None else s.add(x, alpha, out_p, out=x)
         r = s.add(r, -alpha, ap, out=r_block if r is b else r)
         rs_new = s.where(going, s.dots(r, r), rs)
-        beta = s.where(going, rs_new / s.safe(rs), 0.0)  # 0 where restarted: p = r = b
-        p = s.add(r, beta, p, out=p_block if p is b else p)
-        pp = s.where(going, rs_new + beta * beta * pp, s.where(bad, rs0, pp))
+        if step < iters:  # the next direction (none after the last product)
+            beta = s.where(going, rs_new / s.safe(rs), 0.0)  # 0 where restarted: p = r = b
+            p = s.add(r, beta, p, out=p_block if p is b else p)
+            pp = s.where(going, rs_new + beta * beta * pp, s.where(bad, rs0, pp))
         rs = rs_new
         active = active & (rs > stop)
     if restart is not None:  # restarted with no step left: x = 0, the plain gradient
