@@ -117,10 +117,14 @@ def unflat(rows: Tensor, like: Params) -> list[Tensor]:
 
 
 def diagnostics(
-    found: dict[str, Tensor], direct_norm: Tensor, implicit_norm: Tensor
+    found: dict[str, Tensor],
+    direct_norm: Tensor | None = None,
+    implicit_norm: Tensor | None = None,
 ) -> dict[str, Tensor]:
-    """Per-member diagnostics of the leader's update, (K,) each: the solver's stats and
-    the norms of the direct and implicit parts."""
+    """Per-member diagnostics of the leader's update, (K,) each: the solver's stats and,
+    where given, the norms of the direct and implicit parts."""
+    if direct_norm is None or implicit_norm is None:
+        return dict(found)
     dtype = direct_norm.dtype
     return {
         **{name: v if v.dtype == dtype else v.to(dtype) for name, v in found.items()},
@@ -418,15 +422,21 @@ def critic_game_gradients(
     u = torch.zeros_like(point_f.output)
     if out is not None:
         u = out[:, split or 0 :].view_as(u).neg()  # J_F x = −J_F y
-    # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so both parts
-    # are backward passes through the leader's actor, taken together along a leading axis,
-    # with cotangents q_L and Q_LF u.
-    cotangents = torch.stack((deriv.q[leader], _batched_matvec(deriv.q_lf, u)))
-    rows, parts = ws.rows("leader gradients", point_l.parameters_like(), lead=(2,))
-    point_l.backward(cotangents.mul_(sign_l / batch), out=parts)  # (2, K, ...) each
-    norms = torch.linalg.vector_norm(rows, dim=2)
-    total, grads_l = ws.rows("leader gradient", point_l.parameters_like())
-    torch.add(rows[0], rows[1], out=total)
-    metrics = diagnostics(found, norms[0], norms[1])
+    # g_L = sign_l (∇θL J + ∇θLθF J x): ∇θLθF J x = J_Lᵀ Q_LF (J_F x) / B, so g_L is one
+    # backward pass through the leader's actor with cotangent q_L + Q_LF u. Where this
+    # update checks, the two parts go separately (along a leading axis of one pass), for
+    # their norms: a pass over the parameters more, taken every `residual_every` updates.
+    like_l, implicit = point_l.parameters_like(), _batched_matvec(deriv.q_lf, u)
+    total, grads_l = ws.rows("leader gradient", like_l)
+    if request.check:
+        rows, parts = ws.rows("leader gradient parts", like_l, lead=(2,))
+        cotangents = torch.stack((deriv.q[leader], implicit))
+        point_l.backward(cotangents.mul_(sign_l / batch), out=parts)  # (2, K, ...) each
+        norms = torch.linalg.vector_norm(rows, dim=2)
+        torch.add(rows[0], rows[1], out=total)
+        metrics = diagnostics(found, norms[0], norms[1])
+    else:
+        point_l.backward(implicit.add_(deriv.q[leader]).mul_(sign_l / batch), out=grads_l)
+        metrics = diagnostics(found)
     ordered = (grads_l, grads_f) if leader == 0 else (grads_f, grads_l)
     return ordered, metrics

@@ -34,10 +34,11 @@ def one(critic, actors, state, obs):
 
 
 def critic_game_gradients(
-    critic, actors, state, obs, leader, lam, cg_iters, cg_tol=1e-10, solver="cg"
+    critic, actors, state, obs, leader, lam, cg_iters, cg_tol=1e-10, solver="cg", check=False
 ):
-    """The fast path on one game: member 0's gradients and float diagnostics."""
-    request = LeaderSolve(lam, cg_iters, cg_tol, solver)
+    """The fast path on one game: member 0's gradients and float diagnostics (with the
+    measured residuals and the parts' norms where `check`)."""
+    request = LeaderSolve(lam, cg_iters, cg_tol, solver, check=check)
     grads, diag = population_gradients(*one(critic, actors, state, obs), leader, request)
     return (
         tuple([g[0] for g in player] for player in grads),
@@ -179,14 +180,15 @@ def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float
 @pytest.mark.parametrize("bound", [None, 0.5])  # the paper's linear critic head; a bounded one
 def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float, bound) -> None:
     critic, actors, state, obs = tiny_game(bound=bound)
-    grads, diag = critic_game_gradients(
-        critic, actors, state, obs, leader=leader, lam=lam, cg_iters=200, cg_tol=1e-14
-    )
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, lam)
-    got_l, got_f = vector(grads[leader]), vector(grads[1 - leader])
-    assert diag["nonpositive"] == 0.0
-    torch.testing.assert_close(got_l, expected_l, rtol=1e-4, atol=1e-10)
-    torch.testing.assert_close(got_f, expected_f, rtol=1e-8, atol=1e-12)
+    for check in (False, True):  # one backward pass of the summed parts, or the two apart
+        grads, diag = critic_game_gradients(critic, actors, state, obs, leader=leader, lam=lam,
+                                            cg_iters=200, cg_tol=1e-14, check=check)  # fmt: skip
+        got_l, got_f = vector(grads[leader]), vector(grads[1 - leader])
+        assert diag["nonpositive"] == 0.0
+        torch.testing.assert_close(got_l, expected_l, rtol=1e-4, atol=1e-10)
+        torch.testing.assert_close(got_f, expected_f, rtol=1e-8, atol=1e-12)
+        assert ("implicit_norm" in diag) == check
     assert diag["implicit_norm"] > 0.0
 
 
@@ -236,10 +238,10 @@ def test_relu_critic_kills_the_implicit_term_and_warns() -> None:
     with pytest.warns(UserWarning, match="Stackelberg term vanishes"):
         Critic(5, (2, 3), (7, 6), "relu")
     critic, actors, state, obs = tiny_game("relu")
-    _, diag = critic_game_gradients(critic, actors, state, obs, 0, 1.0, 20)
+    _, diag = critic_game_gradients(critic, actors, state, obs, 0, 1.0, 20, check=True)
     assert diag["implicit_norm"] == 0.0
     critic, actors, state, obs = tiny_game("silu")
-    _, diag = critic_game_gradients(critic, actors, state, obs, 0, 1.0, 20)
+    _, diag = critic_game_gradients(critic, actors, state, obs, 0, 1.0, 20, check=True)
     assert diag["implicit_norm"] > 0.0
 
 
