@@ -64,7 +64,9 @@ class LeaderSolve:
     """How the leader's system is solved in one update, for every member: the registered
     solver (`agents.solvers`), λ, the budget of products, the tolerance, the solver's
     per-member state (replaced by the state after the solve) and whether this update
-    measures the residuals (`check`: a few products more)."""
+    measures the residuals and the direct and implicit parts' norms (`check`: a
+    few products and a backward pass more), and the `Workspace` its blocks live in (a
+    learner keeps one from update to update)."""
 
     lam: float
     iters: int
