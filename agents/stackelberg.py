@@ -146,7 +146,8 @@ def total_derivative(
     gauss_newton: Matvec | None = None,
 ) -> tuple[list[Tensor], dict[str, Any]]:
     """g_L for two arbitrary losses (graphs built from both parameter sets), the system
-    solved as `request` says (its `state` is replaced by the solver's new state).
+    solved as `request` says (its `state` is replaced by the solver's new state); the
+    direct and implicit parts' norms are among the diagnostics where `request.check`.
 
     `members=K`: every parameter has a leading member axis and each loss is the sum of
     the members' (who share no parameters); the diagnostics are then (K,) tensors.
@@ -184,9 +185,11 @@ def total_derivative(
         k,
     )
     grads = (direct - implicit).detach()
-    diag = diagnostics(
-        found, torch.linalg.vector_norm(direct, dim=1), torch.linalg.vector_norm(implicit, dim=1)
+    # the parts' norms where the update checks, as the fast path reports them
+    norms = (
+        [torch.linalg.vector_norm(t, dim=1) for t in (direct, implicit)] if request.check else []
     )
+    diag = diagnostics(found, *norms)
     if members is None:
         like = [p.unsqueeze(0) for p in leader_params]
         return [g[0] for g in unflat(grads, like)], {n: float(v[0]) for n, v in diag.items()}
@@ -386,8 +389,8 @@ def critic_game_gradients(
     curvature = deriv.q_ff * (-sign_l / batch)
     width = grad_f.shape[1]
 
-    def operator(curvature: str, hessian: ParameterHessian) -> Operator:
-        product, parts = ws.rows(f"{curvature} product", like_f)  # straight into its rows
+    def operator(kind: str, hessian: ParameterHessian) -> Operator:
+        product, parts = ws.rows(f"{kind} product", like_f)  # straight into its rows
         directions: list[Any] = [grad_f, grads_f]  # the last direction and its views
         images: list[Any] = [None, None]  # J v (the same buffer each product) as rows
 

@@ -310,7 +310,7 @@ def test_the_reference_backend_equals_explicit_solve(leader: int) -> None:
 
     critic, actors, state, obs = tiny_game(seed=9)
     grads, diag = reference_game_gradients(
-        *one(critic, actors, state, obs), leader, LeaderSolve(0.5, 200, 1e-14)
+        *one(critic, actors, state, obs), leader, LeaderSolve(0.5, 200, 1e-14, check=True)
     )
     expected_l, _, expected_f = explicit_leader_gradient(critic, actors, state, obs, leader, 0.5)
     torch.testing.assert_close(vector(grads[leader]), expected_l, rtol=1e-4, atol=1e-10)
