@@ -309,3 +309,26 @@ def test_a_new_solver_is_one_class_and_one_entry(monkeypatch) -> None:
     result = train(config, make("cartpoles"))
     assert result.final_metrics["update/solver_iterations"] == 5
     assert 0 <= result.final_metrics["update/residual_true"] < 10
+
+
+@pytest.mark.parametrize("name", list(SOLVERS))
+def test_a_kept_workspace_carries_nothing_from_one_update_to_the_next(name) -> None:
+    """The blocks a learner keeps between leader updates (its `Workspace`: the solver's
+    scratch vectors, the gradients' rows) hold nothing a later update reads: after an
+    update of another game and a checked one, an update equals the same update on a
+    fresh workspace, gradients and stats alike."""
+    games = [one(*tiny_game(seed=s)) for s in (30, 31)]
+    init = solver(name).initial_state
+    kept = LeaderSolve(0.3, 4, 1e-14, name, init(1, 0.3))
+    for game, check in ((games[0], False), (games[0], True), (games[1], False)):
+        kept.state, kept.check = init(1, 0.3), check
+        grads, diag = critic_game_gradients(*game, 0, kept)
+    fresh_grads, fresh_diag = critic_game_gradients(
+        *games[1], 0, LeaderSolve(0.3, 4, 1e-14, name, init(1, 0.3))
+    )
+    assert diag.keys() == fresh_diag.keys()
+    for player in range(2):
+        for got, expected in zip(grads[player], fresh_grads[player], strict=True):
+            torch.testing.assert_close(got, expected, rtol=0, atol=0)
+    for key, value in fresh_diag.items():
+        torch.testing.assert_close(diag[key], value, rtol=0, atol=0)
