@@ -327,7 +327,7 @@ class ParameterHessian:
         self.r_out = torch.empty_like(h[-1])  # R{gz} of the output layer
         # R{gz_i} lives in R{h_{i+1}}'s buffer (the output layer's in its own)
         self.rg = [*self.rh[1:n], self.r_out]
-        self.rg_t = [_t(t) for t in self.rg if t is not None]
+        self.rg_t = [_t(t) for t in self.rg if t is not None]  # (none is: R{h_0} is not in rg)
         d = k.shape[-1]  # per-sample (d, d) · (d, 1) products as one batch of K·B
         self._k_flat = k.reshape(-1, d, d)
         self._rz_col, self._r_out_col = (t.view(-1, d, 1) for t in (self.rz[-1], self.r_out))
@@ -335,7 +335,7 @@ class ParameterHessian:
         self.adj = [point.adjoint(i) if 0 < i != last_a else None for i in range(n)]
         self.adj_t = [None if a is None else _t(a) for a in self.adj]
         self._v: tuple[Sequence[Tensor], _Direction] | None = None
-        self._out: tuple[Sequence[Tensor], list[Tensor]] | None = None
+        self._own_out: list[Tensor] | None = None  # where `apply` is given no `out`
 
     def _direction(self, v: Sequence[Tensor]) -> _Direction:
         if self._v is None or self._v[0] is not v:
@@ -351,9 +351,9 @@ class ParameterHessian:
         p, lam, n = self.point, self.lam, len(self.point.layers)
         d = self._direction(v)
         if out is None:
-            if self._out is None:
-                self._out = (v, [torch.empty_like(t) for t in v])
-            out = self._out[1]
+            if self._own_out is None:
+                self._own_out = [torch.empty_like(t) for t in v]
+            out = self._own_out
         slots = list(out)
         rz, rh = self.rz, self.rh
         for i in range(n):

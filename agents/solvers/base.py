@@ -125,7 +125,7 @@ class Scalars:
 
     def minimum(self, a: Vector, b: Vector) -> Vector:
         if self.scalar:
-            return np.fmin(a, b) if a != a else (a if a <= b else b)  # (NaN as np.minimum)
+            return a if a <= b or a != a else b  # a NaN wins, as in np.minimum
         return self.xp.minimum(a, b)
 
     def sqrt(self, a: Vector) -> Vector:
