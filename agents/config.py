@@ -22,6 +22,7 @@ if TYPE_CHECKING:
 ACTIVATION_NAMES = ("silu", "tanh", "elu", "softplus", "relu")
 CRITIC_LOSSES = ("mse", "huber")  # the critic's TD losses
 CRITIC_HEADS = ("linear", "bounded")  # the critic's output maps (`networks.bounded`)
+LAM_UNITS = ("mean", "sum")  # the follower losses λ may be read on (`MADDPGConfig.lam_unit`)
 
 
 def _check_activation(name: str, value: object) -> None:
@@ -158,7 +159,12 @@ class MADDPGConfig(AlgorithmConfig):
     algo: str = "maddpg"  # "maddpg" (plain gradients) or "st-maddpg" (leader's total derivative)
     leader: int | None = None  # ST-MADDPG's leader: 0 (player_0) or 1 (player_1)
     lam: float = 1.0  # λ, regularization of the follower's Hessian in the implicit map
-    # solver of the leader's system (agents.solvers: cg, minres, damped, gauss-newton)
+    # the follower loss λ is read on: "mean" (the learner's loss, a batch mean: the leader
+    # solves (H + λI) x = b) or "sum" (the batch-summed loss: (B·H + λI) x = B·b, the same
+    # x as (H + (λ/B) I) x = b, which is what the learner solves; `update/lam_eff` logs it)
+    lam_unit: str = since("mean")
+    # solver of the leader's system (agents.solvers: cg-reference, the paper's CG; cg, CG
+    # with a non-positive-curvature stop; minres, damped, gauss-newton)
     solver: str = since("cg")
     cg_iters: int = 5  # the solver's budget of Hessian-vector products per leader update
     cg_tol: float = 1e-10  # the solver stops early when its residual is ≤ cg_tol·‖b‖
@@ -197,6 +203,12 @@ class MADDPGConfig(AlgorithmConfig):
 
     def __post_init__(self) -> None:
         check_config(self)
+
+    @property
+    def lam_mean(self) -> float:
+        """λ as the learner applies it, on the batch-mean follower loss: λ itself, or
+        λ/B where `lam_unit` reads λ on the batch-summed loss."""
+        return self.lam / self.batch_size if self.lam_unit == "sum" else self.lam
 
     def check_for_game(self, reward_bound: float | None) -> None:
         bound = return_bound(reward_bound, self.gamma)
@@ -253,6 +265,11 @@ def check_config(c: MADDPGConfig) -> None:
         raise ConfigError(
             f"solver must be one of {', '.join(SOLVERS)}, got {c.solver!r}", field="solver"
         )
+    if c.lam_unit not in LAM_UNITS:
+        raise ConfigError(
+            f"lam_unit must be one of {', '.join(LAM_UNITS)}, got {c.lam_unit!r}",
+            field="lam_unit",
+        )
     if c.critic_loss not in CRITIC_LOSSES:
         raise ConfigError(
             f"critic_loss must be one of {', '.join(CRITIC_LOSSES)}, got {c.critic_loss!r}",
@@ -305,7 +322,9 @@ MADDPG_ON_GAMES: dict[str, dict[str, Any]] = {
     "Fencing-v0": {"lr": 8e-5, "batch_size": 1024, "lam": 500.0},
 }
 # the fields of the leader's Stackelberg solve (`lam` is a grid axis of its own)
-STACKELBERG_SOLVE = ("solver", "cg_iters", "cg_tol", "residual_every", "stackelberg_backend")
+STACKELBERG_SOLVE = (
+    "lam_unit", "solver", "cg_iters", "cg_tol", "residual_every", "stackelberg_backend",
+)  # fmt: skip
 PPO_PARTS: dict[str, Any] = {
     "learner": "stackarena.agents.ppo:PPO",
     "collector": "stackarena.agents.collectors:RolloutCollector",

@@ -101,7 +101,7 @@ class MADDPG:
             p for net in [*self.target_actors, self.target_critic] for p in net.parameters()
         ]
         self.updates = 0
-        self.solver_state = solver(c.solver).initial_state(self.members, c.lam)
+        self.solver_state = solver(c.solver).initial_state(self.members, c.lam_mean)
         self._workspace = Workspace()  # the leader update's blocks, kept between updates
 
     @classmethod
@@ -139,7 +139,13 @@ class MADDPG:
             )
             check = c.residual_every > 0 and self.updates % c.residual_every == 0
             request = LeaderSolve(
-                c.lam, c.cg_iters, c.cg_tol, c.solver, self.solver_state, check, self._workspace
+                c.lam_mean,
+                c.cg_iters,
+                c.cg_tol,
+                c.solver,
+                self.solver_state,
+                check,
+                self._workspace,
             )
             (g0, g1), diag = total(self.critic, actors, state, obs, c.leader, request)
             self.solver_state = request.state

@@ -117,7 +117,7 @@ def probe(
 ) -> tuple[list[Spectrum], list[SolverRow]]:
     """The dense probe of member 0 of `learner` (float64) at each batch ((1, B, ·))."""
     c = learner.config
-    lam = c.lam
+    lam = c.lam_mean  # the shift the learner applies (λ/B where λ is read on the summed loss)
     n = sum(p[0].numel() for p in learner.actors[1 - leader].parameters())
     if n > MAX_PARAMETERS:
         raise ValueError(

@@ -75,6 +75,53 @@ def test_minres_solves_an_indefinite_system_that_cg_truncates() -> None:
     assert torch.linalg.vector_norm(cg.out - expected) > 0.1
 
 
+def coauthor_cg(a: torch.Tensor, b: torch.Tensor, steps: int) -> torch.Tensor:
+    """The co-author's CG loop, written out plainly in float64: x₀ = 0, α = rᵀr / pᵀAp
+    whatever its sign, stop once rᵀr < 1e-18."""
+    x, r = torch.zeros_like(b), b.clone()
+    p, rdotr = r.clone(), torch.dot(r, r)
+    for _ in range(steps):
+        ap = a @ p
+        alpha = rdotr / torch.dot(p, ap)
+        x = x + alpha * p
+        r = r - alpha * ap
+        new_rdotr = torch.dot(r, r)
+        p = r + (new_rdotr / rdotr) * p
+        rdotr = new_rdotr
+        if rdotr < 1e-18:
+            break
+    return x
+
+
+@pytest.mark.parametrize("steps", [1, 2, 3, 5, 6])
+def test_cg_reference_is_the_coauthors_loop_step_by_step_on_an_indefinite_system(steps):
+    a = indefinite().unsqueeze(0)
+    b = torch.randn(1, 6, generator=torch.Generator().manual_seed(4))
+    found = solver("cg-reference").solve(matrix_system(a, b, 0.2, iters=steps), {})
+    shifted = a[0] + 0.2 * torch.eye(6)
+    torch.testing.assert_close(
+        found.out[0], coauthor_cg(shifted, b[0], steps), rtol=1e-10, atol=1e-12
+    )
+    assert found.stats["truncated"][0] == 0 and found.stats["iterations"][0] == steps
+    if steps == 6:  # n steps of CG without breakdown: the exact solve, indefinite or not
+        torch.testing.assert_close(found.out, dense(a, b, 0.2), rtol=0, atol=1e-8)
+
+
+def test_cg_reference_reports_the_curvature_that_cg_stops_at() -> None:
+    a = indefinite().unsqueeze(0)
+    b = torch.randn(1, 6, generator=torch.Generator().manual_seed(4))
+    ref = solver("cg-reference").solve(matrix_system(a, b, 0.2, iters=6), {})
+    cut = solver("cg").solve(matrix_system(a, b, 0.2, iters=6), {})
+    assert ref.stats["nonpositive"][0] == 1 and ref.stats["truncated"][0] == 0
+    assert ref.stats["nonpositive_at"][0] == cut.stats["nonpositive_at"][0] >= 1
+    assert ref.stats["min_curvature"][0] <= 0
+    # until the first non-positive direction the two take the same steps
+    first = int(cut.stats["nonpositive_at"][0])
+    if first > 1:
+        early = solver("cg-reference").solve(matrix_system(a, b, 0.2, iters=first - 1), {})
+        torch.testing.assert_close(early.out, cut.out, rtol=0, atol=1e-12)
+
+
 def test_damped_solves_the_shifted_system_it_reports_and_keeps_its_shift() -> None:
     a = indefinite().unsqueeze(0)
     b = torch.randn(1, 6, generator=torch.Generator().manual_seed(5))

@@ -8,14 +8,18 @@ import pytest
 import torch
 from torch.func import functional_call, grad, hessian, jacrev
 
+from stackarena.agents.config import default_config
+from stackarena.agents.maddpg import MADDPG
 from stackarena.agents.mlp_calculus import MLPPoint, ParameterHessian
 from stackarena.agents.networks import Actor, Critic, StackedActor, StackedCritic
+from stackarena.agents.protocols import GameSpec
 from stackarena.agents.stackelberg import (
     LeaderSolve,
     plain_game_gradients,
 )
 from stackarena.agents.stackelberg import critic_game_gradients as population_gradients
 from stackarena.agents.stackelberg import total_derivative as generic_total_derivative
+from stackarena.platform.core.errors import ConfigError
 
 
 def vector(tensors) -> torch.Tensor:
@@ -139,9 +143,10 @@ def tiny_game(critic_activation: str = "silu", seed: int = 0, act_dims=(2, 3), b
     return critic, actors, state, obs
 
 
-def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float):
+def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float, summed=False):
     """g_L = ∇θL f_L − (∂²f_F/∂θF∂θL)ᵀ (H_FF + λI)⁻¹ ∇θF f_L, the paper's total
-    derivative, every matrix materialized by torch.func."""
+    derivative, every matrix materialized by torch.func (J a batch mean, or its sum over
+    the batch where `summed`)."""
     follower = 1 - leader
     params = [{k: v.detach() for k, v in a.named_parameters()} for a in actors]
     names = [list(p) for p in params]
@@ -160,7 +165,8 @@ def explicit_leader_gradient(critic, actors, state, obs, leader: int, lam: float
         th[leader], th[follower] = unflatten(th_l, leader), unflatten(th_f, follower)
         a0 = functional_call(actors[0], th[0], (obs[0],))
         a1 = functional_call(actors[1], th[1], (obs[1],))
-        return critic(state, a0, a1).mean()
+        q = critic(state, a0, a1)
+        return q.sum() if summed else q.mean()
 
     th_l = vector(list(params[leader].values()))
     th_f = vector(list(params[follower].values()))
@@ -190,6 +196,44 @@ def test_cg_leader_gradient_equals_explicit_solve(leader: int, lam: float, bound
         torch.testing.assert_close(got_f, expected_f, rtol=1e-8, atol=1e-12)
         assert ("implicit_norm" in diag) == check
     assert diag["implicit_norm"] > 0.0
+
+
+@pytest.mark.parametrize("leader", [0, 1])
+def test_lambda_on_the_summed_loss_is_lambda_over_b_on_the_mean(leader: int) -> None:
+    """The paper's λ read on a batch-summed J: its total derivative, divided by B, is the
+    learner's (mean J) at λ/B, and a learner with lam_unit = "sum" makes that update."""
+    critic, actors, state, obs = tiny_game()
+    batch = state.shape[0]
+    lam = 0.3 * batch  # 0.3 on the mean: the implicit term is large
+    summed, _, _ = explicit_leader_gradient(critic, actors, state, obs, leader, lam, summed=True)
+    grads, diag = critic_game_gradients(critic, actors, state, obs, leader, lam / batch, 200,
+                                        1e-14, check=True)  # fmt: skip
+    torch.testing.assert_close(vector(grads[leader]), summed / batch, rtol=1e-7, atol=1e-12)
+    assert diag["lam_eff"] == pytest.approx(lam / batch)
+    mean, _, _ = explicit_leader_gradient(critic, actors, state, obs, leader, lam)
+    apart = torch.linalg.vector_norm(mean - summed / batch) / torch.linalg.vector_norm(mean)
+    assert apart > 1e-3  # the two readings differ
+
+
+def test_a_learner_reading_lambda_on_the_summed_loss_solves_at_lambda_over_b() -> None:
+    spec = GameSpec(("a", "b"), (3, 4), (2, 3), (1.5, 0.7), 5)
+    config = default_config("cartpoles", "st-maddpg", hidden=(8, 8), batch_size=32)
+    mean = MADDPG([config.replace(lam=0.25)], spec)
+    summed = MADDPG([config.replace(lam=8.0, lam_unit="sum")], spec)
+    assert summed.config.lam_mean == 0.25 and mean.config.lam_mean == 0.25
+    summed.load_member_states([mean.member_state(0)])
+    g = torch.Generator().manual_seed(1)
+    shapes = {"state": 5, "obs0": 3, "obs1": 4, "act0": 2, "act1": 3, "next_state": 5,
+              "next_obs0": 3, "next_obs1": 4}  # fmt: skip
+    batch = {k: torch.randn(1, 32, n, generator=g) for k, n in shapes.items()}
+    batch |= {"reward": torch.randn(1, 32, generator=g), "done": torch.zeros(1, 32)}
+    got = [learner.update(batch)[0] for learner in (mean, summed)]
+    assert got[0]["lam_eff"] == got[1]["lam_eff"] == pytest.approx(0.25)
+    for a, b in zip(mean.actors, summed.actors, strict=True):
+        for p, q in zip(a.parameters(), b.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=0, atol=0)
+    with pytest.raises(ConfigError, match="lam_unit must be one of mean, sum"):
+        config.replace(lam_unit="batch")
 
 
 @pytest.mark.parametrize("leader", [0, 1])
@@ -321,9 +365,6 @@ def test_the_reference_backend_equals_explicit_solve(leader: int) -> None:
 def test_the_fast_path_refuses_networks_it_does_not_model() -> None:
     from torch import nn
 
-    from stackarena.agents.config import default_config
-    from stackarena.agents.maddpg import MADDPG
-    from stackarena.agents.protocols import GameSpec
     from stackarena.agents.stackelberg import UnsupportedNetworkError, check_fast_path
 
     _, actors, _, _ = tiny_game()

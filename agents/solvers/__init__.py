@@ -6,7 +6,8 @@ grid axis like any key). Adding one is a `Solver` subclass and its entry
 
 | name | system solved | on non-positive curvature |
 | --- | --- | --- |
-| `cg` | H + λI (the paper's) | stops: x is the partial sum |
+| `cg-reference` | H + λI (the paper's CG, as its co-author runs it) | reports it, goes on |
+| `cg` | H + λI | stops: x is the partial sum (not the paper's) |
 | `minres` | H + λI | reports it, goes on (indefinite systems) |
 | `damped` | H + (λ + μ)I, μ adaptive | raises μ and restarts |
 | `gauss-newton` | G + λI, G the PSD Gauss–Newton part | cannot meet it (λ > 0) |
@@ -27,6 +28,7 @@ from typing import Any
 
 SOLVERS: dict[str, str] = {
     "cg": "stackarena.agents.solvers.cg:ConjugateGradient",
+    "cg-reference": "stackarena.agents.solvers.cg:ReferenceConjugateGradient",
     "minres": "stackarena.agents.solvers.minres:Minres",
     "damped": "stackarena.agents.solvers.damped:Damped",
     "gauss-newton": "stackarena.agents.solvers.gauss_newton:GaussNewton",

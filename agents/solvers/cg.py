@@ -1,8 +1,18 @@
-"""`cg`: the paper's conjugate gradient on (H + λI) x = b, stopping where it meets
-non-positive curvature (pᵀ(H + λI)p ≤ 0: no descent step exists along p).
+"""Conjugate gradient on (H + λI) x = b, two registered solvers:
+
+- `cg-reference`: the paper's CG as its co-author's public code runs it (x₀ = 0, up to
+  `cg_iters` steps, α = rᵀr / pᵀAp with no test of pᵀAp's sign, stop once rᵀr falls
+  below an absolute 1e-18). It goes on through non-positive curvature (reporting it),
+  and on the indefinite systems of real games matches the exact solve.
+- `cg`: CG with a non-positive-curvature stop: where pᵀ(H + λI)p ≤ 0 it stops and keeps
+  the partial sum (x = 0 where that is the first direction). Not the paper's: the two
+  agree to every digit where the curvature stays positive, and differ exactly where it
+  does not. The default of earlier releases, kept under its name so that stored runs
+  keep their meaning.
 
 `conjugate_gradient` is the one CG of StackArena: `damped` runs it with a shift that it
-raises and restarts on, `gauss-newton` on a PSD curvature.
+raises and restarts on, `gauss-newton` on a PSD curvature, `cg-reference` through
+negative curvature.
 """
 
 from __future__ import annotations
@@ -41,13 +51,17 @@ def conjugate_gradient(
     restart: Restart | None = None,
     lam: float = 0.0,
     blocks: tuple[Tensor, Tensor] | None = None,
+    through: bool = False,
+    abs_tol: float | None = None,
 ) -> tuple[Solution, Vector]:
     """Solve (A_k + shift_k I) x_k = b_k per member from x = 0, A the operator's; returns
     out(x) with the stats, and the final shifts.
 
-    A member stops after `iters` products, when ‖r‖ ≤ tol·‖b‖, or at pᵀAp ≤ 0 (unless
-    `restart`); a stopped member's step size is 0 from then on, so its x and r stay as
-    they were. `lam` is the shift the operator already holds (reported in `lam_eff`
+    A member stops after `iters` products, when ‖r‖ ≤ tol·‖b‖ (rᵀr < `abs_tol` where
+    given, in place of the relative test), or at pᵀAp ≤ 0 (unless `restart`, or
+    `through`: then it steps on with α = rᵀr / pᵀAp whatever its sign, and stops only
+    at an exact pᵀAp = 0); a stopped member's step size is 0 from then on, so its x and
+    r stay as they were. `lam` is the shift the operator already holds (reported in `lam_eff`
     beside the extra shift). x = Σ αₖ pₖ, each pₖ a vector the operator was applied to, so out(x) =
     Σ αₖ out(pₖ) whatever linear map out is. `blocks`: where r and p go after the first
     step (`System.block`; new blocks where None)."""
@@ -59,7 +73,7 @@ def conjugate_gradient(
     rs0 = s.dots(b, b)
     rs, pp = rs0, rs0
     b_norm = s.sqrt(rs0)
-    stop = (tol * b_norm) ** 2
+    stop = (tol * b_norm) ** 2 if abs_tol is None else s.full(abs_tol)
     active = b_norm > 0
     min_curvature, products, first_bad = s.full(float("inf")), s.full(0.0), s.full(0.0)
     truncated, restarts, since = s.full(0.0) > 0, s.full(0.0), s.full(0.0)
@@ -75,6 +89,8 @@ def conjugate_gradient(
         min_curvature = s.where(active, s.minimum(min_curvature, curvature), min_curvature)
         bad = active & (p_ap <= 0)
         first_bad = s.where(bad & (first_bad == 0), float(step), first_bad)
+        if through:  # the co-author's CG: no sign test, only an exact zero stops it
+            bad = active & (p_ap == 0)
         going = active & ~bad
         since = s.where(bad, 0.0, since + going)  # steps since the last restart
         if s.any(bad):
@@ -119,7 +135,7 @@ class ConjugateGradient(Solver):
     name: ClassVar[str] = "cg"
     curvature: ClassVar[str] = "hessian"
     summary: ClassVar[str] = (
-        "conjugate gradient on H + λI (the paper's); stops at non-positive curvature"
+        "CG on H + λI with a non-positive-curvature stop (keeps the partial sum)"
     )
 
     def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
@@ -130,5 +146,32 @@ class ConjugateGradient(Solver):
             system.tol,
             lam=system.lam,
             blocks=(system.block("r"), system.block("p")),
+        )
+        return solution
+
+
+class ReferenceConjugateGradient(Solver):
+    """The co-author's CG (Zheng et al.'s Stackelberg actor-critic, after Schäfer's CGD
+    utilities): no curvature guard, an absolute stop on rᵀr. It never truncates; where
+    it meets pᵀAp ≤ 0 its stats say so (`nonpositive`, `nonpositive_at`) and it steps
+    on. `cg_tol` does not apply: its stop is the code's, `RESIDUAL_TOL` on rᵀr."""
+
+    name: ClassVar[str] = "cg-reference"
+    curvature: ClassVar[str] = "hessian"
+    summary: ClassVar[str] = (
+        "the paper's CG as its co-author's code runs it: no curvature guard, goes on"
+    )
+    RESIDUAL_TOL: ClassVar[float] = 1e-18  # the code's stop: rᵀr below it
+
+    def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
+        solution, _ = conjugate_gradient(
+            system.operator(self.curvature),
+            system.b,
+            system.iters,
+            system.tol,
+            lam=system.lam,
+            blocks=(system.block("r"), system.block("p")),
+            through=True,
+            abs_tol=self.RESIDUAL_TOL,
         )
         return solution
