@@ -107,21 +107,51 @@ def register_sweep(session: Session, request: SweepRequest, specs: list[RunSpec]
     for spec in specs:
         if spec.key not in known:
             s = spec.setting
-            session.add(
-                Run(
-                    sweep_id=sweep.id,
-                    key=spec.key,
-                    setting=s.name,
-                    algo=s.algo,
-                    leader=s.leader,
-                    lam=s.lam,
-                    seed_index=spec.seed_index,
-                    seed=spec.config.seed,
-                    config=spec.config.to_dict(),
-                )
+            run = Run(
+                sweep_id=sweep.id,
+                key=spec.key,
+                setting=s.name,
+                algo=s.algo,
+                leader=s.leader,
+                lam=s.lam,
+                seed_index=spec.seed_index,
+                seed=spec.config.seed,
+                config=spec.config.to_dict(),
             )
+            session.add(run)
+            adopt_finished(session, run)
     session.flush()
     return sweep
+
+
+def adopt_finished(session: Session, run: Run) -> Run | None:
+    """Give a new run the training of a finished run with its key in another sweep of the
+    store, if there is one: the same resolved config trains the same run (seeded, and
+    bit-identical on resume), so a baseline that two sweeps share is trained once. The
+    run is marked done with the other's steps, time, checkpoints (the same files) and
+    metrics; returns the run adopted from (None: the run trains)."""
+    done = session.scalars(
+        select(Run)
+        .where(Run.key == run.key, Run.status == "done", Run.sweep_id != run.sweep_id)
+        .order_by(Run.id)
+    ).first()
+    if done is None:
+        return None
+    session.flush()  # the new run's id
+    run.status, run.steps_done, run.attempts = "done", done.steps_done, done.attempts
+    run.seconds, run.started, run.finished = done.seconds, done.started, done.finished
+    for c in done.checkpoints:
+        session.add(
+            Checkpoint(run_id=run.id, step=c.step, path=c.path, sha256=c.sha256,
+                       state_sha256=c.state_sha256, roles=list(c.roles))
+        )  # fmt: skip
+    metrics = session.execute(
+        select(Metric.step, Metric.name, Metric.value).where(Metric.run_id == done.id)
+    ).all()
+    if metrics:
+        rows = [{"run_id": run.id, "step": s, "name": n, "value": v} for s, n, v in metrics]
+        session.execute(Metric.__table__.insert(), rows)
+    return done
 
 
 def grid_conflict(name: str, stored: dict[str, Any], difference: str = "") -> str:
