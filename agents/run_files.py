@@ -8,6 +8,11 @@ files go to the run's folder, each written atomically:
 - `state-<step>.pt`: everything to continue identically: networks, optimizers, the
   replay buffer's filled part, step counters, the generators of exploration, replay
   sampling, torch and the env, and the env's mid-game state. The last two are kept.
+
+At a run's last step the sweep's driver also writes `critic-<step>.pt`, the critic's
+weights alone (no optimizer, target or replay): a few hundred KB, so that a committed
+result, whose states are not kept, can still be probed and its critic checked
+(`agents.critics`).
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from stackarena.agents.checkpoint import save_checkpoint
+from stackarena.agents.checkpoint import load_checkpoint, save_checkpoint
 from stackarena.agents.config import AlgorithmConfig
 
 # Called after each checkpoint with (step, actors file, its sha256, the state file's
@@ -25,6 +30,28 @@ from stackarena.agents.config import AlgorithmConfig
 # store has recorded); None keeps the last KEEP_STATES states.
 CheckpointCallback = Callable[[int, Path, str, str], "int | None"]
 KEEP_STATES = 2
+
+
+def critic_path(actors: Path) -> Path:
+    """The critic file beside an actors file (`actors-<step>.pt` → `critic-<step>.pt`)."""
+    return actors.with_name(actors.name.replace("actors-", "critic-", 1))
+
+
+def save_critic(path: Path, state: dict[str, Any]) -> str | None:
+    """Write the critic of a saved state (`state-<step>.pt`'s payload) to `path`; None
+    where the state holds no critic (PPO). Returns the file's sha256."""
+    learner = state.get("learner", {})
+    if "critic" not in learner:
+        return None
+    payload = {"step": state["step"], "config": state["config"], "critic": learner["critic"]}
+    return save_checkpoint(path, payload)
+
+
+def critic_from_state(state: Path, sha256: str | None = None) -> Path | None:
+    """Write the critic file of a kept state file beside it (None: the state holds no
+    critic); returns its path."""
+    out = critic_path(state.with_name(state.name.replace("state-", "actors-", 1)))
+    return out if save_critic(out, load_checkpoint(state, sha256)) is not None else None
 
 
 def state_files(run_dir: Path) -> list[Path]:

@@ -25,6 +25,47 @@ if TYPE_CHECKING:
 
 def register(app: typer.Typer) -> None:
     app.command("probe")(probe)
+    app.command("critic-check")(critic_check)
+
+
+def critic_check(
+    sweep: Annotated[str, typer.Argument(help="The sweep whose critics to check.")],
+    episodes: Annotated[int, typer.Option(help="Episodes of the final actors' play per run.")] = 5,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Each finished run's final critic against the returns its final actors earn: the
+    mean Q(s, a) over the states they visit against the mean Monte-Carlo discounted
+    return from those states (a critic check for games with no reward bound). Stored as
+    eval/q_over_return (and eval/q_mean, eval/mc_return) at the run's last step; the
+    report flags a ratio above 1.5. Rerun it: checked runs are skipped.
+
+    Example: platform critic-check demo --episodes 2
+    """
+    from stackarena.agents.critic_metrics import FLAG_ABOVE
+    from stackarena.platform.experiments.critic_check import check_critics
+
+    try:
+        check_name(sweep)
+        if episodes < 1:
+            raise ConfigError(f"--episodes must be ≥ 1, got {episodes}")
+        url = existing_store(root, db)
+        checks = check_critics(root, url, sweep, episodes, progress=typer.echo)
+    except (ConfigError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    typer.echo(f"{'run':>4} {'setting':32s} {'seed':>4} {'step':>8} {'Q mean':>9} "
+               f"{'return':>9} {'Q/return':>9}")  # fmt: skip
+    for c in checks:
+        if c.metrics is None:
+            typer.echo(f"{c.run_id:4d} {c.setting:32s} {c.seed_index:4d} {c.step:8d} {c.note}")
+            continue
+        flag = f"  above {FLAG_ABOVE:g}: over-estimates" if c.ratio > FLAG_ABOVE else ""
+        q, g = (c.metrics.get(k, float("nan")) for k in ("eval/q_mean", "eval/mc_return"))
+        typer.echo(f"{c.run_id:4d} {c.setting:32s} {c.seed_index:4d} {c.step:8d} "
+                   f"{q:9.4g} {g:9.4g} {c.ratio:9.3g}{flag}")  # fmt: skip
+    typer.echo("Q mean: the final critic's mean Q over the states the final actors visit; "
+               "return: the mean discounted return of player 0 from them (no ratio where "
+               "it is ≤ 0)")  # fmt: skip
 
 
 def probe(

@@ -10,6 +10,7 @@ disagree about what was done.
 from __future__ import annotations
 
 import json
+import math
 import time
 import traceback
 from collections.abc import Callable
@@ -29,7 +30,7 @@ from stackarena.agents.checkpoint import (
 )
 from stackarena.agents.config import population_key
 from stackarena.agents.failpoints import failpoint
-from stackarena.agents.run_files import KEEP_STATES, state_files
+from stackarena.agents.run_files import KEEP_STATES, critic_from_state, state_files
 from stackarena.platform.core.driver import Workers, holding, run_tasks
 from stackarena.platform.core.progress import Progress
 from stackarena.platform.core.ray_session import Placement
@@ -238,6 +239,7 @@ class Driver:
         self.tensorboard = tensorboard
         self.root = root  # where the driver writes the runs' files (their only writer)
         self.run_ids: dict[str, int] = {}
+        self.run_steps: dict[str, int] = {}  # each started run's last step
 
     def handle(self, kind: str, record: dict[str, Any]) -> int | None:
         """Write one worker record; return the checkpoint step now stored."""
@@ -287,6 +289,9 @@ class Driver:
             if hashlib.sha256(data).hexdigest() != sha:
                 raise CorruptStateError(f"{path.name} arrived damaged (sha256 mismatch)")
             write_atomic(path, data)
+        if record["step"] >= self.run_steps.get(record["key"], math.inf):
+            # the run's last step: its final critic, weights only, beside its actors
+            critic_from_state(state, record["state_sha256"])
         for old in state_files(actors.parent)[:-KEEP_STATES]:
             old.unlink(missing_ok=True)
 
@@ -300,6 +305,7 @@ class Driver:
         with Session(self.engine) as session, session.begin():
             run = session.get_one(Run, run.id)
             self.run_ids[run.key] = run.id
+            self.run_steps[run.key] = int(run.config.get("steps", 0))
             checkpoints = session.scalars(
                 select(Checkpoint)
                 .where(Checkpoint.run_id == run.id)
