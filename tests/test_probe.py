@@ -6,11 +6,14 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch.func import functional_call, hessian
 
+from stackarena.agents.checkpoint import load_checkpoint
 from stackarena.agents.config import default_config
+from stackarena.agents.critics import discounted_returns, play, q_over_return
 from stackarena.agents.maddpg import MADDPG
 from stackarena.agents.networks import Actor
 from stackarena.agents.probe import dense_system, probe
@@ -74,8 +77,9 @@ def test_converged_solvers_match_the_exact_solves() -> None:
     (spectrum,) = spectra
     assert spectrum.lam_min <= spectrum.lam_max and spectrum.parameters == len(spectrum.eigenvalues)
     by = {r.solver: r for r in rows}
-    assert set(by) == {"cg", "minres", "damped", "gauss-newton"}
-    for name in ("minres", "gauss-newton"):  # (cg and damped may meet negative curvature)
+    assert set(by) == {"cg", "cg-reference", "minres", "damped", "gauss-newton"}
+    # (cg stops at negative curvature, damped shifts it away; cg-reference goes through)
+    for name in ("minres", "gauss-newton", "cg-reference"):
         assert by[name].cosine_own == pytest.approx(1.0, abs=1e-6)
         assert by[name].residual_own < 1e-6
     assert by["minres"].residual_true < 1e-6
@@ -93,3 +97,71 @@ def test_the_probe_command_on_a_stored_run(copy_trained, capsys, tmp_path: Path)
     code, _, err = cli(capsys, "probe", "tiny", "--run", str(run_id), "--step", "7",
                        "--root", str(root))  # fmt: skip
     assert code == 2 and err.count("\n") == 1 and "no checkpoint at step 7" in err
+
+
+def test_a_committed_run_keeps_its_critic_and_is_probed_without_its_state(
+    copy_trained, capsys, tmp_path: Path
+) -> None:
+    """A committed store keeps actors and final critics, not states: the probe then draws
+    its batches by playing the final actors, and its critic is what the state held."""
+    root = copy_trained("committed")
+    with sqlite3.connect(root / "arena.db") as c:
+        run_id, path = c.execute(
+            "select r.id, k.path from runs r join checkpoints k on k.run_id = r.id "
+            "where r.algo = 'st-maddpg' order by r.id, k.step desc"
+        ).fetchone()
+    actors = root / path
+    critic = actors.with_name(actors.name.replace("actors-", "critic-"))
+    state = actors.with_name(actors.name.replace("actors-", "state-"))
+    saved = load_checkpoint(state)["learner"]["critic"]
+    kept = load_checkpoint(critic)
+    assert critic.stat().st_size < actors.stat().st_size * 10 and set(kept) >= {"critic", "step"}
+    for name, tensor in saved.items():
+        assert torch.equal(kept["critic"][name], tensor)
+    for old in actors.parent.glob("state-*.pt"):
+        old.unlink()
+    code, out, err = cli(capsys, "probe", "tiny", "--run", str(run_id), "--batches", "1",
+                         "--root", str(root), "--out", str(tmp_path))  # fmt: skip
+    assert code == 0, err
+    assert "batches drawn by playing its actors" in out and "cg-reference" in out
+    critic.unlink()
+    code, _, err = cli(capsys, "probe", "tiny", "--run", str(run_id), "--root", str(root))
+    assert code == 2 and "is not kept on disk, nor its critic" in err
+
+
+def test_the_critic_check_sets_q_against_the_returns_of_the_actors_play(
+    copy_trained, capsys
+) -> None:
+    root = copy_trained("critics")
+    code, _, err = cli(capsys, "critic-check", "tiny", "--episodes", "2", "--root", str(root))
+    assert code == 0, err
+    with sqlite3.connect(root / "arena.db") as c:
+        stored = c.execute(
+            "select run_id, name, value from metrics where name like 'eval/%'"
+        ).fetchall()
+    runs = {r for r, _, _ in stored}
+    assert len(runs) == 4  # every finished run once
+    by = {(r, n): v for r, n, v in stored}
+    for r in runs:
+        assert by[(r, "eval/q_states")] > 0
+        if (r, "eval/q_over_return") in by:  # stored only where the mean return is > 0
+            ratio = by[(r, "eval/q_mean")] / by[(r, "eval/mc_return")]
+            assert by[(r, "eval/q_over_return")] == pytest.approx(ratio)
+    code, _, _ = cli(capsys, "critic-check", "tiny", "--episodes", "2", "--root", str(root))
+    with sqlite3.connect(root / "arena.db") as c:
+        count = c.execute("select count(*) from metrics where name like 'eval/%'").fetchone()[0]
+    assert code == 0 and count == len(stored)  # idempotent: nothing stored twice
+
+
+def test_discounted_returns_and_the_kept_states_of_the_check() -> None:
+    rewards = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(discounted_returns(rewards, 0.5), [1 + 1 + 0.75, 2 + 1.5, 3])
+    learner = small_learner()
+    env = make("cartpoles")
+    found = q_over_return(learner, env, episodes=2, seed=3)
+    played = play(learner, env, 2, seed=3)
+    # a terminated episode's every state is kept; a truncated one's last ⌈log 0.05/log γ⌉ not
+    tail = int(np.ceil(np.log(0.05) / np.log(learner.config.gamma)))
+    expected = sum(len(e.reward) if e.terminated else max(0, len(e.reward) - tail)
+                   for e in played)  # fmt: skip
+    assert found.states == expected

@@ -418,3 +418,32 @@ def test_a_packed_sweep_stores_what_an_unpacked_one_does(tmp_path: Path) -> None
             assert x == pytest.approx(y, rel=2e-3, abs=0.05 if cg else 1e-4), (key[:8], name)
         for _, path in files_a:
             assert (tmp_path / "packed" / path).is_file() and (tmp_path / "alone" / path).is_file()
+
+
+def test_a_new_sweep_adopts_the_finished_runs_it_shares_with_another(copy_trained) -> None:
+    """A new sweep whose MADDPG runs have the keys of finished runs in another sweep of the
+    store (its new axes are keys MADDPG never reads) takes them as they are: done, with
+    their checkpoints and metrics; only its new ST-MADDPG setting trains."""
+    root = copy_trained("adopt")
+    grid = Grid("CompetitiveCartpoles-v0", ("maddpg", "st-maddpg"), (0,), (1.0,), 2, 300,
+                tiny_runs(checkpoint_every=300), {},
+                {"lam_unit": ("sum",), "solver": ("cg-reference",)})  # fmt: skip
+    outcome = run_sweep(SweepRequest(grid, "tiny-sum", root, default_url(root)), use_ray=False)
+    assert (outcome.done, outcome.skipped) == (2, 2)  # 2 trained, 2 adopted
+    with sqlite3.connect(root / "arena.db") as c:
+        rows = c.execute(
+            "select s.name, r.algo, r.key, r.status, r.setting, "
+            "(select group_concat(path) from checkpoints k where k.run_id = r.id), "
+            "(select count(*) from metrics m where m.run_id = r.id) "
+            "from runs r join sweeps s on s.id = r.sweep_id order by r.id"
+        ).fetchall()
+    old = {(algo, key): (paths, n) for name, algo, key, _, _, paths, n in rows if name == "tiny"}
+    new = [r for r in rows if r[0] == "tiny-sum"]
+    assert len(new) == 4 and all(r[3] == "done" for r in new)
+    adopted = [r for r in new if r[1] == "maddpg"]
+    assert len(adopted) == 2
+    for _, algo, key, _, _, paths, n in adopted:
+        assert (paths, n) == old[(algo, key)] and n > 0  # the same files and every metric
+    trained = [r for r in new if r[1] == "st-maddpg"]
+    assert all("lam_unitsum-solvercg-reference" in r[4] for r in trained)
+    assert all(r[5].startswith("runs/tiny-sum/") for r in trained)

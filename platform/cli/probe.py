@@ -95,9 +95,11 @@ def probe(
     """
     # (loads PyTorch: imported here so that --help does without)
     from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint
+    from stackarena.agents.critics import load_learner, played_batches
     from stackarena.agents.maddpg import MADDPG
     from stackarena.agents.probe import probe as dense_probe
     from stackarena.agents.probe import sample_batches
+    from stackarena.agents.run_files import critic_path
     from stackarena.reports.figures import probe_figure
 
     try:
@@ -110,22 +112,36 @@ def probe(
         config = config_from_dict(target["config"])
         if not hasattr(config, "cg_iters"):
             raise ConfigError(f"run {run} is {config.algo}: the probe takes MADDPG-family runs")
-        state_path = confined(root, target["actors"]).parent / f"state-{target['step']:09d}.pt"
-        if not state_path.is_file():
-            raise ConfigError(f"run {run}'s state at step {target['step']} is not kept on disk")
-        saved = load_checkpoint(state_path, target["state_sha256"])
+        actors = confined(root, target["actors"])
+        state_path = actors.parent / f"state-{target['step']:09d}.pt"
+        critic = critic_path(actors)
         env = make(target["env_id"], **config.env_options)
-        learner = MADDPG([config.replace(device="cpu")], GameSpec.from_env(env))
-        learner.load_member_states([saved["learner"]])
+        if state_path.is_file():  # the run's own replay
+            saved = load_checkpoint(state_path, target["state_sha256"])
+            learner = MADDPG([config.replace(device="cpu")], GameSpec.from_env(env))
+            learner.load_member_states([saved["learner"]])
+            drawn = sample_batches(saved, config.batch_size, batches)
+        elif critic.is_file():  # a committed result: its final networks, fresh play
+            learner = load_learner(config, env, actors, critic)
+            drawn = played_batches(learner, env, config.batch_size, batches, seed=config.seed)
+            typer.echo(f"run {run}'s replay is not kept: batches drawn by playing its actors")
+        else:
+            raise ConfigError(
+                f"run {run}'s state at step {target['step']} is not kept on disk, nor its critic"
+            )
         who = leader if leader is not None else (config.leader if config.leader is not None else 0)
-        spectra, rows = dense_probe(learner, sample_batches(saved, config.batch_size, batches), who)
+        spectra, rows = dense_probe(learner, drawn, who)
     except (ConfigError, StoreError, CorruptCheckpointError, ValueError) as error:
         raise UsageError(str(error)) from None
     label = f"{sweep} run {run} ({target['setting']}, seed {target['seed_index']})"
-    where = f"{label}, step {target['step']}, player {who} leading, λ = {config.lam:g}"
+    lam = f"λ = {config.lam:g}" + (
+        f" on the summed loss (λ/B = {config.lam_mean:g})" if config.lam_unit == "sum" else ""
+    )
+    where = f"{label}, step {target['step']}, player {who} leading, {lam}"
     if as_json:
         typer.echo(json.dumps({
             "run": run, "step": target["step"], "leader": who, "lam": config.lam,
+            "lam_unit": config.lam_unit, "lam_mean": config.lam_mean,
             "spectra": [{k: v for k, v in s.__dict__.items() if k != "eigenvalues"}
                         for s in spectra],
             "solvers": [r.__dict__ for r in rows],
