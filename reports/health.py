@@ -11,6 +11,8 @@ import numpy as np
 import pandas as pd
 
 from stackarena.agents.config import return_bound as bound_of_returns
+from stackarena.agents.critic_metrics import FLAG_ABOVE, Q_OVER_RETURN
+from stackarena.agents.critic_metrics import METRICS as CHECK_METRICS
 from stackarena.agents.solvers import DIAGNOSTICS, LEGACY_NAMES
 from stackarena.envs import spec
 
@@ -32,6 +34,7 @@ def metric_names() -> list[str]:
         "episode/score",
         "update/critic_loss",
         *CRITIC_METRICS,
+        *CHECK_METRICS,
         *(f"update/{d.name}" for d in DIAGNOSTICS),
         *(f"update/{name}" for name in LEGACY_NAMES),
     ]
@@ -166,6 +169,9 @@ def solve_health(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
             per_run = values.groupby("run_id")["value"].mean()
             value = float(values["value"].mean()) if d.share else float(per_run.median())
             row[d.label] = value
+            if d.spread:
+                for q in (0.1, 0.9):
+                    row[f"{d.label}, p{q * 100:.0f}"] = float(values["value"].quantile(q))
             if d.flag_above is not None and value > d.flag_above:
                 problems.append(f"{d.label} {value:.3g} (above {d.flag_above:g})")
             if d.within is not None:
@@ -178,5 +184,42 @@ def solve_health(metrics: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
             warnings.append(
                 f"Warning, {setting}: {'; '.join(problems)}. Where the solve is truncated or "
                 "inexact, the leader's update is not the total derivative it names."
+            )
+    return pd.DataFrame(rows), warnings
+
+
+def q_over_return_health(
+    metrics: pd.DataFrame, runs: pd.DataFrame
+) -> tuple[pd.DataFrame, list[str]]:
+    """Per setting, the final critics against the returns of the final actors' play
+    (`platform critic-check`): the runs checked, the median and largest mean-Q / mean-
+    return ratio; a warning for each setting with a run above `FLAG_ABOVE`."""
+    part = metrics[metrics["name"].isin(CHECK_METRICS)]
+    if part.empty:
+        return pd.DataFrame(), []
+    rows, warnings = [], []
+    for setting, frame in part.groupby("setting"):
+        by = frame.pivot_table(index="run_id", columns="name", values="value", aggfunc="last")
+        ratio = by[Q_OVER_RETURN].dropna() if Q_OVER_RETURN in by else pd.Series(dtype=float)
+        over = ratio[ratio > FLAG_ABOVE]
+        rows.append(
+            {
+                "setting": setting,
+                "runs checked": len(by),
+                "mean Q (median over runs)": float(by["eval/q_mean"].median()),
+                "mean return (median over runs)": float(by["eval/mc_return"].median()),
+                "Q / return (median)": float(ratio.median()) if len(ratio) else np.nan,
+                "Q / return (largest)": float(ratio.max()) if len(ratio) else np.nan,
+                f"runs above {FLAG_ABOVE:g}": len(over),
+            }
+        )
+        if len(over):
+            seeds = runs.set_index("id").reindex(over.index)["seed_index"]
+            named = ", ".join(f"seed {int(s)}" for s in seeds.dropna())
+            warnings.append(
+                f"Warning, {setting}: the final critics of {len(over)} of {len(by)} checked runs "
+                f"({named}) over-estimate the returns their actors earn: mean Q is up to "
+                f"{float(over.max()):.2f}× the mean discounted return (flagged above "
+                f"{FLAG_ABOVE:g}×)."
             )
     return pd.DataFrame(rows), warnings

@@ -16,7 +16,13 @@ from stackarena.platform.core.queries import reason_of
 from stackarena.platform.core.version import code_version
 from stackarena.reports import figures
 from stackarena.reports.data import GAMES_SQL, ReportData, TournamentData, with_agents
-from stackarena.reports.health import OUTSIDE, critic_health, solve_health, with_current_names
+from stackarena.reports.health import (
+    OUTSIDE,
+    critic_health,
+    q_over_return_health,
+    solve_health,
+    with_current_names,
+)
 from stackarena.reports.parts import Section, TournamentView, num
 from stackarena.reports.ratings import ratings
 from stackarena.reports.stats import (
@@ -500,6 +506,18 @@ def runs_section(data: ReportData) -> tuple[Section, list[str], pd.DataFrame]:
                 data.queries["metrics"],
             )
         )
+    checked, check_warnings = q_over_return_health(data.metrics, data.runs)
+    if not checked.empty:
+        runs.tables.append(
+            (
+                "Critic health against the returns earned: each final critic's mean Q over "
+                "the states its final actors visit, against the mean discounted return from "
+                "them (platform critic-check; any game, with or without a reward bound)",
+                checked,
+                data.queries["metrics"],
+            )
+        )
+    critic_warnings = critic_warnings + check_warnings
     diagnostics, warnings = solve_health(data.metrics)
     if not diagnostics.empty:
         runs.tables.append(

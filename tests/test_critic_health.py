@@ -166,3 +166,33 @@ def test_the_metric_log_keeps_extremes_and_averages_what_each_update_reports() -
         "update/q_min": -5.0, "update/q_max": 7.0, "update/loss": 3.0,
         "update/residual_true": 0.2, "perf/steps_per_s": 1.0,
     }  # fmt: skip
+
+
+def test_the_report_flags_critics_that_over_estimate_the_returns_earned() -> None:
+    import pandas as pd
+
+    from stackarena.reports.health import q_over_return_health, solve_health
+
+    rows = []
+    for run_id, (setting, q, g) in enumerate(
+        [("maddpg", 10.0, 9.0), ("maddpg", 12.0, 10.0), ("st", 40.0, 10.0), ("st", 11.0, 10.0)]
+    ):
+        rows += [(run_id, setting, 1000, "eval/q_mean", q), (run_id, setting, 1000,
+                 "eval/mc_return", g), (run_id, setting, 1000, "eval/q_over_return", q / g),
+                 (run_id, setting, 1000, "eval/q_states", 50.0)]  # fmt: skip
+    metrics = pd.DataFrame(rows, columns=["run_id", "setting", "step", "name", "value"])
+    runs = pd.DataFrame({"id": [0, 1, 2, 3], "seed_index": [0, 1, 0, 1]})
+    table, warnings = q_over_return_health(metrics, runs)
+    by = table.set_index("setting")
+    assert by.loc["st", "Q / return (largest)"] == pytest.approx(4.0)
+    assert by.loc["maddpg", "Q / return (median)"] == pytest.approx((10 / 9 + 1.2) / 2)
+    assert by.loc["maddpg", "runs above 1.5"] == 0 and by.loc["st", "runs above 1.5"] == 1
+    assert len(warnings) == 1 and "st: the final critics of 1 of 2" in warnings[0]
+    assert "(seed 0)" in warnings[0] and "4.00×" in warnings[0]
+    # the implicit/direct ratio's spread over log intervals, beside its median of run means
+    ratios = [(0, "st", s, "update/implicit_ratio", v) for s, v in enumerate(range(1, 11))]
+    ratios.append((0, "st", 0, "update/solver_iterations", 5.0))
+    solves, _ = solve_health(pd.DataFrame(ratios, columns=metrics.columns))
+    row = solves.iloc[0]
+    assert row["implicit / direct norm, p10"] == pytest.approx(1.9)
+    assert row["implicit / direct norm, p90"] == pytest.approx(9.1)

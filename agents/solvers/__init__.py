@@ -55,6 +55,7 @@ class Diagnostic:
     share: bool = False  # a 0/1 per update: its mean is a share of updates
     # also shown: the share of log intervals whose mean is at most this (flagged below 95%)
     within: float | None = None
+    spread: bool = False  # also shown: its 10th and 90th percentiles over log intervals
 
 
 DIAGNOSTICS: tuple[Diagnostic, ...] = (
@@ -66,7 +67,7 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     Diagnostic("residual_true", "residual against H + λI"),
     Diagnostic("rayleigh", "bᵀHb / ‖b‖²"),
     Diagnostic("lam_eff", "λ_eff"),
-    Diagnostic("implicit_ratio", "implicit / direct norm"),
+    Diagnostic("implicit_ratio", "implicit / direct norm", spread=True),
 )
 # Every stat a solve may report (`update/<name>`): the DIAGNOSTICS and the solver's own.
 STAT_NAMES = (
