@@ -135,6 +135,47 @@ def disturbance_rows(data: ReportData) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def disturbance_agents(data: ReportData) -> pd.DataFrame:
+    """The largest disturbance tournament, per agent: its mean return at each strength
+    and how many of its trials lasted the full `max_steps` (survived)."""
+    t = largest(data, "disturbance")
+    if t is None or t.games.empty:
+        return pd.DataFrame()
+    games = t.games.assign(force=t.games["stats"].map(lambda x: float(x.get("max_force", 0.0))))
+    full = int(t.config.get("max_steps", 0))
+    rows = []
+    for (setting, seed), agent in games.groupby(["p0_setting", "p0_seed"]):
+        row: dict[str, object] = {"setting": setting, "seed": int(seed)}
+        for force, level in agent.groupby("force"):
+            row[f"mean at {force:g} N"] = float(level["score"].mean())
+        survived = agent[agent["length"] >= full]
+        per_level = (
+            survived.groupby("force").size().reindex(sorted(set(agent["force"])), fill_value=0)
+        )
+        row[f"trials of {full} steps"] = (
+            f"{len(survived)} of {len(agent)} (" + ", ".join(str(int(n)) for n in per_level) + ")"
+        )
+        row["longest other trial"] = int(agent[agent["length"] < full]["length"].max())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def training_rows(data: ReportData) -> pd.DataFrame:
+    """Per setting, the range over runs of each run's mean training score over its last
+    10 episodes (the `score_last10` of `platform runs`)."""
+    scores = data.metrics[data.metrics["name"] == "episode/score"]
+    if scores.empty:
+        return pd.DataFrame()
+    last = scores.sort_values("step").groupby(["setting", "run_id"])["value"]
+    per_run = last.apply(lambda v: float(v.tail(10).mean())).reset_index()
+    rows = [
+        {"setting": s, "runs": len(g), "last-10 training score, lowest": g["value"].min(),
+         "median": g["value"].median(), "highest": g["value"].max()}
+        for s, g in per_run.groupby("setting")
+    ]  # fmt: skip
+    return pd.DataFrame(rows)
+
+
 def heuristic_rows(data: ReportData) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The largest heuristic tournament, from the trained role's side: per setting its
     score and the game's statistics (fencing: attacks) per game and per seed, each setting
@@ -186,11 +227,15 @@ def main() -> None:
         shocks = disturbance_rows(data)
         if not shocks.empty:
             markdown(f"Random disturbances, {sweep} (the trained player 0's return):", shocks)
+            markdown(f"Random disturbances per agent, {sweep}:", disturbance_agents(data))
         versus_heuristic, top = heuristic_rows(data)
         if not versus_heuristic.empty:
             markdown(f"Against the scripted opponent, {sweep}:", versus_heuristic)
             markdown(f"The five best agents against it, {sweep}:", top)
     for sweep, health, solves, versus in extra:
+        training = training_rows(load_many(engine, [sweep]))
+        if not training.empty:
+            markdown(f"Training scores, {sweep}:", training)
         if not health.empty:
             markdown(f"Critic health, {sweep}:", health)
         if not solves.empty:
