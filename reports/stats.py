@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+from scipy import optimize, stats
 
 from stackarena.envs.protocol import result
 
@@ -155,6 +155,34 @@ def bootstrap_mean_difference(
     tail = (1 - level) / 2 * 100
     low, high = np.percentile(bx - by, [tail, 100 - tail])
     return float(low), float(high)
+
+
+def detectable_difference(
+    x: np.ndarray, y: np.ndarray, power: float = 0.8, alpha: float = 0.05
+) -> float:
+    """The smallest |mean(x) − mean(y)| that a two-sided two-sample t test of these group
+    sizes detects with probability `power` at level `alpha`, where both groups spread as
+    their pooled standard deviation does (the noncentral t, solved exactly): how large an
+    effect the seeds could have seen. NaN where a group has fewer than two values."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    n, m = len(x), len(y)
+    if n < 2 or m < 2:
+        return NAN
+    df = n + m - 2
+    sd = math.sqrt(((n - 1) * x.var(ddof=1) + (m - 1) * y.var(ddof=1)) / df)
+    if sd == 0:
+        return 0.0
+    scale = sd * math.sqrt(1 / n + 1 / m)
+    critical = stats.t.ppf(1 - alpha / 2, df)
+
+    def missed(delta: float) -> float:
+        ncp = delta / scale
+        return stats.nct.sf(critical, df, ncp) + stats.nct.cdf(-critical, df, ncp) - power
+
+    high = scale
+    while missed(high) < 0:
+        high *= 2
+    return float(optimize.brentq(missed, 0.0, high, xtol=1e-10 * scale))
 
 
 def holm(pvalues: list[float]) -> list[float]:

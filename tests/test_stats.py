@@ -8,6 +8,7 @@ from scipy import stats
 
 from stackarena.reports.stats import (
     comparisons,
+    detectable_difference,
     holm,
     min_two_sided_p,
     summarize,
@@ -129,3 +130,23 @@ def test_the_smallest_p_of_large_groups_is_zero_not_an_overflow() -> None:
     rng = np.random.default_rng(0)
     t = u_test("a", rng.normal(0, 1, 1280), "b", rng.normal(0, 1, 1280))
     assert t.can_reach and 0 <= t.p <= 1
+
+
+def test_the_detectable_difference_is_detected_at_the_stated_power() -> None:
+    """At the detectable difference a t test of these group sizes rejects 80% of the time
+    (simulated, normal groups with the data's pooled spread); for large groups it is the
+    normal approximation (z_{0.975} + z_{0.8})·σ·√(2/n)."""
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(0, 3, 8), rng.normal(1, 3, 8)
+    delta = detectable_difference(x, y)
+    sd = np.sqrt((x.var(ddof=1) + y.var(ddof=1)) / 2)
+    sims = 6000
+    a = rng.normal(0, sd, (sims, 8))
+    b = rng.normal(delta, sd, (sims, 8))
+    rejected = stats.ttest_ind(a, b, axis=1).pvalue < 0.05
+    assert rejected.mean() == pytest.approx(0.8, abs=0.015)
+    big_x, big_y = rng.normal(0, 1, 4000), rng.normal(0, 1, 4000)
+    pooled = np.sqrt((big_x.var(ddof=1) + big_y.var(ddof=1)) / 2)
+    normal = (stats.norm.ppf(0.975) + stats.norm.ppf(0.8)) * pooled * np.sqrt(2 / 4000)
+    assert detectable_difference(big_x, big_y) == pytest.approx(normal, rel=2e-3)
+    assert np.isnan(detectable_difference(x[:1], y)) and detectable_difference([1, 1], [2, 2]) == 0
