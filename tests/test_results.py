@@ -144,3 +144,20 @@ def test_a_documented_tool_line_runs_on_the_committed_root_and_gives_the_pages_n
         if row.startswith("| ") and row.split(" | ")[0][2:] in sweeps:
             mean = row.split(" | ")[3]
             assert mean in page_text, (row, "its mean is not on the page")
+
+
+def test_the_findings_page_is_what_the_committed_stores_say(tmp_path: Path) -> None:
+    """`docs/results/README.md` is `tools/findings.py`'s output over the committed stores,
+    and the tool writes nothing beside them."""
+    before = sorted(p.name for p in RESULTS.rglob("*") if p.name.endswith(("-wal", "-shm")))
+    out = tmp_path / "README.md"
+    done = subprocess.run([sys.executable, "tools/findings.py", "--out", str(out)], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    committed = (RESULTS / "README.md").read_text(encoding="utf-8")
+    assert out.read_text(encoding="utf-8") == committed, "run python tools/findings.py"
+    after = sorted(p.name for p in RESULTS.rglob("*") if p.name.endswith(("-wal", "-shm")))
+    assert after == before
+    for row in committed.splitlines():
+        if row.startswith("| Cartpoles") or row.startswith("| Hopper"):
+            assert row.count("|") == 10, row  # nine columns

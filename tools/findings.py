@@ -157,9 +157,10 @@ def stored(engine: Engine, sweep: str) -> bool:
 
 
 def find(claim: Claim, engines: dict[str, Engine]) -> Finding | None:
-    engine = engines.setdefault(
-        claim.root, create_engine(f"sqlite:///{RESULTS / claim.root / 'arena.db'}")
-    )
+    engine = engines.get(claim.root)
+    if engine is None:  # read-only: nothing is written beside a committed store
+        path = RESULTS / claim.root / "arena.db"
+        engine = engines[claim.root] = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
     if not stored(engine, claim.sweep):
         return None
     data = load_many(engine, [claim.sweep])
