@@ -13,12 +13,19 @@ from stackarena.agents.networks import Actor
 
 
 class ActorPolicy:
-    """A trained deterministic actor (no exploration noise)."""
+    """A trained deterministic actor (no exploration noise): its observation and action
+    widths, and, where the store said (`stackarena.load_policy`), the game and game
+    options it was trained on and the player it was."""
 
     def __init__(self, actor: Actor, name: str, device: str = "cpu") -> None:
         self.actor = actor.to(device).eval().requires_grad_(False)
         self.name = name
         self.device = torch.device(device)
+        self.obs_dim: int = actor.net[0].in_features
+        self.act_dim: int = actor.net[-1].out_features
+        self.env_id: str | None = None
+        self.env_options: dict[str, object] = {}
+        self.player: int | None = None
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray) -> np.ndarray:

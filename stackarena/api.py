@@ -18,8 +18,10 @@ from sqlalchemy.orm import Session
 
 from stackarena.agents.actor_policy import ActorPolicy
 from stackarena.agents.policies import Policy
-from stackarena.envs import make, spec
+from stackarena.agents.scripted import scripted_names
+from stackarena.envs import EnvSpec, UnknownEnvError, make, spec
 from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.launch import check_device
 from stackarena.platform.core.store import Checkpoint, Run, Sweep, confined, default_url, open_store
 from stackarena.tournaments.play import play_chunk
 from stackarena.tournaments.schedule import AgentRef, Match, match_seed
@@ -38,9 +40,16 @@ def load_policy(
 ) -> ActorPolicy:
     """The stored actor of `role` (a player index, or the game's agent name) of the run
     of `setting` with seed index `seed` in `sweep`, at checkpoint `step` ("final": the
-    last checkpoint of a finished run). Raises ConfigError, in one line, for anything not
-    stored."""
-    root = Path(root)
+    last checkpoint of a finished run). Raises ConfigError, in one line naming the
+    argument, for a bad value or anything not stored."""
+    root = _root(root, db)
+    for name, value in (("sweep", sweep), ("setting", setting)):
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"{name} must be a name (a string), got {value!r}")
+    _integer("seed", seed, 0)
+    if step != "final":
+        _integer("step", step, 0, 'or "final"')
+    _device(device)
     engine = open_store(db or default_url(root), create=False)
     try:
         with Session(engine) as session:
@@ -77,11 +86,46 @@ def load_policy(
                 )
             path, sha256 = confined(root, checkpoint.path), checkpoint.sha256
             name = f"{sweep}/{setting}/seed{seed}@{checkpoint.step}:{agents[player]}"
+            env_id, options = found.env_id, dict(run.config.get("env_options") or {})
     finally:
         engine.dispose()
     policy = ActorPolicy.from_checkpoint(path, player, sha256=sha256, device=device)
-    policy.name = name
+    policy.name, policy.env_id, policy.env_options, policy.player = name, env_id, options, player
     return policy
+
+
+def _root(root: object, db: str | None) -> Path:
+    if not isinstance(root, (str, Path)):
+        raise ConfigError(f"root must be a path, got {root!r}")
+    root = Path(root)
+    if db is None and not (root / "arena.db").is_file():
+        raise ConfigError(f"root {root}: no store there (no arena.db; or give db=URL)")
+    return root
+
+
+def _integer(name: str, value: object, low: int, alternative: str = "") -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        more = f" {alternative}" if alternative else ""
+        raise ConfigError(f"{name} must be an integer ≥ {low}{more}, got {value!r}")
+    return value
+
+
+def _device(device: object) -> None:
+    if not isinstance(device, str):
+        raise ConfigError(f"device must be cpu or cuda, got {device!r}")
+    try:
+        check_device(device)
+    except ConfigError as error:
+        raise ConfigError(str(error).replace("--device", "device")) from None
+
+
+def _game(game: object) -> EnvSpec:
+    if not isinstance(game, str):
+        raise ConfigError(f"game must be a game's name or id, got {game!r}")
+    try:
+        return spec(game)
+    except UnknownEnvError as error:
+        raise ConfigError(str(error)) from None
 
 
 def _player(role: int | str, agents: list[str]) -> int:
@@ -124,19 +168,48 @@ class Evaluation:
 def evaluate(
     player0: Policy | str,
     player1: Policy | str,
-    game: str,
+    game: str | None = None,
     games: int = 10,
     seed: int = 0,
     **env_options: Any,
 ) -> Evaluation:
-    """Play `games` games of `game` (a short name or a versioned id, with its options)
-    between two players, each a policy (`load_policy`, or any object with `act`) or a
-    scripted player's name; game i's seed derives from `seed` and i, as a tournament's."""
-    env_id = spec(game).id
-    if games < 1:
-        raise ConfigError(f"games must be ≥ 1, got {games}")
+    """Play `games` games between two players, each a policy (`load_policy`, or any
+    object with `act`) or a scripted player's name; game i's seed derives from `seed`
+    and i, as a tournament's. `game` (a short name or a versioned id) and its options
+    default to those a stored policy was trained on; a policy whose game, observation
+    or action widths do not fit is refused in one line (ConfigError)."""
+    players = (player0, player1)
+    for i, player in enumerate(players):
+        if not isinstance(player, str) and not callable(getattr(player, "act", None)):
+            raise ConfigError(
+                f"player{i} must be a policy (an object with act) or a scripted player's "
+                f"name, got {type(player).__name__}"
+            )
+    trained = [p for p in players if isinstance(getattr(p, "env_id", None), str)]
+    if game is None:
+        if not trained:
+            raise ConfigError("game: give the game (neither player says what it was trained on)")
+        game = trained[0].env_id
+    env_spec = _game(game)
+    _integer("games", games, 1)
+    _integer("seed", seed, 0)
+    if not env_options:  # the options the stored policies were trained with, if they agree
+        known = {repr(sorted(p.env_options.items())): p.env_options for p in trained
+                 if p.env_id == env_spec.id}  # fmt: skip
+        if len(known) > 1:
+            raise ConfigError(
+                "env_options: the players were trained with different game options "
+                f"({', '.join(known)}); give them"
+            )
+        env_options = dict(next(iter(known.values()), {}))
+    env_id = env_spec.id
+    try:
+        env = make(env_id, **env_options)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"{env_spec.short_name} options {env_options}: {error}") from None
+    _check_players(players, env, env_id)
     refs, policies = [], {}
-    for i, player in enumerate((player0, player1)):
+    for i, player in enumerate(players):
         if isinstance(player, str):
             refs.append(AgentRef("scripted", player))
         else:
@@ -158,10 +231,36 @@ def evaluate(
         p if isinstance(p, str) else getattr(p, "name", type(p).__name__)
         for p in (player0, player1)
     )
+    options = ", ".join(f"{k}={v}" for k, v in sorted(env_options.items()))
     return Evaluation(
-        env_id,
+        f"{env_id} ({options})" if options else env_id,
         (names[0], names[1]),
         np.array([r.score for r in results]),
         np.array([r.length for r in results]),
         tuple(r.outcome for r in results),
     )
+
+
+def _check_players(players: tuple[Any, Any], env: Any, env_id: str) -> None:
+    """Each scripted name is one of the game's; each policy was trained on this game (where
+    it says) and takes this player's observations and actions."""
+    for i, player in enumerate(players):
+        agent = env.possible_agents[i]
+        if isinstance(player, str):
+            if player not in scripted_names(env_id):
+                known = ", ".join(scripted_names(env_id))
+                raise ConfigError(f"player{i}: no scripted player {player!r} for {env_id}; "
+                                  f"known: {known}")  # fmt: skip
+            continue
+        name = getattr(player, "name", type(player).__name__)
+        trained_on = getattr(player, "env_id", None)
+        if isinstance(trained_on, str) and trained_on != env_id:
+            raise ConfigError(f"player{i} ({name}) was trained on {trained_on}, not {env_id}")
+        obs = env.observation_space(agent).shape[0]
+        act = env.action_space(agent).shape[0]
+        widths = (getattr(player, "obs_dim", obs), getattr(player, "act_dim", act))
+        if widths != (obs, act):
+            raise ConfigError(
+                f"player{i} ({name}) observes {widths[0]} and acts in {widths[1]} dimensions; "
+                f"{env_id}'s {agent} observes {obs} and acts in {act}"
+            )

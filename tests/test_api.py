@@ -79,3 +79,113 @@ def test_what_is_not_stored_is_refused_in_one_line(trained: Path, kwargs: dict, 
     with pytest.raises(ConfigError) as refused:
         stackarena.load_policy(trained, **args)
     assert words in str(refused.value) and "\n" not in str(refused.value)
+
+
+class NoAct:
+    name = "no act"
+
+
+class WrongWidth:
+    """A policy of the hopper's widths (11 observations, 3 actions)."""
+
+    name, obs_dim, act_dim = "hopper-shaped", 11, 3
+
+    def act(self, obs):
+        return np.zeros((len(obs), 3), np.float32)
+
+
+LOAD = {"sweep": "tiny", "setting": "maddpg", "seed": 0, "role": 0}
+BAD_LOADS = [
+    ({"step": "abc"}, 'step must be an integer ≥ 0 or "final"'),
+    ({"step": -1}, "step must be an integer ≥ 0"),
+    ({"step": 1.5}, "step must be an integer"),
+    ({"step": True}, "step must be an integer"),
+    ({"seed": "x"}, "seed must be an integer ≥ 0"),
+    ({"seed": -2}, "seed must be an integer ≥ 0"),
+    ({"seed": 0.5}, "seed must be an integer"),
+    ({"seed": None}, "seed must be an integer"),
+    ({"device": "tpu"}, "device must be cpu or cuda, got 'tpu'"),
+    ({"device": 3}, "device must be cpu or cuda"),
+    ({"sweep": 5}, "sweep must be a name"),
+    ({"sweep": ""}, "sweep must be a name"),
+    ({"setting": None}, "setting must be a name"),
+    ({"setting": ["maddpg"]}, "setting must be a name"),
+    ({"role": -1}, "role must be 0, 1 or one of"),
+    ({"role": 1.0}, "role must be 0, 1 or one of"),
+    ({"role": True}, "role must be 0, 1 or one of"),
+    ({"role": None}, "role must be 0, 1 or one of"),
+    ({"sweep": "nosuch"}, "no sweep named 'nosuch'"),
+    ({"setting": "st-ppo"}, "no run of setting 'st-ppo'"),
+    ({"seed": 9}, "seed index 9"),
+    ({"step": 12345}, "no checkpoint at step 12345"),
+]
+
+
+@pytest.mark.parametrize(("change", "words"), BAD_LOADS)
+def test_a_bad_load_policy_argument_is_one_stackarena_error(trained, change, words) -> None:
+    with pytest.raises(ConfigError) as refused:
+        stackarena.load_policy(trained, **{**LOAD, **change})
+    assert words in str(refused.value) and "\n" not in str(refused.value)
+
+
+@pytest.mark.parametrize(("root", "words"), [(3, "root must be a path"),
+                                             ("no/such/root", "no store there")])  # fmt: skip
+def test_a_root_without_a_store_is_refused(root, words) -> None:
+    with pytest.raises(ConfigError, match=words):
+        stackarena.load_policy(root, "tiny", "maddpg")
+
+
+BAD_EVALUATIONS = [
+    ({"player0": NoAct()}, "player0 must be a policy (an object with act)"),
+    ({"player1": object()}, "player1 must be a policy (an object with act)"),
+    ({"player1": 7}, "player1 must be a policy"),
+    ({"player1": "nosuch"}, "player1: no scripted player 'nosuch'"),
+    ({"player1": "heuristic-protector"}, "no scripted player 'heuristic-protector'"),
+    ({"game": "nosuchgame"}, "unknown env 'nosuchgame'"),
+    ({"game": 3}, "game must be a game's name or id"),
+    ({"game": "hopper"}, "was trained on CompetitiveCartpoles-v0, not HopperAdversary-v0"),
+    ({"games": 1.5}, "games must be an integer ≥ 1"),
+    ({"games": "2"}, "games must be an integer ≥ 1"),
+    ({"games": 0}, "games must be an integer ≥ 1"),
+    ({"games": True}, "games must be an integer"),
+    ({"seed": "x"}, "seed must be an integer ≥ 0"),
+    ({"seed": -1}, "seed must be an integer ≥ 0"),
+    ({"player0": WrongWidth(), "player1": "zero"}, "player0 (hopper-shaped) observes 11 and"),
+    ({"player0": "zero", "player1": "zero", "game": None}, "game: give the game"),
+    ({"force_ratio": "strong"}, "cartpoles options"),
+    ({"no_such_option": 1}, "cartpoles options"),
+]
+
+
+@pytest.mark.parametrize(("change", "words"), BAD_EVALUATIONS)
+def test_a_bad_evaluate_argument_is_one_stackarena_error(trained, change, words) -> None:
+    leader = stackarena.load_policy(trained, "tiny", "st-maddpg-leader0-lam1", seed=0, role=0)
+    args = {"player0": leader, "player1": "balancer", "game": "cartpoles", "games": 1, **change}
+    with pytest.raises(ConfigError) as refused:
+        stackarena.evaluate(**args)
+    assert words in str(refused.value) and "\n" not in str(refused.value)
+
+
+def test_evaluate_plays_the_game_and_options_the_policy_was_trained_in(tmp_path) -> None:
+    """A force-30 agent with no game arguments plays the 30%-force game, and so it does
+    where the game is named without options; options given are the caller's."""
+    from stackarena.platform.core.store import default_url
+    from stackarena.platform.experiments.grid import Grid
+    from stackarena.platform.experiments.sweep import SweepRequest, run_sweep
+    from tests.conftest import tiny_runs
+
+    grid = Grid("CompetitiveCartpoles-v0", ("maddpg",), (), (), 1, 200, tiny_runs(), {},
+                {}, "setting")  # fmt: skip
+    grid = Grid(**{**grid.__dict__, "env_options": {"force_ratio": 0.3}})
+    root = tmp_path / "f30"
+    run_sweep(SweepRequest(grid, "f30", root, default_url(root)), use_ray=False)
+    agent = stackarena.load_policy(root, "f30", "maddpg", role=0)
+    assert (agent.env_id, agent.env_options) == ("CompetitiveCartpoles-v0", {"force_ratio": 0.3})
+    inferred = stackarena.evaluate(agent, "balancer", games=2)
+    named = stackarena.evaluate(agent, "balancer", "cartpoles", games=2)
+    explicit = stackarena.evaluate(agent, "balancer", "cartpoles", games=2, force_ratio=0.3)
+    symmetric = stackarena.evaluate(agent, "balancer", "cartpoles", games=2, force_ratio=1.0)
+    assert inferred.game == named.game == "CompetitiveCartpoles-v0 (force_ratio=0.3)"
+    np.testing.assert_array_equal(inferred.scores, explicit.scores)
+    np.testing.assert_array_equal(named.scores, explicit.scores)
+    assert symmetric.game == "CompetitiveCartpoles-v0 (force_ratio=1.0)"
