@@ -13,7 +13,7 @@ from typing import Any
 import torch
 
 from stackarena.agents.failpoints import failpoint
-from stackarena.platform.core.errors import NoSpaceError
+from stackarena.platform.core.errors import NoSpaceError, regular_file
 
 FORMAT = 1
 
@@ -41,7 +41,7 @@ def load_checkpoint(
     sent from another node; `path` then only names it); check its hash when one is given."""
     path = Path(path)
     if data is None:
-        data = path.read_bytes()
+        data = regular_file(path, "checkpoint").read_bytes()
     if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
         raise CorruptCheckpointError(f"checkpoint {path} does not match its sha256")
     try:

@@ -19,7 +19,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from stackarena.envs import arguments, env_class, make
-from stackarena.platform.core.errors import ArtifactError, ConfigError
+from stackarena.platform.core.errors import ArtifactError, ConfigError, regular_file
 from stackarena.platform.core.store import Game, confined, open_store
 
 PICTURES = (".png", ".pdf", ".svg")
@@ -47,6 +47,7 @@ def load_game(url: str, root: Path, game_id: int) -> StoredGame:
         if game.trajectory is None:
             raise ConfigError(f"game {game_id} has no stored trajectory (see --trajectories)")
         path, sha, env_id = confined(root, game.trajectory), game.sha256, game.env_id
+        size = game.bytes
         takes = set(arguments(env_id))
         options = {
             **game.tournament.sweep.grid.get("env_options", {}),
@@ -58,8 +59,13 @@ def load_game(url: str, root: Path, game_id: int) -> StoredGame:
         )
         seed = game.seed
     engine.dispose()
+    regular_file(path, "trajectory")
     if not path.is_file():
         raise ArtifactError(f"trajectory {path} is missing")
+    if size and path.stat().st_size != size:  # before reading or hashing it
+        raise ArtifactError(
+            f"trajectory {path} holds {path.stat().st_size:,} bytes, not the {size:,} stored"
+        )
     data = path.read_bytes()
     if hashlib.sha256(data).hexdigest() != sha:
         raise ArtifactError(f"trajectory {path} does not match its sha256")
@@ -91,11 +97,15 @@ def check_trajectory(
             "act0": env.action_space(a0).shape,
             "act1": env.action_space(a1).shape,
             "reward": (),
+            "obs0": env.observation_space(a0).shape,
+            "obs1": env.observation_space(a1).shape,
         }
     finally:
         env.close()
     steps = len(arrays["reward"]) if arrays["reward"].ndim == 1 else -1
     for key, width in widths.items():
+        if key not in arrays and key not in TRAJECTORY_KEYS:
+            continue  # (observations: what play writes beside what a replay reads)
         array = arrays[key]
         if array.dtype.kind != "f":
             raise ArtifactError(f"trajectory {path}: {key} holds {array.dtype}, not floats")

@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 from stackarena.agents.checkpoint import CorruptCheckpointError, load_checkpoint, write_atomic
 from stackarena.agents.failpoints import failpoint
 from stackarena.platform.core.driver import Workers, holding, run_tasks
-from stackarena.platform.core.errors import ArtifactError, ConfigError
+from stackarena.platform.core.errors import ArtifactError, ConfigError, regular_file
 from stackarena.platform.core.launch import check_cluster_first, check_workers, existing_store
 from stackarena.platform.core.ray_session import Placement
 from stackarena.platform.core.store import (
@@ -219,7 +219,7 @@ def read_files(
     good, bad = {}, {}
     for label, (path, sha) in files.items():
         try:
-            file = confined(root, path)
+            file = regular_file(confined(root, path), "actors file")
             data = file.read_bytes()
             load_checkpoint(file, sha, data)
             good[label] = data

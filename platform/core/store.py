@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import errno
 import os
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, ClassVar
@@ -33,7 +35,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, DatabaseError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from stackarena.platform.core.errors import ArtifactError, NoStoreError, StoreError
+from stackarena.platform.core.errors import ArtifactError, NoStoreError, StoreError, regular_file
 
 # The schema's Alembic revisions, oldest first (one module each in migrations/versions;
 # a test checks the two agree): v2 sweeps, runs, checkpoints, metrics, tournaments,
@@ -265,6 +267,8 @@ def open_store(url: str, create: bool = True) -> Engine:
     backend = parsed.get_backend_name()
     database = parsed.database or ""
     in_file = backend == "sqlite" and database not in ("", ":memory:")
+    if in_file:
+        _check_database_file(Path(database), create)
     if not create and in_file and not Path(database).is_file():  # (a connection would
         raise NoStoreError(  # leave an empty file behind)
             f"no StackArena store at {parsed.render_as_string()} (run a sweep first)"
@@ -302,6 +306,21 @@ def open_store(url: str, create: bool = True) -> Engine:
     return engine
 
 
+def _check_database_file(path: Path, create: bool) -> None:
+    """A SQLite store is a regular file (a FIFO or a folder there would hang or fail the
+    driver), and an empty file is refused rather than made a store: something put it
+    there that is not StackArena (a new store is made where no file is)."""
+    try:
+        regular_file(path, "the store")
+    except ArtifactError as error:
+        raise StoreError(str(error)) from None
+    if path.is_file() and path.stat().st_size == 0:
+        raise StoreError(
+            f"the store {path} is an empty file, not a StackArena store: remove it to start "
+            "a new store there"
+        )
+
+
 SCHEMA_LOCK = 0x57AC4A  # the PostgreSQL advisory lock that serializes schema changes
 
 
@@ -331,10 +350,18 @@ def _file_lock(path: Path) -> Iterator[None]:
     runs unlocked: nothing there can create a schema."""
     import fcntl
 
+    if path.is_symlink():  # never followed: it could lead the lock (a file made) elsewhere
+        raise StoreError(f"the store's lock {path} is a symlink; remove it")
     try:
-        handle = open(path, "a+b")  # noqa: SIM115 (closed below; a failed open: no lock)
-    except OSError:
-        handle = None
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    except OSError as error:
+        if error.errno == errno.ELOOP:
+            raise StoreError(f"the store's lock {path} is a symlink; remove it") from None
+        fd = -1
+    if fd >= 0 and not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise StoreError(f"the store's lock {path} is not a regular file; remove it")
+    handle = os.fdopen(fd, "a+b") if fd >= 0 else None
     if handle is None:
         yield
         return

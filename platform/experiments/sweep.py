@@ -32,6 +32,7 @@ from stackarena.agents.config import population_key
 from stackarena.agents.failpoints import failpoint
 from stackarena.agents.run_files import KEEP_STATES, critic_from_state, state_files
 from stackarena.platform.core.driver import Workers, holding, run_tasks
+from stackarena.platform.core.errors import regular_file
 from stackarena.platform.core.progress import Progress
 from stackarena.platform.core.ray_session import Placement
 from stackarena.platform.core.store import (
@@ -400,12 +401,14 @@ def attach_files(job: dict[str, Any], root: Path, run_dir: Path) -> None:
     `Driver.start`) and the actors file it starts from (`init`), so that a worker on any
     node can train it without seeing the root."""
     job["resume_bytes"] = (
-        (run_dir / f"state-{job['resume_step']:09d}.pt").read_bytes()
+        regular_file(run_dir / f"state-{job['resume_step']:09d}.pt", "state").read_bytes()
         if job["resume_step"] is not None
         else None
     )
     init = job["config"].get("init")
-    job["init_bytes"] = confined(root, init).read_bytes() if init else None
+    job["init_bytes"] = (
+        regular_file(confined(root, init), "starting pair").read_bytes() if init else None
+    )
 
 
 class CorruptStateError(RuntimeError):

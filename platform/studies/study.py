@@ -59,7 +59,7 @@ import tomllib
 
 from stackarena.agents.config import algorithms
 from stackarena.envs import UnknownEnvError, spec
-from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.errors import ArtifactError, ConfigError, regular_file
 from stackarena.platform.core.store import NoStoreError, Run, Sweep, open_store
 from stackarena.platform.core.values import check_name
 from stackarena.platform.experiments.grid import (
@@ -74,6 +74,7 @@ from stackarena.tournaments.kinds import KINDS, REQUIRED
 from stackarena.tournaments.run import tournament_table
 
 SCALES = ("paper", "quick", "machine")
+MAX_STUDY_BYTES = 1 << 20  # a study file is a page of TOML: a larger one is no study
 
 
 class StudyError(ConfigError):
@@ -325,7 +326,10 @@ def load_study(path: str | Path, scale: str = "paper") -> Study:
     if scale not in SCALES:
         raise StudyError(f"--scale must be one of {', '.join(SCALES)}, got {scale!r}")
     try:
+        regular_file(path, "study file", max_bytes=MAX_STUDY_BYTES)
         text = path.read_text(encoding="utf-8")
+    except ArtifactError as error:
+        raise StudyError(str(error)) from None
     except OSError as error:
         raise StudyError(f"{path}: cannot read ({error.strerror or error})") from None
     except UnicodeDecodeError:

@@ -22,7 +22,7 @@ PLATFORM = [sys.executable, "-c", "from stackarena.platform.cli.main import main
 
 
 def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([*PLATFORM, *args], capture_output=True, text=True)
+    return subprocess.run([*PLATFORM, *args], capture_output=True, text=True, timeout=300)
 
 
 def one_line_refusal(done: subprocess.CompletedProcess, *words: str) -> None:
@@ -53,15 +53,15 @@ def _first_game(root: Path) -> tuple[int, Path]:
 
 
 def _rewrite(root: Path, game_id: int, path: Path, arrays: dict, **savez) -> None:
-    """Replace a trajectory's bytes and its stored sha256, as an adversary with write
-    access to the root would."""
+    """Replace a trajectory's bytes and its stored sha256 and size, as an adversary with
+    write access to the root would."""
     buffer = io.BytesIO()
     np.savez(buffer, **arrays, **savez)
     path.write_bytes(buffer.getvalue())
     with sqlite3.connect(root / "arena.db") as c:
         c.execute(
-            "update games set sha256 = ? where id = ?",
-            (hashlib.sha256(buffer.getvalue()).hexdigest(), game_id),
+            "update games set sha256 = ?, bytes = ? where id = ?",
+            (hashlib.sha256(buffer.getvalue()).hexdigest(), len(buffer.getvalue()), game_id),
         )
 
 
@@ -162,3 +162,87 @@ def test_a_symlink_out_of_the_root_is_refused(copy_trained, tmp_path: Path, link
     one_line_refusal(done, "outside the root")
     if before is not None:
         assert sorted(p.name for p in elsewhere.iterdir()) == before  # nothing written there
+
+
+def _final_actors(root: Path) -> Path:
+    with sqlite3.connect(root / "arena.db") as c:
+        (path,) = c.execute(
+            "select k.path from checkpoints k join runs r on r.id = k.run_id "
+            "where r.algo = 'maddpg' and r.seed_index = 0 order by k.step desc limit 1"
+        ).fetchone()
+    return root / path
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("kind", ["fifo", "folder"])
+def test_an_actors_file_that_is_not_a_file_is_refused_not_read(copy_trained, kind) -> None:
+    """A FIFO (whose read would block forever) or a folder where a run's actors file
+    should be: the Python API refuses it in one line and a tournament skips its pairings,
+    naming the file, instead of hanging."""
+    import stackarena
+    from stackarena.platform.core.errors import ArtifactError
+
+    root = copy_trained(f"not-a-file-{kind}")
+    actors = _final_actors(root)
+    actors.unlink()
+    os.mkfifo(actors) if kind == "fifo" else actors.mkdir()
+    with pytest.raises(ArtifactError, match="not a regular file") as refused:
+        stackarena.load_policy(root, "tiny", "maddpg", seed=0)
+    assert "\n" not in str(refused.value)
+    done = cli("tournament", "round-robin", "tiny", "--games", "1", "--no-ray",
+               "--root", str(root))  # fmt: skip
+    assert done.returncode == 1, done.stderr  # the others' games played, these skipped
+    assert "not a regular file): 3 pairings, 3 games not played" in done.stderr
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("kind", ["fifo", "folder", "empty"])
+def test_a_store_that_is_not_a_file_or_is_empty_is_refused_in_one_line(tmp_path, kind) -> None:
+    root = tmp_path / kind
+    root.mkdir()
+    db = root / "arena.db"
+    {"fifo": lambda: os.mkfifo(db), "folder": db.mkdir, "empty": db.touch}[kind]()
+    for argv in (["runs", "tiny"], ["sweep", "cartpoles", "--seeds", "1", "--steps", "50",
+                                    "--algo", "maddpg", "--no-ray"]):  # fmt: skip
+        done = cli(*argv, "--root", str(root))
+        words = "an empty file" if kind == "empty" else "not a regular file"
+        one_line_refusal(done, words)
+    assert sorted(p.name for p in root.iterdir()) == ["arena.db"]  # nothing made beside it
+
+
+@pytest.mark.timeout(120)
+def test_a_study_file_that_is_a_fifo_is_refused(tmp_path: Path) -> None:
+    study = tmp_path / "study.toml"
+    os.mkfifo(study)
+    one_line_refusal(cli("study", "check", str(study)), "is a FIFO, not a regular file")
+
+
+def test_a_lock_symlinked_out_of_the_root_is_never_followed(copy_trained, tmp_path) -> None:
+    """A dangling symlink at ROOT/arena.db.lock to a path outside the root: a reader and a
+    writer refuse it in one line and nothing is created where it points."""
+    root = copy_trained("locked")
+    target = tmp_path / "outside" / "made.lock"
+    target.parent.mkdir()
+    lock = root / "arena.db.lock"
+    lock.unlink(missing_ok=True)
+    lock.symlink_to(target)
+    one_line_refusal(cli("runs", "tiny", "--root", str(root)), "is a symlink")
+    one_line_refusal(cli("tournament", "round-robin", "tiny", "--games", "1", "--no-ray",
+                         "--root", str(root)), "is a symlink")  # fmt: skip
+    assert not target.exists() and list(target.parent.iterdir()) == []
+
+
+def test_a_trajectory_of_another_size_or_observation_width_is_refused(played, tmp_path) -> None:
+    game_id, path = _first_game(played)
+    with np.load(path) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    wide = {**arrays, "obs0": np.zeros((len(arrays["reward"]), 20), np.float32)}
+    _rewrite(played, game_id, path, wide)
+    out = tmp_path / "g.png"
+    one_line_refusal(cli("replay", str(game_id), "--out", str(out), "--root", str(played)),
+                     "obs0 has shape")  # fmt: skip
+    assert not out.exists()
+    with sqlite3.connect(played / "arena.db") as c:
+        c.execute("update games set bytes = bytes + 1 where id = ?", (game_id,))
+    one_line_refusal(cli("replay", str(game_id), "--out", str(out), "--root", str(played)),
+                     "bytes, not the")  # fmt: skip
