@@ -286,6 +286,8 @@ def open_store(url: str, create: bool = True) -> Engine:
     guard = _file_lock(Path(database + ".lock")) if in_file else contextlib.nullcontext()
     try:
         with guard:
+            if in_file:
+                _refuse_empty(Path(database))
             tables = set(inspect(engine).get_table_names())
             if not create:
                 if not tables & {"alembic_version", LEGACY_TABLE}:
@@ -308,12 +310,16 @@ def open_store(url: str, create: bool = True) -> Engine:
 
 def _check_database_file(path: Path, create: bool) -> None:
     """A SQLite store is a regular file (a FIFO or a folder there would hang or fail the
-    driver), and an empty file is refused rather than made a store: something put it
-    there that is not StackArena (a new store is made where no file is)."""
+    driver)."""
     try:
         regular_file(path, "the store")
     except ArtifactError as error:
         raise StoreError(str(error)) from None
+
+
+def _refuse_empty(path: Path) -> None:
+    """Under the store's file lock (a concurrent opener has made its schema by then): an
+    empty file is not one StackArena made, and is not made a store."""
     if path.is_file() and path.stat().st_size == 0:
         raise StoreError(
             f"the store {path} is an empty file, not a StackArena store: remove it to start "

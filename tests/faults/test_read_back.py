@@ -207,7 +207,8 @@ def test_a_store_that_is_not_a_file_or_is_empty_is_refused_in_one_line(tmp_path,
         done = cli(*argv, "--root", str(root))
         words = "an empty file" if kind == "empty" else "not a regular file"
         one_line_refusal(done, words)
-    assert sorted(p.name for p in root.iterdir()) == ["arena.db"]  # nothing made beside it
+    made = sorted(p.name for p in root.iterdir() if p.name != "arena.db.lock")  # (its lock)
+    assert made == ["arena.db"] and (kind != "empty" or db.stat().st_size == 0)
 
 
 @pytest.mark.timeout(120)
