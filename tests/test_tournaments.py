@@ -302,3 +302,28 @@ def test_a_new_kind_is_one_class_and_one_entry(copy_trained, monkeypatch, tmp_pa
         '[[tournament]]\nkind = "gauntlet"\nsweep = "a"\nagainst = "maddpg"\n'
     )
     assert ["tournament", "gauntlet", "a", "--against=maddpg"] in commands(load_study(study))
+
+
+def test_a_tournament_never_adds_its_games_to_another_of_the_same_name(copy_trained) -> None:
+    """A stored round-robin renamed to the name a heuristic tournament would take: the
+    heuristic tournament is refused in one line and the round-robin keeps its games."""
+    root = copy_trained("collide")
+    url = default_url(root)
+    heuristic = TournamentRequest.of("tiny", "heuristic", root, url, games=1, opponent="zero")
+    named = run_tournament(heuristic, use_ray=False).name
+    rr = run_tournament(TournamentRequest.of("tiny", "round-robin", root, url, games=1),
+                        use_ray=False)  # fmt: skip
+    with sqlite3.connect(root / "arena.db") as c:
+        c.execute("delete from games where tournament_id = "
+                  "(select id from tournaments where name = ?)", (named,))  # fmt: skip
+        c.execute("delete from tournaments where name = ?", (named,))
+        c.execute("update tournaments set name = ? where name = ?", (named, rr.name))
+        before = c.execute("select count(*) from games").fetchone()[0]
+    with pytest.raises(ConfigError) as refused:
+        run_tournament(heuristic, use_ray=False)
+    assert "is another (round-robin of its own record)" in str(refused.value)
+    assert "\n" not in str(refused.value)
+    with sqlite3.connect(root / "arena.db") as c:
+        assert c.execute("select count(*) from games").fetchone()[0] == before
+        kinds = c.execute("select kind from tournaments where name = ?", (named,)).fetchall()
+    assert kinds == [("round-robin",)]

@@ -247,6 +247,19 @@ def run_tournament(
         return _drive_tournament(request, engine, progress, use_ray)
 
 
+def _check_identity(tournament: Tournament, request: TournamentRequest, sweep_id: int) -> None:
+    """A stored tournament of this name is this one (its sweep, kind and record), or the
+    request is refused in one line: games are never added to another tournament."""
+    wanted = json.loads(json.dumps(request.identity()))  # as stored: lists, not tuples
+    if (tournament.sweep_id, tournament.kind, tournament.config) != (sweep_id, request.kind,
+                                                                     wanted):  # fmt: skip
+        raise ConfigError(
+            f"a stored tournament is named {tournament.name!r} but is another "
+            f"({tournament.kind} of its own record); nothing was added to it (rename or "
+            "remove that tournament)"
+        )
+
+
 def _drive_tournament(
     request: TournamentRequest, engine: Engine, progress: Any, use_ray: bool
 ) -> TournamentOutcome:
@@ -254,6 +267,8 @@ def _drive_tournament(
     with Session(engine) as session:
         sweep, name, matches, files = plan(request, session)
         tournament = session.scalar(select(Tournament).where(Tournament.name == name))
+        if tournament is not None:
+            _check_identity(tournament, request, sweep.id)
         # The tournament's row is written with its first games, so a tournament that
         # never got to play (Ray would not start, a file was bad) leaves nothing behind.
         tournament_id = tournament.id if tournament is not None else None
