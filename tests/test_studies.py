@@ -332,3 +332,17 @@ def test_typed_values_are_checked_as_typed_not_as_text() -> None:
     assert check_axes({"cg_iters": (5, 20)}, ("st-maddpg",)) == {"cg_iters": (5, 20)}
     with pytest.raises(ConfigError, match="give each value once"):
         check_axes({"cg_iters": (5, 5)}, ("st-maddpg",))
+
+
+def test_a_refused_step_ends_the_study_in_one_line(copy_trained, tmp_path, capsys) -> None:
+    """A study whose first sweep differs from a stored sweep of its name: the study stops
+    there with one error line, the step's own reason, saying where it stopped."""
+    root = copy_trained("refused")
+    study = tmp_path / "clash.toml"
+    study.write_text('[study]\nname = "clash"\n[[sweep]]\nname = "tiny"\ngame = "cartpoles"\n'
+                     'algos = ["maddpg"]\nseeds = 1\nsteps = 999\n')  # fmt: skip
+    code, _, err = cli(capsys, "study", "run", str(study), "--no-ray", "--root", str(root))
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert code == 2 and len(errors) == 1, err
+    assert "differs in what its runs share" in errors[0]
+    assert "study clash, step 1 (sweep); rerun the study once fixed" in errors[0]

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import inspect
+import os
+from pathlib import Path
+
+from stackarena.platform.core.errors import ConfigError
 
 
 class UsageError(Exception):
@@ -39,3 +43,30 @@ def unwrap(text: str) -> str:
                 out[-1] += " " + line.strip()
         paragraphs.append("\n".join(out))
     return "\n\n".join(paragraphs)
+
+
+def out_folder(path: Path | None) -> Path | None:
+    """`--out FOLDER`, checked before any work: an existing file there, a missing parent
+    or an unwritable place is a ConfigError (None: the command's default folder)."""
+    if path is None:
+        return None
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--out {path} is a file; give a folder")
+    _writable_parent(path if path.is_dir() else path.parent, path)
+    return path
+
+
+def out_file(path: Path) -> Path:
+    """`--out FILE`, checked before any work: its folder must exist and be writable, and
+    the path must not be a folder."""
+    if path.is_dir():
+        raise ConfigError(f"--out {path} is a folder; give a file name")
+    _writable_parent(path.parent, path)
+    return path
+
+
+def _writable_parent(folder: Path, path: Path) -> None:
+    if not folder.is_dir():
+        raise ConfigError(f"--out {path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {path}: the folder {folder} is not writable")

@@ -11,7 +11,7 @@ import typer
 from stackarena.agents.config import config_from_dict
 from stackarena.agents.protocols import GameSpec
 from stackarena.envs import make
-from stackarena.platform.cli.common import UsageError
+from stackarena.platform.cli.common import UsageError, out_folder
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.launch import existing_store
@@ -104,6 +104,7 @@ def probe(
 
     try:
         check_name(sweep)
+        out = out_folder(out)
         if batches < 1:
             raise ConfigError(f"--batches must be ≥ 1, got {batches}")
         if leader not in (None, 0, 1):

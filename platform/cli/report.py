@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from stackarena.platform.cli.common import UsageError
+from stackarena.platform.cli.common import UsageError, out_folder
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.errors import ArtifactError, ConfigError
 from stackarena.platform.core.launch import existing_store
@@ -61,6 +61,7 @@ def report(
     from stackarena.reports.build import make_report, make_study_report
 
     try:
+        out = out_folder(out)
         formats = tuple(f.strip() for f in format_.split(","))
         if not formats or any(f not in ("html", "pdf") for f in formats):
             raise ConfigError(f"--format: use html, pdf or html,pdf, got {format_!r}")

@@ -72,6 +72,8 @@ def run(
     from stackarena.platform.studies.execute import Running, StepFailed, run_study
     from stackarena.platform.studies.study import commands
 
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers must be ≥ 1, got {workers}")
     study = _load(file, scale)
     if dry_run:
         lines = commands(study, workers, no_ray)
@@ -83,9 +85,11 @@ def run(
     try:
         run_study(study, Running(root, db, workers, no_ray), _say)
     except StepFailed as failed:
-        if failed.cause is not None:
-            typer.echo(f"error: {failed.cause}", err=True)
-        typer.echo(f"error: {failed}", err=True)
+        if failed.cause is not None:  # refused: one line, the step's own reason
+            typer.echo(f"error: {failed.cause} ({failed.where}; rerun the study once fixed)",
+                       err=True)  # fmt: skip
+        else:
+            typer.echo(f"error: {failed}", err=True)
         raise typer.Exit(failed.code) from None
     typer.echo(f"study {study.name}: all {len(study.steps())} steps done")
 

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.platform.cli.common import UsageError, aligned
+from stackarena.platform.cli.common import UsageError, aligned, out_file
 from stackarena.platform.cli.sweep import (
     DbOption,
     GpusOption,
@@ -229,6 +229,7 @@ def replay(
     try:
         if fps is not None and not fps > 0:
             raise ConfigError(f"--fps must be > 0, got {fps}")
+        out_file(out)
         path = replay_game(existing_store(root, db), root, game, out, fps)
     except (ConfigError, StoreError) as error:
         raise UsageError(str(error)) from None

@@ -130,6 +130,7 @@ class StepFailed(Exception):
 
     def __init__(self, study: Study, index: int, step: str, cause: Exception | None) -> None:
         self.cause, self.code = cause, 2 if cause is not None else 1
+        self.where = f"study {study.name}, step {index} ({step})"
         super().__init__(
             f"study {study.name}: step {index} ({step}) exited {self.code}; rerun the study "
             "to resume once it is fixed"

@@ -179,6 +179,14 @@ CASES: list[list[str]] = [
     ["games", "abc"],
     ["replay", "abc", "--out", "x.png"],
     ["replay", "1"],
+    # outputs checked before any work
+    ["report", "tiny", "--out", "/etc/hostname"],
+    ["report", "tiny", "--out", "missing/deeper/reports"],
+    ["probe", "tiny", "--run", "3", "--out", "/etc/hostname"],
+    ["replay", "1", "--out", "missing/dir/g.png"],
+    ["replay", "1", "--out", "/etc"],
+    ["study", "run", "studies/cartpoles.toml", "--workers", "0"],
+    ["study", "run", "studies/cartpoles.toml", "--workers", "-3"],
 ]
 
 
