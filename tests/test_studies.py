@@ -346,3 +346,13 @@ def test_a_refused_step_ends_the_study_in_one_line(copy_trained, tmp_path, capsy
     assert code == 2 and len(errors) == 1, err
     assert "differs in what its runs share" in errors[0]
     assert "study clash, step 1 (sweep); rerun the study once fixed" in errors[0]
+
+
+@pytest.mark.timeout(60)
+def test_checking_a_study_of_a_million_seeds_takes_the_time_of_its_settings(tmp_path, capsys):
+    study = tmp_path / "big.toml"
+    study.write_text('[study]\nname = "big"\n[[sweep]]\nname = "a"\ngame = "cartpoles"\n'
+                     "seeds = 1000000\n")  # fmt: skip
+    code, out, err = cli(capsys, "study", "check", str(study))
+    assert code == 0, err
+    assert "--seeds 1000000" in out

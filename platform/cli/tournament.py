@@ -23,6 +23,7 @@ from stackarena.platform.core.launch import existing_store, placement_from
 from stackarena.platform.core.progress import CountProgress
 from stackarena.platform.core.ray_session import RayStartError
 from stackarena.platform.core.store import StoreError
+from stackarena.platform.core.values import check_name
 from stackarena.tournaments.kinds import KINDS, REQUIRED, Params
 from stackarena.tournaments.replay import replay as replay_game
 
@@ -57,6 +58,7 @@ def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **opti
     from stackarena.tournaments.run import run_tournament, summary, tournament_request
 
     try:
+        check_name(sweep, "SWEEP")  # (a name read back from a store passes the same check)
         device = options.pop("device", "cpu")
         placement = placement_from(
             options.pop("gpus_per_task", None), options.pop("task_resource", None), device

@@ -291,9 +291,10 @@ def make_grid(
     scheme = "paired" if paired_seeds else "setting"
     grid = Grid(env_id, algos, tuple(int(x) for x in leaders), tuple(float(x) for x in lams),
                 seeds, steps, values, options, spanned, scheme)  # fmt: skip
-    for run in runs(grid, ""):  # the game-dependent checks, before anything is stored
-        if run.seed_index == 0:
-            run.config.check_for_game(spec(env_id).reward_bound)
+    # the game-dependent checks, before anything is stored: every setting's first seed (a
+    # grid of one seed: the checks take time and memory by settings, not by runs)
+    for run in runs(dataclasses.replace(grid, seeds=1), ""):
+        run.config.check_for_game(spec(env_id).reward_bound)
     return grid
 
 

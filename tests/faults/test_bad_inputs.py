@@ -179,6 +179,8 @@ CASES: list[list[str]] = [
     ["games", "abc"],
     ["replay", "abc", "--out", "x.png"],
     ["replay", "1"],
+    ["tournament", "round-robin", "../../evil"],
+    ["tournament", "heuristic", "a/b", "--opponent", "zero"],
     # outputs checked before any work
     ["report", "tiny", "--out", "/etc/hostname"],
     ["report", "tiny", "--out", "missing/deeper/reports"],
