@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
@@ -476,16 +476,20 @@ def drive_sweep(
     jobs = _PackJobs(request, engine, driver, dict(todo))
     packs = plan_packs(engine, [run_id for run_id, _ in todo], request.pack, request.workers)
     if packs:  # (the jobs below are lazy: each pack is prepared when it can start)
-        run_tasks(
-            (pack_jobs for pack in packs for pack_jobs in jobs.of(pack)),
-            lambda pack_jobs: execute_pack(pack_jobs, driver.handle),
-            _ray_task,
-            Workers(request.workers, request.address, request.placement, use_ray),
-            lambda _, results: _finish_pack(driver, results, jobs.failures),
-            jobs.failed,
-            extra=_board,
-            between=lambda board: drain(board, driver),
-        )
+        try:
+            run_tasks(
+                (pack_jobs for pack in packs for pack_jobs in jobs.of(pack)),
+                lambda pack_jobs: execute_pack(pack_jobs, driver.handle),
+                _ray_task,
+                Workers(request.workers, request.address, request.placement, use_ray),
+                lambda _, results: _finish_pack(driver, results, jobs.failures),
+                jobs.failed,
+                extra=_board,
+                between=lambda board: drain(board, driver),
+            )
+        except BaseException:  # stopped (Ctrl-C, a full disk, a lost store): not running
+            mark_interrupted(engine, sweep_id)
+            raise
     progress.end()
     mirror.close()
     failpoint("sweep:end")
@@ -494,6 +498,21 @@ def drive_sweep(
         sweep_id, len(todo) - len(failures), len(failures), skipped,
         time.perf_counter() - start, failures,
     )  # fmt: skip
+
+
+def mark_interrupted(engine: Engine, sweep_id: int) -> None:
+    """The sweep's runs left `running` by a driver that stops are `interrupted` (a rerun
+    resumes them from their last checkpoint, as it would from `running`). Best effort: a
+    store that cannot be written (a full disk) keeps them as they were."""
+    try:
+        with Session(engine) as session, session.begin():
+            session.execute(
+                update(Run)
+                .where(Run.sweep_id == sweep_id, Run.status == "running")
+                .values(status="interrupted")
+            )
+    except Exception:
+        pass
 
 
 class _PackJobs:

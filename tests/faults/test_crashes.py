@@ -293,6 +293,9 @@ def test_ctrl_c_stops_in_one_line_and_the_rerun_resumes(
     )
     with sqlite3.connect(root / "arena.db") as c:
         assert c.execute("select count(*) from leases").fetchone()[0] == 0
+        statuses = {s for (s,) in c.execute("select status from runs")}
+    if point.startswith("train"):  # the stopped driver's runs are marked, not left running
+        assert "running" not in statuses and "interrupted" in statuses, statuses
     again = cli(command, root)
     assert again.returncode == 0, again.stderr
     assert stored(root) == expected
@@ -379,6 +382,8 @@ def test_a_full_disk_fails_cleanly_and_the_run_resumes_after_space_is_freed(
         assert full.returncode == 1 and "no space left on device" in full.stderr, full.stderr
         with sqlite3.connect(db) as c:
             assert c.execute("pragma integrity_check").fetchone()[0] == "ok"
+            statuses = {s for (s,) in c.execute("select status from runs")}
+        assert "running" not in statuses  # failed or interrupted: none left running
         filler.unlink()
         assert cli([*SWEEP, "--no-ray", "--db", f"sqlite:///{db}"], disk).returncode == 0
         assert stored(disk, db) == reference
