@@ -447,3 +447,26 @@ def test_a_new_sweep_adopts_the_finished_runs_it_shares_with_another(copy_traine
     trained = [r for r in new if r[1] == "st-maddpg"]
     assert all("lam_unitsum-solvercg-reference" in r[4] for r in trained)
     assert all(r[5].startswith("runs/tiny-sum/") for r in trained)
+
+
+def test_platform_sweeps_lists_every_sweep_with_its_runs_and_tournaments(copy_trained) -> None:
+    from stackarena.tournaments.run import TournamentRequest, run_tournament
+
+    root = copy_trained("index")
+    run_tournament(TournamentRequest.of("tiny", "round-robin", root, default_url(root), games=1),
+                   use_ray=False)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-m", "stackarena", "sweeps", "--json", "--root", str(root)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    (row,) = json.loads(done.stdout)
+    assert (row["sweep"], row["env_id"], row["runs"], row["status"]) == (
+        "tiny",
+        "CompetitiveCartpoles-v0",
+        4,
+        {"done": 4},
+    )
+    assert row["settings"] == ["maddpg", "st-maddpg-leader0-lam1"] and row["seeds"] == 2
+    (t,) = row["tournaments"]
+    assert t["kind"] == "round-robin" and t["stored"] == t["expected"] == 8

@@ -12,10 +12,10 @@ import typer
 
 from stackarena.agents.config import config_fields
 from stackarena.envs import UnknownEnvError, spec
-from stackarena.platform.cli.common import UsageError
+from stackarena.platform.cli.common import UsageError, aligned
 from stackarena.platform.core.launch import existing_store, placement_from
 from stackarena.platform.core.progress import Progress
-from stackarena.platform.core.queries import SCORE_EPISODES, flat_rows, run_table
+from stackarena.platform.core.queries import SCORE_EPISODES, flat_rows, run_table, sweep_table
 from stackarena.platform.core.ray_session import RayStartError
 from stackarena.platform.core.store import StoreError
 from stackarena.platform.core.values import check_name, parse_number_list
@@ -42,6 +42,7 @@ DbOption = Annotated[
 def register(app: typer.Typer) -> None:
     app.command("sweep")(sweep)
     app.command("runs")(list_runs)
+    app.command("sweeps")(list_sweeps)
     app.command("pretrain")(pretrain)
 
 
@@ -280,6 +281,36 @@ def list_runs(
         typer.echo(json.dumps(rows, indent=2, default=str))
         return
     _print_runs(rows)
+
+
+def list_sweeps(
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+    root: RootOption = Path("arena"),
+    db: DbOption = None,
+) -> None:
+    """Every sweep of a root: its game, settings, seeds, steps, runs by status, and its
+    tournaments with their games stored; then where the reports and curves are.
+
+    Example: platform sweeps --json
+    """
+    try:
+        rows = sweep_table(existing_store(root, db))
+    except (ConfigError, StoreError) as error:
+        raise UsageError(str(error)) from None
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2, default=str))
+        return
+    header = ["sweep", "game", "settings", "seeds", "steps", "runs", "tournaments (games)"]
+    cells = []
+    for r in rows:
+        status = ", ".join(f"{n} {s}" for s, n in sorted(r["status"].items()))
+        played = "; ".join(f"{t['kind']} {t['stored']}/{t['expected']}" for t in r["tournaments"])
+        cells.append([r["sweep"], spec(r["env_id"]).short_name, str(len(r["settings"])),
+                      str(r["seeds"]), f"{r['steps']:,}", status, played or "none"])  # fmt: skip
+    for line in aligned(header, cells, right=frozenset({2, 3, 4})):
+        typer.echo(line)
+    typer.echo(f"reports: {root / 'reports'} (platform report SWEEP); curves: tensorboard "
+               f"--logdir {root / 'tensorboard'}")  # fmt: skip
 
 
 def _print_runs(rows: list[dict[str, Any]]) -> None:

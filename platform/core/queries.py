@@ -8,7 +8,15 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from stackarena.platform.core.errors import ConfigError
-from stackarena.platform.core.store import Checkpoint, Metric, Run, Sweep, open_store
+from stackarena.platform.core.store import (
+    Checkpoint,
+    Game,
+    Metric,
+    Run,
+    Sweep,
+    Tournament,
+    open_store,
+)
 
 SCORE_EPISODES = 10  # `runs` shows the mean score of each run's last this many episodes
 
@@ -142,3 +150,38 @@ def probe_target(url: str, sweep_name: str, run_id: int, step: int | None) -> di
             }
     finally:
         engine.dispose()
+
+
+def sweep_table(url: str) -> list[dict[str, Any]]:
+    """One dict per sweep of the store: its game, settings, seeds, steps, its runs by
+    status, and its tournaments (name, kind, games stored of expected)."""
+    engine = open_store(url, create=False)
+    rows = []
+    try:
+        with Session(engine) as session:
+            for sweep in session.scalars(select(Sweep).order_by(Sweep.id)):
+                statuses: dict[str, int] = {}
+                for (status,) in session.execute(
+                    select(Run.status).where(Run.sweep_id == sweep.id)
+                ):
+                    statuses[status] = statuses.get(status, 0) + 1
+                settings = session.scalars(
+                    select(Run.setting).where(Run.sweep_id == sweep.id).distinct()
+                ).all()
+                tournaments = [
+                    {"name": t.name, "kind": t.kind, "expected": t.games_expected,
+                     "stored": session.scalar(select(func.count(Game.id))
+                                              .where(Game.tournament_id == t.id))}
+                    for t in session.scalars(
+                        select(Tournament).where(Tournament.sweep_id == sweep.id)
+                        .order_by(Tournament.id))
+                ]  # fmt: skip
+                rows.append({
+                    "sweep": sweep.name, "env_id": sweep.env_id, "settings": sorted(settings),
+                    "seeds": int(sweep.grid.get("seeds", 1)), "steps": int(sweep.grid["steps"]),
+                    "runs": sum(statuses.values()), "status": statuses,
+                    "tournaments": tournaments, "created": str(sweep.created),
+                })  # fmt: skip
+    finally:
+        engine.dispose()
+    return rows
