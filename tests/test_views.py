@@ -94,7 +94,13 @@ def test_games_and_tournament_list_lead_to_a_replay(played: Path) -> None:
     games = json.loads(cli("games", "1", "--json", "--limit", "0", "--root", str(played)).stdout)
     assert len(games) == 16 and sum(g["trajectory"] is not None for g in games) == 8
     text = cli("games", "1", "--limit", "3", "--root", str(played)).stdout.splitlines()
-    assert text[0].split()[:3] == ["game", "player", "0"] and "13 more" in text[-1]
+    assert text[0].split()[:3] == ["game", "player", "0"] and "13 more" in text[-2]
+    assert text[-1].startswith("players: setting #seed role @step")
+    first = next(g for g in games if g["trajectory"] is not None)
+    assert first["player0"].endswith("player_0 @300") and " #" in first["player0"]
+    (played / first["trajectory"]).unlink()  # a trajectory whose file is gone: not "yes"
+    shown = cli("games", "1", "--limit", "0", "--root", str(played)).stdout
+    assert "not kept" in shown
     bad = cli("games", "7", "--root", str(played))
     assert bad.returncode == 2 and bad.stderr.strip() == "error: no tournament 7 (tournaments: 1)"
 

@@ -27,6 +27,7 @@ from stackarena.platform.core.errors import ArtifactError, ConfigError, regular_
 from stackarena.platform.core.launch import check_cluster_first, check_workers, existing_store
 from stackarena.platform.core.ray_session import Placement
 from stackarena.platform.core.store import (
+    Checkpoint,
     Game,
     Run,
     Sweep,
@@ -465,11 +466,24 @@ def game_table(url: str, tournament_id: int) -> list[dict[str, Any]]:
                 or "none"
             )
             raise ConfigError(f"no tournament {tournament_id} (tournaments: {known})")
+
+        def named(label: str, checkpoint_id: int | None, role: int) -> str:
+            """A trained player as setting #seed role @step; a scripted one by its label."""
+            c = session.get(Checkpoint, checkpoint_id) if checkpoint_id is not None else None
+            if c is None:
+                return label
+            run = session.get_one(Run, c.run_id)
+            roles = list(c.roles or [])
+            who = roles[role] if role < len(roles) else f"player_{role}"
+            return f"{run.setting} #{run.seed_index} {who} @{c.step}"
+
         rows = [
             {
                 "id": g.id,
                 "p0": g.p0,
                 "p1": g.p1,
+                "player0": named(g.p0, g.p0_checkpoint_id, 0),
+                "player1": named(g.p1, g.p1_checkpoint_id, 1),
                 "setting": g.setting,
                 "game_index": g.game_index,
                 "seed": g.seed,

@@ -18,11 +18,11 @@ from stackarena.platform.cli.sweep import (
     RootOption,
     TaskResourceOption,
 )
-from stackarena.platform.core.errors import ConfigError
+from stackarena.platform.core.errors import ArtifactError, ConfigError
 from stackarena.platform.core.launch import existing_store, placement_from
 from stackarena.platform.core.progress import CountProgress
 from stackarena.platform.core.ray_session import RayStartError
-from stackarena.platform.core.store import StoreError
+from stackarena.platform.core.store import StoreError, confined
 from stackarena.platform.core.values import check_name
 from stackarena.tournaments.kinds import KINDS, REQUIRED, Params
 from stackarena.tournaments.replay import replay as replay_game
@@ -197,17 +197,27 @@ def list_games(
         typer.echo(json.dumps(shown, indent=2))
         return
 
-    header = ["game", "player 0", "player 1", "setting", "#", "score", "length", "outcome",
-              "trajectory"]  # fmt: skip
+    header = ["game", "player 0", "player 1", "#", "score", "length", "outcome", "trajectory"]
     cells = [
-        [str(r["id"]), r["p0"], r["p1"], r["setting"], str(r["game_index"]),
-         f"{r['score']:+.1f}", str(r["length"]), r["outcome"], "yes" if r["trajectory"] else "-"]
+        [str(r["id"]), r["player0"], r["player1"], str(r["game_index"]),
+         f"{r['score']:+.1f}", str(r["length"]), r["outcome"], _trajectory(root, r["trajectory"])]
         for r in shown
     ]  # fmt: skip
-    for line in aligned(header, cells, right=frozenset({0, 4, 5, 6})):
+    for line in aligned(header, cells, right=frozenset({0, 3, 4, 5})):
         typer.echo(line)
     if len(shown) < len(rows):
         typer.echo(f"… {len(rows) - len(shown)} more (--limit 0 shows all)")
+    typer.echo("players: setting #seed role @step (trained) or scripted:NAME; score: player 0's")
+
+
+def _trajectory(root: Path, stored: str | None) -> str:
+    """Whether a game can be replayed: its trajectory is stored and its file is there."""
+    if not stored:
+        return "-"
+    try:
+        return "yes" if confined(root, stored).is_file() else "not kept"
+    except ArtifactError:
+        return "outside the root"
 
 
 def replay(
