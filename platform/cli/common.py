@@ -8,6 +8,11 @@ from pathlib import Path
 
 from stackarena.platform.core.errors import ConfigError
 
+# The groups of `platform --help`, in the order a newcomer needs them.
+START = "Start here"
+LOOK = "Look at results"
+MORE = "More"
+
 
 class UsageError(Exception):
     """Bad input: reported as one line on stderr with exit code 2."""

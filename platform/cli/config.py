@@ -10,13 +10,13 @@ import typer
 
 from stackarena.agents.config import algorithms, config_sources
 from stackarena.envs import UnknownEnvError, spec
-from stackarena.platform.cli.common import UsageError
+from stackarena.platform.cli.common import MORE, UsageError
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.experiments.grid import parse_overrides
 
 
 def register(app: typer.Typer) -> None:
-    app.command("config")(config)
+    app.command("config", rich_help_panel=MORE)(config)
 
 
 def config(

@@ -7,12 +7,12 @@ from typing import Annotated
 import typer
 
 from stackarena.envs import UnknownEnvError, make, spec
-from stackarena.platform.cli.common import UsageError
+from stackarena.platform.cli.common import MORE, UsageError
 from stackarena.platform.experiments.grid import ConfigError, parse_env_options
 
 
 def register(app: typer.Typer) -> None:
-    app.command("demo")(demo)
+    app.command("demo", rich_help_panel=MORE)(demo)
 
 
 def demo(

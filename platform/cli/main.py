@@ -65,14 +65,14 @@ def _register() -> None:
         tournament,
     )
 
-    demo.register(app)
-    config.register(app)
-    study.register(app)
-    exploit.register(app)
-    report.register(app)
-    probe.register(app)
+    study.register(app)  # (the "Start here" group first: study, sweep, tournament, report)
     sweep.register(app)
     tournament.register(app)
+    report.register(app)
+    probe.register(app)
+    exploit.register(app)
+    demo.register(app)
+    config.register(app)
     _unwrap_helps(app)
 
 

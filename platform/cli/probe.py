@@ -11,7 +11,7 @@ import typer
 from stackarena.agents.config import config_from_dict
 from stackarena.agents.protocols import GameSpec
 from stackarena.envs import make
-from stackarena.platform.cli.common import UsageError, out_folder
+from stackarena.platform.cli.common import LOOK, UsageError, out_folder
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.launch import existing_store
@@ -24,8 +24,8 @@ if TYPE_CHECKING:
 
 
 def register(app: typer.Typer) -> None:
-    app.command("probe")(probe)
-    app.command("critic-check")(critic_check)
+    app.command("probe", rich_help_panel=LOOK)(probe)
+    app.command("critic-check", rich_help_panel=LOOK)(critic_check)
 
 
 def critic_check(
@@ -34,11 +34,13 @@ def critic_check(
     root: RootOption = Path("arena"),
     db: DbOption = None,
 ) -> None:
-    """Each finished run's final critic against the returns its final actors earn: the
-    mean Q(s, a) over the states they visit against the mean Monte-Carlo discounted
-    return from those states (a critic check for games with no reward bound). Stored as
-    eval/q_over_return (and eval/q_mean, eval/mc_return) at the run's last step; the
-    report flags a ratio above 1.5. Rerun it: checked runs are skipped.
+    """Each finished run's final critic against the returns its final actors earn.
+
+    The mean Q(s, a) over the states the final actors visit against the mean
+    Monte-Carlo discounted return from those states (a critic check for games with no
+    reward bound). Stored as eval/q_over_return (and eval/q_mean, eval/mc_return) at the
+    run's last step; the report flags a ratio above 1.5. Rerun it: checked runs are
+    skipped.
 
     Example: platform critic-check demo --episodes 2
     """

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from stackarena.platform.cli.common import UsageError, out_folder
+from stackarena.platform.cli.common import START, UsageError, out_folder
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.errors import ArtifactError, ConfigError
 from stackarena.platform.core.launch import existing_store
@@ -16,7 +16,7 @@ from stackarena.platform.core.values import check_name
 
 
 def register(app: typer.Typer) -> None:
-    app.command("report")(report)
+    app.command("report", rich_help_panel=START)(report)
 
 
 def report(

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.platform.cli.common import UsageError
+from stackarena.platform.cli.common import START, UsageError
 from stackarena.platform.cli.sweep import DbOption, RootOption
 from stackarena.platform.core.store import StoreError, default_url
 
@@ -27,7 +27,7 @@ Scale = Annotated[
 
 
 def register(app: typer.Typer) -> None:
-    app.add_typer(study_app, name="study")
+    app.add_typer(study_app, name="study", rich_help_panel=START)
 
 
 def _load(file: Path, scale: str):

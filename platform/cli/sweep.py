@@ -12,7 +12,7 @@ import typer
 
 from stackarena.agents.config import config_fields
 from stackarena.envs import UnknownEnvError, spec
-from stackarena.platform.cli.common import UsageError, aligned
+from stackarena.platform.cli.common import LOOK, MORE, START, UsageError, aligned
 from stackarena.platform.core.launch import existing_store, placement_from
 from stackarena.platform.core.progress import Progress
 from stackarena.platform.core.queries import SCORE_EPISODES, flat_rows, run_table, sweep_table
@@ -40,10 +40,10 @@ DbOption = Annotated[
 
 
 def register(app: typer.Typer) -> None:
-    app.command("sweep")(sweep)
-    app.command("runs")(list_runs)
-    app.command("sweeps")(list_sweeps)
-    app.command("pretrain")(pretrain)
+    app.command("sweep", rich_help_panel=START)(sweep)
+    app.command("runs", rich_help_panel=LOOK)(list_runs)
+    app.command("sweeps", rich_help_panel=LOOK)(list_sweeps)
+    app.command("pretrain", rich_help_panel=MORE)(pretrain)
 
 
 GpusOption = Annotated[

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.platform.cli.common import UsageError, aligned, out_file
+from stackarena.platform.cli.common import LOOK, START, UsageError, aligned, out_file
 from stackarena.platform.cli.sweep import (
     DbOption,
     GpusOption,
@@ -48,9 +48,9 @@ NoRay = Annotated[
 
 def register(app: typer.Typer) -> None:
     _register_kinds()
-    app.add_typer(tournament_app, name="tournament")
-    app.command("games")(list_games)
-    app.command("replay")(replay)
+    app.add_typer(tournament_app, name="tournament", rich_help_panel=START)
+    app.command("games", rich_help_panel=LOOK)(list_games)
+    app.command("replay", rich_help_panel=LOOK)(replay)
 
 
 def _run(kind: str, sweep: str, root: Path, db: str | None, no_ray: bool, **options) -> None:
