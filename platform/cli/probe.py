@@ -173,3 +173,10 @@ def _echo_probe(where: str, spectra: list[Spectrum], rows: list[SolverRow]) -> N
         typer.echo(f"{r.batch:5d} {r.solver:13s} {r.lam_eff:8.4g} {r.iterations:5.0f} "
                    f"{truncated:>5} {r.residual_own:9.3g} {r.residual_true:9.3g} "
                    f"{r.cosine_own:8.3f} {r.cosine_true:8.3f}")  # fmt: skip
+    typer.echo(
+        "λ_min, λ_max: the follower Hessian H's extreme eigenvalues; # < −λ: eigenvalues "
+        "below −λ (H + λI indefinite along them); bᵀHb/‖b‖²: H's curvature along b. "
+        "res own / res true: ‖A x − b‖/‖b‖ for the system the solver solves / for H + λI; "
+        "cos own / cos true: x against their exact solutions; trunc: stopped short at "
+        "non-positive curvature"
+    )
