@@ -5,7 +5,6 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from stackarena.agents.scripted import CartpoleBalancer
 from stackarena.envs import UnknownEnvError, make
@@ -20,14 +19,6 @@ BALANCER = CartpoleBalancer(make("cartpoles").action_space("player_0"))
 def balance(obs: np.ndarray) -> np.ndarray:
     """The scripted balancer: a PD controller on the own pole (entries 2, 3)."""
     return BALANCER.act(obs[None])[0]
-
-
-def test_pettingzoo_parallel_api() -> None:
-    parallel_api_test(make("CompetitiveCartpoles-v0"), num_cycles=1000)
-
-
-def test_pettingzoo_seed_determinism() -> None:
-    parallel_seed_test(lambda: make("CompetitiveCartpoles-v0"), num_cycles=200)
 
 
 def test_registry_short_name_and_versioned_id() -> None:

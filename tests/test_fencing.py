@@ -5,7 +5,6 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from stackarena.agents.fencing_players import BatIK, HeuristicProtector, StraightInAttacker
 from stackarena.envs import make
@@ -40,11 +39,6 @@ def scene(**arms: np.ndarray) -> FencingEnv:
     for role, angles in arms.items():
         env.set_arm(role, angles)
     return env
-
-
-def test_pettingzoo_parallel_api_and_seed() -> None:
-    parallel_api_test(make("Fencing-v0", max_steps=300), num_cycles=300)
-    parallel_seed_test(lambda: make("Fencing-v0"), num_cycles=100)
 
 
 def test_every_mjcf_component_is_named() -> None:

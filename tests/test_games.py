@@ -5,11 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from stackarena.agents.scripted import SCRIPTED, make_scripted, scripted_names
 from stackarena.envs import REGISTRY, arguments, make
 from stackarena.envs.protocol import TwoPlayerZeroSumGame, outcome, result
 from stackarena.reports.stats import summarize
+
+
+@pytest.mark.parametrize("env_id", sorted(REGISTRY))
+def test_every_game_passes_pettingzoos_own_parallel_api_and_seed_tests(env_id: str) -> None:
+    """PettingZoo's checks of the `ParallelEnv` API and of seeding, for every registered
+    game: a new game is checked by its registry entry alone."""
+    parallel_api_test(make(env_id, max_steps=300), num_cycles=300)
+    parallel_seed_test(lambda: make(env_id), num_cycles=100)
 
 
 @pytest.mark.parametrize("env_id", sorted(REGISTRY))

@@ -6,14 +6,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from stackarena.envs import make
-
-
-def test_pettingzoo_parallel_api_and_seed() -> None:
-    parallel_api_test(make("HopperAdversary-v0"), num_cycles=300)
-    parallel_seed_test(lambda: make("HopperAdversary-v0"), num_cycles=100)
 
 
 def test_the_force_lands_on_the_foot_in_fx_fz_and_is_cleared_on_reset() -> None:

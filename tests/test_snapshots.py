@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from stackarena.envs import make
+from stackarena.envs import REGISTRY, make
 
 
 def play(env, actions) -> list:
@@ -20,7 +20,7 @@ def play(env, actions) -> list:
     return trace
 
 
-@pytest.mark.parametrize("name", ["cartpoles", "hopper", "fencing"])
+@pytest.mark.parametrize("name", sorted(REGISTRY))
 def test_a_restored_game_continues_step_for_step(name: str, tmp_path) -> None:
     env = make(name)
     env.reset(seed=3)
