@@ -50,6 +50,7 @@ from stackarena.agents.networks import (
     UnsupportedNetworkError,
     check_modelled,
 )
+from stackarena.agents.solvers import solver
 from stackarena.agents.solvers.base import Operator, System
 from stackarena.agents.solvers.gauss_newton import psd_part
 from stackarena.agents.solvers.solve import solve
@@ -296,8 +297,8 @@ def reference_game_gradients(
         j = critic(state, acts[0], acts[1]).mean(-1).sum()
         sign_l = -1.0 if leader == 0 else 1.0  # f_L = sign_l · J, f_F = −sign_l · J
         params = [list(a.parameters()) for a in actors]
-        gauss_newton = None
-        if request.solver == "gauss-newton":
+        gauss_newton = None  # built where the solver asks for that curvature (not by name)
+        if solver(request.solver).curvature == "gauss-newton":
             gauss_newton = _reference_gauss_newton(
                 critic, state, acts, follower, params[follower], -sign_l, members
             )

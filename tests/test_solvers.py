@@ -359,6 +359,36 @@ def test_a_new_solver_is_one_class_and_one_entry(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("name", list(SOLVERS))
+@pytest.mark.parametrize("backend", ["fast", "reference"])
+def test_a_renamed_solver_trains_as_itself_on_both_backends(name, backend, monkeypatch):
+    """Every registered solver, registered again under another name: the learner asks a
+    solver what it solves (its curvature), never its name, so the copy trains on either
+    backend and takes the original's steps."""
+    from stackarena.agents.config import default_config
+    from stackarena.agents.maddpg import MADDPG
+    from stackarena.agents.protocols import GameSpec
+
+    monkeypatch.setitem(SOLVERS, f"renamed-{name}", SOLVERS[name])
+    spec = GameSpec(("a", "b"), (3, 4), (2, 3), (1.5, 0.7), 5)
+    g = torch.Generator().manual_seed(2)
+    widths = {"state": 5, "obs0": 3, "obs1": 4, "act0": 2, "act1": 3, "next_state": 5,
+              "next_obs0": 3, "next_obs1": 4}  # fmt: skip
+    batch = {k: torch.randn(1, 16, n, generator=g) for k, n in widths.items()}
+    batch |= {"reward": torch.randn(1, 16, generator=g), "done": torch.zeros(1, 16)}
+    learners = []
+    for solver_name in (name, f"renamed-{name}"):
+        config = default_config("cartpoles", "st-maddpg", hidden=(6, 6), batch_size=16,
+                                solver=solver_name, stackelberg_backend=backend)  # fmt: skip
+        learners.append(MADDPG([config], spec))
+    learners[1].load_member_states([learners[0].member_state(0)])
+    metrics = [learner.update(batch)[0] for learner in learners]
+    assert metrics[0]["solver_iterations"] == metrics[1]["solver_iterations"] > 0
+    for a, b in zip(learners[0].actors, learners[1].actors, strict=True):
+        for p, q in zip(a.parameters(), b.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", list(SOLVERS))
 def test_a_kept_workspace_carries_nothing_from_one_update_to_the_next(name) -> None:
     """The blocks a learner keeps between leader updates (its `Workspace`: the solver's
     scratch vectors, the gradients' rows) hold nothing a later update reads: after an
