@@ -356,3 +356,27 @@ def test_checking_a_study_of_a_million_seeds_takes_the_time_of_its_settings(tmp_
     code, out, err = cli(capsys, "study", "check", str(study))
     assert code == 0, err
     assert "--seeds 1000000" in out
+
+
+@pytest.mark.ray
+def test_a_study_starts_ray_once_for_all_its_steps(tmp_path, capsys, monkeypatch) -> None:
+    """Two sweeps and a tournament on Ray: one local Ray session for the whole study (it
+    cost 15–25 s a step before), shut down at its end."""
+    import ray
+
+    started = []
+    init = ray.init
+    monkeypatch.setattr(ray, "init", lambda *a, **k: (started.append(1), init(*a, **k))[1])
+    tiny = ("set = { hidden = [8, 8], warmup_steps = 50, update_after = 50, batch_size = 16, "
+            "buffer_size = 2000, log_every = 100, checkpoint_every = 0 }\n")  # fmt: skip
+    study = tmp_path / "two.toml"
+    study.write_text(
+        '[study]\nname = "two"\n'
+        + "".join(f'[[sweep]]\nname = "s{i}"\ngame = "cartpoles"\nalgos = ["maddpg"]\n'
+                  f"seeds = 1\nsteps = 120\n{tiny}" for i in (1, 2))
+        + '[[tournament]]\nkind = "round-robin"\nsweep = "s1"\ngames = 1\n'
+        + '[report]\nformat = "html"\n'
+    )  # fmt: skip
+    code, _, err = cli(capsys, "study", "run", str(study), "--root", str(tmp_path / "r"))
+    assert code == 0, err
+    assert len(started) == 1 and not ray.is_initialized()

@@ -8,6 +8,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -119,10 +120,31 @@ def probe_cluster(
         raise
 
 
+_SHARED: list[Path | None] = []  # inside `shared_ray`: the local session's record, once one started
+
+
+@contextmanager
+def shared_ray() -> Iterator[None]:
+    """One Ray session for the block's commands (a study's steps): the first
+    `ray_session` that starts a local Ray keeps it for the next, and it is shut down at
+    the block's end. A step with nothing to do still starts no Ray."""
+    _SHARED.append(None)
+    try:
+        yield
+    finally:
+        record = _SHARED.pop()
+        ray = sys.modules.get("ray")
+        if ray is not None and ray.is_initialized() and not _SHARED:
+            ray.shutdown()
+        if record is not None:
+            record.unlink(missing_ok=True)
+
+
 @contextmanager
 def ray_session(address: str | None, workers: int, check: bool = False) -> Iterator[None]:
     """Join the Ray cluster at `address`, or start a local one of `workers` CPUs; shut
-    down only what this started (an already initialized Ray is used as it is)."""
+    down only what this started (an already initialized Ray is used as it is), and not
+    that inside `shared_ray`."""
     import ray
 
     owns_ray = not ray.is_initialized()
@@ -151,10 +173,12 @@ def ray_session(address: str | None, workers: int, check: bool = False) -> Itera
             check_cluster()
         yield
     finally:
-        if owns_ray:
+        if owns_ray and _SHARED:  # kept for the next command of the block
+            _SHARED[-1] = record
+        elif owns_ray:
             ray.shutdown()
-        if record is not None:
-            record.unlink(missing_ok=True)
+            if record is not None:
+                record.unlink(missing_ok=True)
 
 
 def _record_session() -> Path | None:

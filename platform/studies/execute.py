@@ -14,7 +14,7 @@ from stackarena.envs import UnknownEnvError
 from stackarena.platform.core.errors import ArtifactError, ConfigError, StoreError
 from stackarena.platform.core.launch import existing_store
 from stackarena.platform.core.progress import CountProgress, Progress
-from stackarena.platform.core.ray_session import RayStartError
+from stackarena.platform.core.ray_session import RayStartError, shared_ray
 from stackarena.platform.core.store import confined
 from stackarena.platform.experiments.prepare import (
     announce,
@@ -141,12 +141,13 @@ def run_study(study: Study, running: Running, say: Say) -> None:
     """Every step in order (StepFailed at the first that does not finish). A rerun
     resumes: finished work is skipped, interrupted work continues."""
     steps = study.steps()
-    for i, step in enumerate(steps, 1):
-        line = command_line(step)
-        say(f"study {study.name} [{i}/{len(steps)}]: platform {shlex.join(line)}", True)
-        try:
-            finished = run_step(step, running, say)
-        except (ConfigError, StoreError, ArtifactError, RayStartError, UnknownEnvError) as error:
-            raise StepFailed(study, i, line[0], error) from error
-        if not finished:
-            raise StepFailed(study, i, line[0], None)
+    with shared_ray():  # one Ray session for the whole study, started by its first need
+        for i, step in enumerate(steps, 1):
+            line = command_line(step)
+            say(f"study {study.name} [{i}/{len(steps)}]: platform {shlex.join(line)}", True)
+            try:
+                finished = run_step(step, running, say)
+            except (ConfigError, StoreError, ArtifactError, RayStartError, UnknownEnvError) as e:
+                raise StepFailed(study, i, line[0], e) from e
+            if not finished:
+                raise StepFailed(study, i, line[0], None)
