@@ -356,6 +356,26 @@ ALGORITHM_SPECS: dict[str, AlgorithmSpec] = {
 Config = AlgorithmConfig
 
 
+@dataclass(frozen=True)
+class BestResponseSpec:
+    """How a best response trains (one player learns, the other stays frozen): its
+    algorithm, named here once, and the values it sets over the game's defaults."""
+
+    algo: str
+    values: Mapping[str, Any]
+
+
+# The paper's pre-training stages (its appendix): 10⁴ uniform random steps, lr 8e-4,
+# batch 100; and best responses against a trained agent (`platform exploit`): the same,
+# without the random warm-up, since both players start from a trained pair.
+PRETRAIN_RESPONSE = BestResponseSpec(
+    "maddpg", {"lr": 8e-4, "batch_size": 100, "warmup_steps": 10_000}
+)
+EXPLOIT_RESPONSE = BestResponseSpec(
+    PRETRAIN_RESPONSE.algo, {**PRETRAIN_RESPONSE.values, "warmup_steps": 0}
+)
+
+
 # What the registry holds, read from it when asked (an entry added at run time counts).
 def algorithms() -> tuple[str, ...]:
     """Every registered algorithm's name."""

@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
 
 def config(
     game: Annotated[str, typer.Argument(help="cartpoles, hopper or fencing.")],
-    algo: Annotated[str, typer.Option(help="maddpg, st-maddpg, ppo or st-ppo.")] = "maddpg",
+    algo: Annotated[str, typer.Option(help=f"{', '.join(algorithms())}.")] = algorithms()[0],
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="KEY=VALUE, as `platform sweep --set`.")
     ] = None,

@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
-from stackarena.agents.config import config_fields
+from stackarena.agents.config import PRETRAIN_RESPONSE, config_fields
 from stackarena.envs import UnknownEnvError, spec
 from stackarena.platform.cli.common import LOOK, MORE, START, UsageError, aligned
 from stackarena.platform.core.launch import existing_store, placement_from
@@ -384,7 +384,7 @@ def pretrain(
     try:
         request = pretrain_request(
             env, name, root, db, rounds=rounds, steps=steps,
-            overrides=parse_overrides(set_ or [], ("maddpg",)), device=device,
+            overrides=parse_overrides(set_ or [], (PRETRAIN_RESPONSE.algo,)), device=device,
             command=shlex.join(["platform", *sys.argv[1:]]),
         )  # fmt: skip
         path, sha = run_pretrain(request, Progress())

@@ -481,16 +481,16 @@ def _union(a: tuple, b: tuple) -> tuple:
 
 
 def single_grid_json(
-    env_id: str, steps: int, overrides: dict[str, Any], **identity: Any
+    env_id: str, steps: int, overrides: dict[str, Any], algo: str, **identity: Any
 ) -> dict[str, Any]:
     """The grid row of a sweep whose runs are not a grid's (pre-training stages, best
-    responses): MADDPG runs of `steps` with `overrides`, and what identifies it."""
+    responses): `algo` runs of `steps` with `overrides`, and what identifies it."""
     return {
         **identity,
         "env_id": env_id,
         "steps": steps,
         "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()},
-        "algos": ["maddpg"],
+        "algos": [algo],
         "leaders": [],
         "lambdas": [],
         "seeds": 1,

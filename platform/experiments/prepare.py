@@ -11,7 +11,7 @@ from typing import Any
 from sqlalchemy import inspect, select
 from sqlalchemy.orm import Session
 
-from stackarena.agents.config import algorithm
+from stackarena.agents.config import PRETRAIN_RESPONSE, algorithm, algorithms
 from stackarena.envs import spec
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.launch import (
@@ -52,7 +52,8 @@ def starting_pair(grid: Grid, init: str | None, root: Path, db: str | None) -> G
     if init is None:
         return grid
     if not all(algorithm(a).starts_from_pair for a in grid.algos):
-        raise ConfigError("--init: pre-trained pairs start MADDPG and ST-MADDPG runs only")
+        takes = ", ".join(a for a in algorithms() if algorithm(a).starts_from_pair)
+        raise ConfigError(f"--init: pre-trained pairs start {takes} runs only")
     path, sha = pretrained_pair(existing_store(root, db), init, grid.env_id)
     overrides = {"warmup_steps": 0, **grid.overrides, "init": path, "init_sha256": sha}
     return dataclasses.replace(grid, overrides=overrides)
@@ -159,7 +160,7 @@ def pretrain_request(
         raise ConfigError(f"--rounds must be ≥ 1, got {rounds}")
     if steps < 1:
         raise ConfigError(f"--steps must be ≥ 1, got {steps}")
-    values = check_overrides(overrides or {}, ("maddpg",))
+    values = check_overrides(overrides or {}, (PRETRAIN_RESPONSE.algo,))
     request = PretrainRequest(
         env_spec.id,
         check_name(name if name is not None else f"pretrain-{env_spec.short_name}"),

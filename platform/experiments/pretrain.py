@@ -18,7 +18,7 @@ from sqlalchemy import select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
-from stackarena.agents.config import default_config
+from stackarena.agents.config import PRETRAIN_RESPONSE, default_config
 from stackarena.envs import make
 from stackarena.platform.core.driver import holding
 from stackarena.platform.core.progress import Progress
@@ -40,8 +40,6 @@ from stackarena.platform.experiments.sweep import (
     sweep_lease,
 )
 from stackarena.platform.experiments.worker import execute_run
-
-BEST_RESPONSE = {"lr": 8e-4, "batch_size": 100, "warmup_steps": 10_000}
 
 
 @dataclass(frozen=True)
@@ -70,7 +68,12 @@ class _PretrainGrid:
 
     def to_json(self) -> dict[str, Any]:
         return single_grid_json(
-            self.env_id, self.steps, self.overrides, pretrain=True, rounds=self.rounds
+            self.env_id,
+            self.steps,
+            self.overrides,
+            PRETRAIN_RESPONSE.algo,
+            pretrain=True,
+            rounds=self.rounds,
         )
 
 
@@ -86,7 +89,7 @@ def stage_specs(request: PretrainRequest) -> list[RunSpec]:
             folder = run_folder(request.name, previous.key)
             init = str(folder / f"actors-{request.steps:09d}.pt")
         values = {
-            **BEST_RESPONSE,
+            **PRETRAIN_RESPONSE.values,
             **dict(request.overrides),
             "steps": request.steps,
             "train_only": player,
@@ -95,7 +98,7 @@ def stage_specs(request: PretrainRequest) -> list[RunSpec]:
             "seed": derive_seed(request.name, "pretrain", stage),
         }
         try:
-            config = default_config(request.env_id, "maddpg", **values)
+            config = default_config(request.env_id, PRETRAIN_RESPONSE.algo, **values)
         except (TypeError, ValueError) as error:
             raise ConfigError(str(error), getattr(error, "field", None)) from None
         setting = Setting(f"pretrain-{stage // 2 + 1}-{agents[player]}")

@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from stackarena.agents.config import default_config
+from stackarena.agents.config import PRETRAIN_RESPONSE, default_config
 from stackarena.agents.train import Member, train_population
 from stackarena.envs import make, spec
 from stackarena.platform.experiments.sweep import AUTO_PACK, packs_well
@@ -86,10 +86,11 @@ def estimate_sweep(step: Any, workers: int) -> SweepEstimate:
 def estimate_pretrain(step: Any) -> SweepEstimate:
     """The training time of one study pre-training (`study.PretrainStep`): its 2·rounds
     stages one after another, each a MADDPG run of `steps`."""
-    config = default_config(spec(step.game).id, "maddpg", **step.values)
+    algo = PRETRAIN_RESPONSE.algo
+    config = default_config(spec(step.game).id, algo, **step.values)
     rate = _probe_rate(config, spec(step.game).id, 1)
     stages = 2 * step.rounds
-    return SweepEstimate(step.name, stages, step.steps, [1], {"maddpg": rate},
+    return SweepEstimate(step.name, stages, step.steps, [1], {algo: rate},
                          stages * step.steps / rate)  # fmt: skip
 
 

@@ -57,7 +57,7 @@ from typing import Any
 
 import tomllib
 
-from stackarena.agents.config import algorithms
+from stackarena.agents.config import PRETRAIN_RESPONSE, algorithms
 from stackarena.envs import UnknownEnvError, spec
 from stackarena.platform.core.errors import ArtifactError, ConfigError, regular_file
 from stackarena.platform.core.store import NoStoreError, Run, Sweep, open_store
@@ -378,7 +378,7 @@ class _Reader:
         steps = shrink["pretrain_steps"] or p["steps"]
         _positive(where, "pretrain", i, rounds=p["rounds"], steps=steps)
         origin = _Origin(("pretrain", i), (self.scale, None), set(shrink["set"]))
-        _check_values(where, origin, values, {}, ("maddpg",))
+        _check_values(where, origin, values, {}, (PRETRAIN_RESPONSE.algo,))
         name = _name(where, p["name"], "pretrain", i) + self.suffix
         game = _game(where, p["game"], "pretrain", i)
         return PretrainStep(name, game, p["rounds"], steps, values)
