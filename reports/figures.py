@@ -47,30 +47,45 @@ def score_distributions(games: pd.DataFrame, title: str, sign: float = 1.0) -> F
     return fig
 
 
-def headline(games: pd.DataFrame, resamples: int = 2000) -> Figure:
-    """The report's first figure: per setting, each agent's mean score (its games' mean:
-    the per-seed unit) as a point, the bootstrap 95% CI of the setting's mean over its
-    agents as a bar, and every game faint behind."""
-    settings = sorted(games["setting"].unique())
+def headline(
+    games: pd.DataFrame, role: int = 0, role_name: str = "player 0", resamples: int = 2000
+) -> Figure:
+    """The report's first figure, from the trained `role`'s side (its score: player 0's,
+    or its negative for player 1 in a zero-sum game): per setting, each agent's mean score
+    (its games' mean: the per-seed unit) as a point and the bootstrap 95% CI of the
+    setting's mean over its agents as a bar; the axis spans those, every game a faint
+    strip behind that does not set the range."""
+    sign = -1.0 if role == 1 else 1.0
+    setting_of, agent_of = f"p{role}_setting", f"p{role}"
+    column = setting_of if setting_of in games and games[setting_of].notna().all() else "setting"
+    settings = sorted(games[column].unique())
     fig, ax = plt.subplots(figsize=(max(7.0, 1.4 * len(settings)), 3.8))
     rng = np.random.default_rng(0)
+    shown: list[float] = []
     for i, setting in enumerate(settings):
-        part = games[games["setting"] == setting]
-        ax.scatter(i + rng.uniform(-0.3, 0.3, len(part)), part["score"], s=3, alpha=0.08,
-                   color="grey")  # fmt: skip
-        means = part.groupby("p0")["score"].mean().to_numpy()
+        part = games[games[column] == setting]
+        scores = sign * part["score"]
+        ax.scatter(i + rng.uniform(-0.3, 0.3, len(part)), scores, s=3, alpha=0.08,
+                   color="grey", clip_on=True)  # fmt: skip
+        means = (sign * part.groupby(agent_of)["score"].mean()).to_numpy()
         ax.scatter(i + rng.uniform(-0.08, 0.08, len(means)), means, s=22, zorder=3)
+        shown += list(means)
         if len(means) > 1:
             boot = rng.choice(means, (resamples, len(means))).mean(axis=1)
             low, high = np.percentile(boot, [2.5, 97.5])
             mean = means.mean()
             ax.errorbar([i + 0.22], [mean], yerr=[[mean - low], [high - mean]], fmt="D",
                         color="black", capsize=4, zorder=4)  # fmt: skip
+            shown += [low, high]
+    if shown:
+        low, high = min(shown), max(shown)
+        pad = 0.15 * (high - low) if high > low else max(1.0, abs(high) * 0.1)
+        ax.set_ylim(low - pad, high + pad)
     ax.axhline(0, color="grey", lw=0.6)
     ax.set_xticks(range(len(settings)), settings, rotation=20, ha="right", fontsize=8)
-    ax.set_ylabel("player 0's score (return per game)")
-    ax.set_title("Score by setting: per-seed means (points), 95% CI (bars), games (grey)",
-                 fontsize=9)  # fmt: skip
+    ax.set_ylabel(f"{role_name}'s score (return per game)")
+    ax.set_title(f"{role_name.capitalize()}'s score by setting: per-seed means (points), 95% CI (bars), "
+                 "games (grey, clipped to the range)", fontsize=9)  # fmt: skip
     fig.tight_layout()
     return fig
 

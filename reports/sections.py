@@ -12,6 +12,7 @@ from importlib.metadata import PackageNotFoundError, version
 import pandas as pd
 
 from stackarena.agents.solvers import DIAGNOSTICS
+from stackarena.envs import make
 from stackarena.platform.core.queries import reason_of
 from stackarena.platform.core.version import code_version
 from stackarena.reports import figures
@@ -590,12 +591,14 @@ def headline_section(
         frames = [t.games for t in data.tournaments if kind(t.kind).headline and len(t.games)]
         if frames:
             first = next(t for t in data.tournaments if kind(t.kind).headline and len(t.games))
+            role = int(first.config.get("role", 0) or 0)
+            who = make(data.sweep["env_id"]).possible_agents[role]
             headline.figures.append(
                 (
-                    f"Score by setting, tournament {first.id}: each trained player 0's mean "
+                    f"Score by setting, tournament {first.id}: each trained {who}'s mean "
                     "over its games (points) with the setting's bootstrap 95% CI (bar), every "
-                    "game faint behind",
-                    figures.headline(first.games),
+                    "game faint behind (the axis spans the means and intervals)",
+                    figures.headline(first.games, role, who),
                 )
             )
         headline.tables.append(

@@ -401,3 +401,28 @@ def test_a_grown_sweeps_headline_reads_its_round_robin_over_all_settings(tmp_pat
     verdicts = [n for n in headline.notes if n.startswith("Tournament ")]
     assert len(verdicts) == 8, verdicts  # each ST setting against MADDPG, once
     assert all(v.startswith(f"Tournament {latest.id} (round-robin)") for v in verdicts), verdicts
+
+
+def test_the_headline_figure_shows_the_trained_roles_score_on_the_means_range() -> None:
+    """A heuristic tournament's trained player 1 (fencing's attacker): the figure plots its
+    score (player 0's negated), grouped by its agents, on an axis that spans the per-seed
+    means and their intervals, not the single games far outside them."""
+    import pandas as pd
+
+    from stackarena.reports.figures import headline
+
+    rows = []
+    for setting, base in (("maddpg", -40.0), ("st", -10.0)):
+        for seed in range(4):
+            for g in range(10):
+                score = base + seed + (500.0 if g == 0 else 0.0)  # one far-out game each
+                rows.append({"p0": "scripted:heuristic-protector", "p1": f"{setting}{seed}",
+                             "setting": setting, "p1_setting": setting, "p1_seed": seed,
+                             "score": -score})  # fmt: skip
+    fig = headline(pd.DataFrame(rows), role=1, role_name="attacker")
+    ax = fig.axes[0]
+    low, high = ax.get_ylim()
+    assert ax.get_ylabel() == "attacker's score (return per game)"
+    assert -40 < high < 100 and low > -100  # the means (−36 … 43) set it, not the 500s
+    points = [c.get_offsets()[:, 1] for c in ax.collections if len(c.get_offsets()) == 4]
+    assert sorted(points[0]) == pytest.approx([-40 + s + 50 for s in range(4)])
