@@ -84,8 +84,8 @@ def headline(
     ax.axhline(0, color="grey", lw=0.6)
     ax.set_xticks(range(len(settings)), settings, rotation=20, ha="right", fontsize=8)
     ax.set_ylabel(f"{role_name}'s score (return per game)")
-    ax.set_title(f"{role_name.capitalize()}'s score by setting: per-seed means (points), 95% CI (bars), "
-                 "games (grey, clipped to the range)", fontsize=9)  # fmt: skip
+    ax.set_title(f"{role_name.capitalize()}'s score by setting: per-seed means (points), "
+                 "95% CI (bars), games (grey, clipped to the range)", fontsize=9)  # fmt: skip
     fig.tight_layout()
     return fig
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import math
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 
@@ -89,13 +90,14 @@ class Finding:
         flip = head.mean_difference < 0
         higher, lower = (self.b, self.a) if flip else (self.a, self.b)
         low, high = (-head.ci_high, -head.ci_low) if flip else (head.ci_low, head.ci_high)
+        shown = "per seed" if head is s else "per game"  # every interval says its unit
         out: dict[str, object] = {
             "tournament": self.tournament,
             "higher": higher,
             "than": lower,
-            "by (mean)": abs(head.mean_difference),
-            "95% CI": f"{num(low)} to {num(high)}",
-            "A12": 1 - head.a12 if flip else head.a12,
+            f"by (mean, {shown})": abs(head.mean_difference),
+            f"95% CI ({shown})": f"{num(low)} to {num(high)}",
+            f"A12 ({shown})": 1 - head.a12 if flip else head.a12,
         }
         for name, t in (("per seed", s), ("per game", g)):
             if t is None:
@@ -132,6 +134,15 @@ class Finding:
             f"{num(abs(head.mean_difference))} (95% CI {num(low)} to {num(high)}, "
             f"{'per seed' if s is not None else 'per game'}); " + "; ".join(parts) + "."
         )
+
+    @property
+    def interval_and_test_disagree(self) -> bool:
+        """At the headline's unit (per seed where there is one): the mean difference's
+        interval excludes 0 while the rank test is not significant, or the reverse."""
+        t = self.per_seed if self.per_seed is not None else self.per_game
+        if math.isnan(t.ci_low) or math.isnan(t.p_holm):
+            return False
+        return (t.ci_low > 0 or t.ci_high < 0) != (t.p_holm < 0.05)
 
     @property
     def units_disagree(self) -> bool:
@@ -610,6 +621,15 @@ def headline_section(
                 GAMES_SQL,
             )
         )
+        split = [f for f in findings if f.interval_and_test_disagree]
+        if split:
+            headline.notes.append(
+                f"In {len(split)} comparison(s) ({'; '.join(f'{x.a} vs {x.b}' for x in split)}) "
+                "the 95% interval and the test disagree on whether the difference is 0: the "
+                "interval is of the difference of means (a few large scores move it), the U "
+                "test of ranks (A12, P(higher > lower), near 0.5 means neither tends to "
+                "score higher). Read both; neither alone is the result."
+            )
         disagree = [f for f in findings if f.units_disagree]
         if disagree:
             headline.notes.append(

@@ -80,7 +80,8 @@ def test_headline_comes_first_and_judges_per_seed(reported: Path) -> None:
     assert sections[-1].title == "Provenance"
     (caption, table, _) = sections[0].tables[0]
     (row,) = table.to_dict("records")
-    assert row["higher"] in ("maddpg", "st-maddpg-leader0-lam1") and row["by (mean)"] >= 0
+    assert row["higher"] in ("maddpg", "st-maddpg-leader0-lam1") and row["by (mean, per seed)"] >= 0
+    assert "95% CI (per seed)" in row and "A12 (per seed)" in row  # each labelled with its unit
     assert row["per seed: verdict"] == "not significant (cannot reach 0.05)"
     assert "per seed" in caption
     # the first screen answers the question in a sentence, per seed first, with the CI
@@ -426,3 +427,19 @@ def test_the_headline_figure_shows_the_trained_roles_score_on_the_means_range() 
     assert -40 < high < 100 and low > -100  # the means (−36 … 43) set it, not the 500s
     points = [c.get_offsets()[:, 1] for c in ax.collections if len(c.get_offsets()) == 4]
     assert sorted(points[0]) == pytest.approx([-40 + s + 50 for s in range(4)])
+
+
+def test_a_mean_interval_that_the_rank_test_does_not_back_is_said(reported: Path) -> None:
+    """Where the per-seed 95% interval of the mean difference excludes 0 but the U test is
+    not significant (a few large scores), the headline says so in words."""
+    from stackarena.reports.sections import Finding
+    from stackarena.reports.stats import u_test
+
+    # 3 v 3 seeds far apart: the interval excludes 0, but a U test of 3 v 3 cannot go
+    # below p = 0.1
+    t = u_test("a", np.array([10.0, 11.0, 12.0]), "b", np.array([0.0, 1.0, 2.0]))
+    assert t.ci_low > 0 and t.p >= 0.1
+    assert Finding("1 (round-robin)", "a", "b", t, t).interval_and_test_disagree
+    plain = np.arange(8.0)
+    agreeing = u_test("a", plain + 10, "b", plain)
+    assert not Finding("1 (round-robin)", "a", "b", agreeing, agreeing).interval_and_test_disagree
