@@ -140,9 +140,10 @@ class Finding:
         """At the headline's unit (per seed where there is one): the mean difference's
         interval excludes 0 while the rank test is not significant, or the reverse."""
         t = self.per_seed if self.per_seed is not None else self.per_game
-        if math.isnan(t.ci_low) or math.isnan(t.p_holm):
+        p = t.p if math.isnan(t.p_holm) else t.p_holm  # (Holm's, where a table made it)
+        if math.isnan(t.ci_low) or math.isnan(p):
             return False
-        return (t.ci_low > 0 or t.ci_high < 0) != (t.p_holm < 0.05)
+        return (t.ci_low > 0 or t.ci_high < 0) != (p < 0.05)
 
     @property
     def units_disagree(self) -> bool:
