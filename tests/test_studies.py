@@ -274,15 +274,19 @@ def test_the_other_studies_run_at_their_quick_scale(name, tmp_path, capsys) -> N
 def test_the_machine_scale_is_the_issues_size(name) -> None:
     study = load_study(STUDIES / f"{name}.toml", "machine")
     assert all(s.name.endswith("-machine") for s in study.sweeps + study.pretrains)
-    (sweep,) = study.sweeps
-    if name == "hopper":
-        assert sweep.seeds == 8 and sweep.steps >= 200_000
-        assert sweep.algos == ("maddpg", "st-maddpg")  # PPO does not fit 2.5 h beside them
-        assert study.tournaments[0].options["trials"] >= 20
-    else:
-        assert sweep.seeds >= 4 and len(study.pretrains) == 1
-        assert sweep.lambdas == (50, 500, 1000) and sweep.leaders == (0, 1)
-        assert study.tournaments[0].options["games"] == 100
+    mean, summed = study.sweeps  # the paper's λ on the mean loss, then on the summed loss
+    assert summed.name == mean.name.replace("-machine", "-sum-machine")
+    assert summed.axes == {"lam_unit": ("sum",), "solver": ("cg-reference",)}
+    for sweep in study.sweeps:
+        assert sweep.seeds == mean.seeds and sweep.steps == mean.steps
+        if name == "hopper":
+            assert sweep.seeds == 8 and sweep.steps >= 200_000
+            assert sweep.algos == ("maddpg", "st-maddpg")  # PPO does not fit 2.5 h beside them
+            assert study.tournaments[0].options["trials"] >= 20
+        else:
+            assert sweep.seeds >= 4 and len(study.pretrains) == 1
+            assert sweep.lambdas == (50, 500, 1000) and sweep.leaders == (0, 1)
+            assert study.tournaments[0].options["games"] == 100
 
 
 def test_a_dry_run_estimates_the_training_time_from_a_measured_probe(capsys) -> None:
@@ -380,3 +384,10 @@ def test_a_study_starts_ray_once_for_all_its_steps(tmp_path, capsys, monkeypatch
     code, _, err = cli(capsys, "study", "run", str(study), "--root", str(tmp_path / "r"))
     assert code == 0, err
     assert len(started) == 1 and not ray.is_initialized()
+
+
+def test_a_quick_scale_report_says_it_is_a_smoke_test() -> None:
+    quick = load_study(STUDIES / "cartpoles.toml", "quick").reports[0]
+    paper = load_study(STUDIES / "cartpoles.toml").reports[0]
+    assert quick.title.startswith("Smoke test, not a result: ")
+    assert not paper.title.startswith("Smoke test")

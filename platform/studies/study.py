@@ -49,6 +49,7 @@ the real runs in one store.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from dataclasses import dataclass, field
@@ -57,7 +58,12 @@ from typing import Any
 
 import tomllib
 
-from stackarena.agents.config import PRETRAIN_RESPONSE, algorithms
+from stackarena.agents.config import (
+    PRETRAIN_RESPONSE,
+    algorithms,
+    config_class,
+    config_fields,
+)
 from stackarena.envs import UnknownEnvError, spec
 from stackarena.platform.core.errors import ArtifactError, ConfigError, regular_file
 from stackarena.platform.core.store import NoStoreError, Run, Sweep, open_store
@@ -365,6 +371,11 @@ class _Reader:
     def __init__(self, where: _Where, study: Study, scale_table: dict[str, Any]) -> None:
         self.where, self.study, self.scale = where, study, f"scale.{study.scale}"
         self.shrink = _take(where, scale_table, self.scale, None, schema_of("scale.NAME"))
+        for key in self.shrink["set"]:  # each applies to some algorithm (and its sweeps)
+            if key not in config_fields():
+                known = ", ".join(sorted(config_fields()))
+                raise where.error(f"--set: unknown key {key!r}; settable: {known}", self.scale,
+                                  None, key, within="set")  # fmt: skip
         self.suffix = "" if study.scale == "paper" else f"-{study.scale}"
 
     def _own(self, steps: list[Any]) -> set[str]:
@@ -389,7 +400,11 @@ class _Reader:
         game = _game(where, s["game"], "sweep", i)
         if shrink["algos"] is not None:  # the scale's algorithms, where the sweep has them
             s["algos"] = [a for a in s["algos"] if a in shrink["algos"]] or s["algos"]
-        values, axes = _split_axes({**s["set"], **shrink["set"]})
+        # the scale's values where they apply: a PPO key shrinks the sweeps that train PPO
+        reads = {f.name for a in s["algos"] if a in algorithms()
+                 for f in dataclasses.fields(config_class(a))}  # fmt: skip
+        scaled = {k: v for k, v in shrink["set"].items() if k in reads or not reads}
+        values, axes = _split_axes({**s["set"], **scaled})
         env, env_axes = _split_axes(s["env"])
         axes.update({f"env.{k}": v for k, v in env_axes.items()})
         seeds = min(s["seeds"], shrink["seeds"]) if shrink["seeds"] else s["seeds"]
@@ -405,7 +420,7 @@ class _Reader:
             seeds, steps, values, axes, env, s["init"] + self.suffix if s["init"] else None,
             s["pack"], s["paired_seeds"],
         )  # fmt: skip
-        _check_sweep(where, i, step, set(shrink["set"]), self.scale)
+        _check_sweep(where, i, step, set(scaled), self.scale)
         if step.name in {x.name for x in self.study.sweeps}:
             raise where.error("another sweep has this name", "sweep", i, "name")
         return step
@@ -437,8 +452,11 @@ class _Reader:
                     f"no sweep named {name!r} in this study", "report", None, "sweeps"
                 )
         names = report["sweeps"] or [s.name.removesuffix(self.suffix) for s in study.sweeps]
+        title = study.title or study.name
+        if study.scale == "quick":  # said on the first screen, not only in the provenance
+            title = f"Smoke test, not a result: {title} (--scale quick)"
         return ReportStep(tuple(n + self.suffix for n in names), report["unit"], tuple(formats),
-                          study.title or study.name, study.label)  # fmt: skip
+                          title, study.label)  # fmt: skip
 
 
 def _name(where: _Where, value: str, table: str, index: int | None) -> str:
