@@ -23,7 +23,7 @@ from scipy import stats
 from sqlalchemy import create_engine
 
 from stackarena.reports.data import ReportData, load_many
-from stackarena.reports.health import critic_health, solve_health
+from stackarena.reports.health import critic_health, q_over_return_health, solve_health
 from stackarena.reports.stats import per_seed, summarize, u_table, wilcoxon_table
 
 
@@ -234,9 +234,14 @@ def main() -> None:
             markdown(f"Against the scripted opponent, {sweep}:", versus_heuristic)
             markdown(f"The five best agents against it, {sweep}:", top)
     for sweep, health, solves, versus in extra:
-        training = training_rows(load_many(engine, [sweep]))
+        data = load_many(engine, [sweep])
+        training = training_rows(data)
         if not training.empty:
             markdown(f"Training scores, {sweep}:", training)
+        checked, _ = q_over_return_health(data.metrics, data.runs)
+        if not checked.empty:
+            markdown(f"Final critics against the returns earned (critic-check), {sweep}:",
+                     checked)  # fmt: skip
         if not health.empty:
             markdown(f"Critic health, {sweep}:", health)
         if not solves.empty:
