@@ -9,7 +9,9 @@ Trained agents from Python, in three lines (a root that `make demo` filled):
 `load_policy` finds a stored actor by sweep, setting, seed and role (an index or the
 game's agent name) and checks its file; `evaluate` plays games as a tournament does
 (policies or scripted players' names) and returns their scores and outcomes;
-`train` trains one run in this process. `python -m stackarena` is the `platform` CLI.
+`runs`, `metrics` and `games` return a sweep's results as pandas DataFrames (setting,
+seed and role columns); `train` trains one run in this process. `python -m stackarena`
+is the `platform` CLI.
 
 Importing this package is light: the functions load what they need when first used.
 """
@@ -33,11 +35,12 @@ try:
 except PackageNotFoundError:  # pragma: no cover - run from a tree that was never installed
     __version__ = "0+unknown"
 
-__all__ = ["Evaluation", "__version__", "evaluate", "load_policy", "train"]
+__all__ = ["Evaluation", "__version__", "evaluate", "games", "load_policy", "metrics", "runs",
+           "train"]  # fmt: skip
 
 
 def __getattr__(name: str) -> Any:
-    if name in ("Evaluation", "evaluate", "load_policy"):
+    if name in ("Evaluation", "evaluate", "games", "load_policy", "metrics", "runs"):
         from stackarena import api
 
         return getattr(api, name)

@@ -1,4 +1,5 @@
-"""Trained agents from Python: find one in a store, play games with it.
+"""Trained agents and results from Python: find an agent in a store, play games with it,
+read a sweep's runs, metrics and games as pandas DataFrames.
 
 `load_policy` reads the store (SQLite under a root, or `db=` any store URL) and checks
 the actors file it names (confined to the root, its sha256, a weights-only load);
@@ -8,12 +9,16 @@ its scores are comparable with a tournament's.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+import pandas as pd
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from stackarena.agents.actor_policy import ActorPolicy
@@ -22,6 +27,7 @@ from stackarena.agents.scripted import scripted_names
 from stackarena.envs import EnvSpec, UnknownEnvError, make, spec
 from stackarena.platform.core.errors import ConfigError
 from stackarena.platform.core.launch import check_device
+from stackarena.platform.core.queries import reason_of
 from stackarena.platform.core.store import Checkpoint, Run, Sweep, confined, default_url, open_store
 from stackarena.tournaments.play import play_chunk
 from stackarena.tournaments.schedule import AgentRef, Match, match_seed
@@ -264,3 +270,79 @@ def _check_players(players: tuple[Any, Any], env: Any, env_id: str) -> None:
                 f"player{i} ({name}) observes {widths[0]} and acts in {widths[1]} dimensions; "
                 f"{env_id}'s {agent} observes {obs} and acts in {act}"
             )
+
+
+# Results as DataFrames ---------------------------------------------------------------
+RUN_COLUMNS = ("id", "setting", "algo", "leader", "lam", "seed_index", "seed", "status",
+               "steps_done", "seconds", "error", "config")  # fmt: skip
+
+
+def runs(root: str | Path, sweep: str, *, db: str | None = None) -> pd.DataFrame:
+    """The runs of `sweep`, one row each: id, setting, algo, leader, λ, seed index, seed,
+    status, steps done, seconds, the failure's last line (error), and every value of its
+    resolved config as a column `config.<key>`."""
+    with _reading(root, sweep, db) as (engine, sweep_id):
+        frame = pd.read_sql(
+            text(f"SELECT {', '.join(RUN_COLUMNS)} FROM runs WHERE sweep_id = :s ORDER BY id"),
+            engine, params={"s": sweep_id},
+        )  # fmt: skip
+    configs = frame.pop("config").map(lambda c: json.loads(c) if isinstance(c, str) else c)
+    frame["error"] = frame["error"].map(reason_of)
+    flat = pd.json_normalize(configs.tolist(), max_level=0).add_prefix("config.")
+    return pd.concat([frame, flat], axis=1)
+
+
+def metrics(
+    root: str | Path, sweep: str, names: list[str] | None = None, *, db: str | None = None
+) -> pd.DataFrame:
+    """Every stored metric of `sweep`'s runs (or those in `names`), one row a value:
+    run_id, setting, seed_index, step, name, value."""
+    if names is not None and (not isinstance(names, list) or not all(
+            isinstance(n, str) for n in names)):  # fmt: skip
+        raise ConfigError(f"names must be a list of metric names, got {names!r}")
+    with _reading(root, sweep, db) as (engine, sweep_id):
+        query = ("SELECT m.run_id, r.setting, r.seed_index, m.step, m.name, m.value FROM "
+                 "metrics m JOIN runs r ON r.id = m.run_id WHERE r.sweep_id = :s")  # fmt: skip
+        frame = pd.read_sql(text(query + " ORDER BY m.run_id, m.step, m.id"), engine,
+                            params={"s": sweep_id})  # fmt: skip
+    return frame if names is None else frame[frame["name"].isin(names)].reset_index(drop=True)
+
+
+def games(root: str | Path, sweep: str, *, db: str | None = None) -> pd.DataFrame:
+    """Every stored game of `sweep`'s tournaments, one row each: the tournament and its
+    kind, each player's setting, seed index and checkpoint step (None: a scripted
+    player, named in p0/p1), player 0's score, the length, the outcome, and the game's
+    statistics as columns `stats.<name>`."""
+    with _reading(root, sweep, db) as (engine, sweep_id):
+        query = (
+            "SELECT g.id, t.name AS tournament, t.kind, g.p0, g.p1, r0.setting AS "
+            "p0_setting, r0.seed_index AS p0_seed, c0.step AS p0_step, r1.setting AS "
+            "p1_setting, r1.seed_index AS p1_seed, c1.step AS p1_step, g.game_index, "
+            "g.seed, g.score, g.length, g.outcome, g.stats FROM games g JOIN tournaments t "
+            "ON t.id = g.tournament_id LEFT JOIN checkpoints c0 ON c0.id = "
+            "g.p0_checkpoint_id LEFT JOIN runs r0 ON r0.id = c0.run_id LEFT JOIN "
+            "checkpoints c1 ON c1.id = g.p1_checkpoint_id LEFT JOIN runs r1 ON r1.id = "
+            "c1.run_id WHERE t.sweep_id = :s ORDER BY g.id"
+        )
+        frame = pd.read_sql(text(query), engine, params={"s": sweep_id})
+    stats = frame.pop("stats").map(lambda s: json.loads(s) if isinstance(s, str) else s or {})
+    flat = pd.json_normalize(stats.tolist(), max_level=0).add_prefix("stats.")
+    return pd.concat([frame, flat], axis=1)
+
+
+@contextmanager
+def _reading(root: str | Path, sweep: str, db: str | None) -> Iterator[tuple[Any, int]]:
+    """The store (read-only use) and the id of `sweep`, each argument checked."""
+    path = _root(root, db)
+    if not isinstance(sweep, str) or not sweep:
+        raise ConfigError(f"sweep must be a name (a string), got {sweep!r}")
+    engine = open_store(db or default_url(path), create=False)
+    try:
+        with Session(engine) as session:
+            found = session.scalar(select(Sweep.id).where(Sweep.name == sweep))
+            if found is None:
+                names = ", ".join(session.scalars(select(Sweep.name)).all()) or "none"
+                raise ConfigError(f"no sweep named {sweep!r} (stored: {names})")
+        yield engine, found
+    finally:
+        engine.dispose()

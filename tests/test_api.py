@@ -189,3 +189,42 @@ def test_evaluate_plays_the_game_and_options_the_policy_was_trained_in(tmp_path)
     np.testing.assert_array_equal(inferred.scores, explicit.scores)
     np.testing.assert_array_equal(named.scores, explicit.scores)
     assert symmetric.game == "CompetitiveCartpoles-v0 (force_ratio=1.0)"
+
+
+def test_a_sweeps_results_read_as_dataframes(copy_trained) -> None:
+    """runs, metrics and games: one row a run, a stored value, a game, with setting and
+    seed (and role) columns, equal to what the store holds."""
+    import sqlite3
+
+    from stackarena.platform.core.store import default_url
+    from stackarena.tournaments.run import TournamentRequest, run_tournament
+
+    root = copy_trained("frames")
+    request = TournamentRequest.of("tiny", "round-robin", root, default_url(root), games=1)
+    run_tournament(request, use_ray=False)
+    runs = stackarena.runs(root, "tiny")
+    assert len(runs) == 4 and set(runs["setting"]) == {"maddpg", "st-maddpg-leader0-lam1"}
+    assert (runs["status"] == "done").all() and (runs["config.steps"] == 300).all()
+    metrics = stackarena.metrics(root, "tiny")
+    with sqlite3.connect(root / "arena.db") as c:
+        stored = c.execute("select count(*) from metrics").fetchone()[0]
+        played = c.execute("select count(*) from games").fetchone()[0]
+    assert len(metrics) == stored and {"setting", "seed_index", "step", "name"} <= set(metrics)
+    scores = stackarena.metrics(root, "tiny", ["episode/score"])
+    assert set(scores["name"]) == {"episode/score"} and len(scores) < len(metrics)
+    games = stackarena.games(root, "tiny")
+    assert len(games) == played and (games["kind"] == "round-robin").all()
+    assert (games["p0_setting"] == games["p1_setting"]).all()
+    assert {"p0_seed", "p1_seed", "p0_step", "score", "outcome"} <= set(games)
+
+
+@pytest.mark.parametrize(("call", "words"), [
+    (lambda root: stackarena.runs(root, "nosuch"), "no sweep named 'nosuch'"),
+    (lambda root: stackarena.metrics(root, "tiny", "episode/score"), "names must be a list"),
+    (lambda root: stackarena.games(root, 3), "sweep must be a name"),
+    (lambda root: stackarena.runs(root / "nowhere", "tiny"), "no store there"),
+])  # fmt: skip
+def test_a_bad_dataframe_reader_argument_is_one_stackarena_error(trained, call, words) -> None:
+    with pytest.raises(ConfigError) as refused:
+        call(trained)
+    assert words in str(refused.value) and "\n" not in str(refused.value)
