@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from scipy import stats
 
 from stackarena.agents.solvers import DIAGNOSTICS
 
@@ -143,8 +144,19 @@ LOG_SCALE = ("update/residual_estimate", "update/residual_own", "update/residual
              "update/critic_loss")  # fmt: skip
 
 
+def mean_interval(std: pd.Series, count: pd.Series, level: float = 0.95) -> pd.Series:
+    """Half-width of the `level` t interval of a mean of `count` values spread `std`
+    (0 where fewer than two values: no spread to say)."""
+    n = count.to_numpy(dtype=float)
+    t = stats.t.ppf(0.5 + level / 2, np.maximum(n - 1, 1))
+    half = np.where(n > 1, t * std.to_numpy(dtype=float) / np.sqrt(np.maximum(n, 1)), 0.0)
+    return pd.Series(np.nan_to_num(half), index=std.index)
+
+
 def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figure | None:
-    """Mean over a setting's runs of each metric against env steps (band: min–max)."""
+    """Mean over a setting's runs of each metric against env steps; band: the 95%
+    interval of that mean across the runs (Student's t, where two or more runs report the
+    step)."""
     rows = metrics[metrics["name"].isin(names)]
     if rows.empty:
         return None
@@ -157,9 +169,10 @@ def training_curves(metrics: pd.DataFrame, names: list[str], title: str) -> Figu
             part["step"] = edges[np.clip(np.digitize(part["step"], edges), 1, 20)].astype(int)
         per_run = part.groupby(["setting", "run_id", "step"], as_index=False)["value"].mean()
         for setting, frame in per_run.groupby("setting"):
-            stats = frame.groupby("step")["value"].agg(["mean", "min", "max"])
-            ax.plot(stats.index, stats["mean"], label=setting, lw=1.2)
-            ax.fill_between(stats.index, stats["min"], stats["max"], alpha=0.15)
+            curve = frame.groupby("step")["value"].agg(["mean", "std", "count"])
+            ax.plot(curve.index, curve["mean"], label=setting, lw=1.2)
+            half = mean_interval(curve["std"], curve["count"])
+            ax.fill_between(curve.index, curve["mean"] - half, curve["mean"] + half, alpha=0.15)
         quantity, unit = QUANTITIES.get(name, (name, ""))
         ax.set_title(quantity, fontsize=9)
         ax.set_xlabel("env steps")

@@ -473,13 +473,13 @@ TRAINING_FIGURES = (
     (
         ["episode/score", "update/critic_loss"],
         "Training: player 0's episode return and the critic's TD loss",
-        "Training curves (mean over a setting's runs; band: min–max)",
+        "Training curves (mean over a setting's runs; band: 95% interval of that mean, t)",
     ),
     (
         ["update/q_min", "update/q_max", "update/target_out_of_bound"],
         "Critic health: each log interval's extreme Q values and TD targets outside the "
         "return bound",
-        "Critic health (mean over a setting's runs; band: min–max)",
+        "Critic health (mean over a setting's runs; band: 95% interval of that mean, t)",
     ),
     (
         ["update/truncated", "update/residual_own", "update/residual_true",

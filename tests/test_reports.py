@@ -443,3 +443,15 @@ def test_a_mean_interval_that_the_rank_test_does_not_back_is_said(reported: Path
     plain = np.arange(8.0)
     agreeing = u_test("a", plain + 10, "b", plain)
     assert not Finding("1 (round-robin)", "a", "b", agreeing, agreeing).interval_and_test_disagree
+
+
+def test_training_curve_bands_are_t_intervals_of_the_mean_over_runs() -> None:
+    import pandas as pd
+    from scipy import stats
+
+    from stackarena.reports.figures import mean_interval
+
+    values = np.array([1.0, 2.0, 4.0, 7.0])
+    half = mean_interval(pd.Series([values.std(ddof=1), 0.0]), pd.Series([4, 1]))
+    low, high = stats.t.interval(0.95, 3, loc=values.mean(), scale=stats.sem(values))
+    assert half[0] == pytest.approx((high - low) / 2) and half[1] == 0.0
