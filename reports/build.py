@@ -11,8 +11,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib.pyplot as plt
+import pandas as pd
 
 from stackarena.platform.core.store import open_store
+from stackarena.reports import figures
+from stackarena.reports.aggregate import compare, tasks_of
 from stackarena.reports.data import ReportData, load_many
 from stackarena.reports.parts import Section
 from stackarena.reports.render import to_html, to_pdf
@@ -87,6 +90,30 @@ def make_report(
     return write_report(title, sections, out, label, formats)
 
 
+def aggregate_view(loaded: list[tuple[str, ReportData]]) -> tuple[pd.DataFrame, list[dict]]:
+    """Per sweep, each setting against its baseline by the aggregate estimators: the
+    table's rows, and the points of the improvement figure."""
+    rows, points = [], []
+    for name, data in loaded:
+        tasks = tasks_of(data.tournaments)
+        base = data.baseline
+        for setting in sorted(s for s in tasks if s != base and base in tasks):
+            a = compare(setting, tasks[setting], base, tasks[base])
+            rows.append({
+                "sweep": name, "setting": setting, "vs": base, "tasks": a.tasks,
+                "seeds": a.seeds, "IQM": a.iqm, "IQM 95% CI": _interval(a.iqm_ci),
+                "baseline IQM": a.baseline_iqm, "baseline 95% CI": _interval(a.baseline_ci),
+                "P(improvement)": a.improvement, "P 95% CI": _interval(a.improvement_ci),
+            })  # fmt: skip
+            points.append({"label": f"{name}: {setting}", "p": a.improvement,
+                           "ci": a.improvement_ci})  # fmt: skip
+    return pd.DataFrame(rows), points
+
+
+def _interval(ci: tuple[float, float]) -> str:
+    return f"{ci[0]:.3g} to {ci[1]:.3g}"
+
+
 def make_study_report(
     url: str,
     sweeps: list[str],
@@ -111,6 +138,20 @@ def make_study_report(
         f"{unit} unit with the other unit beside it, and the score of each setting. The "
         "sweeps' own sections follow, with every tournament's tables."
     )
+    aggregate, points = aggregate_view(loaded)
+    if not aggregate.empty:
+        top.tables.append((
+            "Aggregate over seeds (Agarwal et al. 2021): each setting against its sweep's "
+            "baseline over the sweep's evaluations (tasks: each tournament, each disturbance "
+            "level); IQM of the per-seed scores and the probability of improvement, each "
+            "with its 95% bootstrap interval over seeds (a seed's scores on all tasks "
+            "resampled together: the same agents play every task)",
+            aggregate, "reports.aggregate over the games of each sweep's tournaments",
+        ))  # fmt: skip
+        top.figures.append((
+            "Probability of improvement on the baseline, per sweep and setting (per seed; "
+            "0.5: neither tends to score higher)", figures.improvement_plot(points),
+        ))  # fmt: skip
     sections: list[Section] = [top]
     provenance: Section | None = None
     for name, data in loaded:

@@ -269,3 +269,22 @@ def probe_figure(spectra: list, rows: list, title: str) -> Figure:
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def improvement_plot(rows: list[dict]) -> Figure:
+    """Each setting's probability of improving on its sweep's baseline (a point) with its
+    bootstrap 95% interval over seeds (a bar), one line a sweep and setting; 0.5: neither
+    tends to score higher."""
+    fig, ax = plt.subplots(figsize=(10.0, 0.45 * len(rows) + 1.3))
+    for i, row in enumerate(rows):
+        low, high = row["ci"]
+        ax.errorbar([row["p"]], [i], xerr=[[row["p"] - low], [high - row["p"]]], fmt="o",
+                    color="black", capsize=3)  # fmt: skip
+    ax.axvline(0.5, color="grey", lw=0.8, ls="--")
+    ax.set_yticks(range(len(rows)), [row["label"] for row in rows], fontsize=7)
+    ax.set_xlim(0, 1)
+    ax.invert_yaxis()
+    ax.set_xlabel("P(a seed of the setting scores higher than one of the baseline), "
+                  "95% CI (bootstrap over seeds)", fontsize=8)  # fmt: skip
+    fig.tight_layout()
+    return fig

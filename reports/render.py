@@ -49,9 +49,14 @@ def to_html(title: str, sections: list[Section]) -> str:
         f"content='width=device-width, initial-scale=1'><title>{html.escape(title)}</title>"
         f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>"
     ]
-    for s in sections:
+    if len(sections) > 3:  # a study's report: a table of contents first
+        items = "".join(f"<li><a href='#s{i}'>{html.escape(s.title)}</a></li>"
+                        for i, s in enumerate(sections))  # fmt: skip
+        parts.append(f"<nav class='toc'><h2>Contents</h2><ol>{items}</ol></nav>")
+    for i, s in enumerate(sections):
         css = s.title.lower().split()[0]
-        parts.append(f"<section class='{html.escape(css)}'><h2>{html.escape(s.title)}</h2>")
+        parts.append(f"<section class='{html.escape(css)}' id='s{i}'>"
+                     f"<h2>{html.escape(s.title)}</h2>")  # fmt: skip
         for n in s.notes:
             kind = "warning" if n.startswith("Warning") else "note"
             parts.append(f"<p class='{kind}'>{html.escape(n)}</p>")
