@@ -160,4 +160,4 @@ def test_the_findings_page_is_what_the_committed_stores_say(tmp_path: Path) -> N
     assert after == before
     for row in committed.splitlines():
         if row.startswith("| Cartpoles") or row.startswith("| Hopper"):
-            assert row.count("|") == 10, row  # nine columns
+            assert row.count("|") == 11, row  # ten columns

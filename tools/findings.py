@@ -26,6 +26,7 @@ from sqlalchemy import Engine, create_engine, select
 from sqlalchemy.orm import Session
 
 from stackarena.platform.core.store import Sweep
+from stackarena.reports.aggregate import compare
 from stackarena.reports.data import ReportData, load_many
 from stackarena.reports.health import solve_health
 from stackarena.reports.stats import detectable_difference, u_test
@@ -139,6 +140,8 @@ class Finding:
     p_seed: float
     p_game: float
     detectable: float
+    improvement: float  # P(a seed of ST-MADDPG scores higher than one of MADDPG)
+    improvement_ci: tuple[float, float]
 
     def verdict(self) -> str:
         if self.p_seed < 0.05:
@@ -179,9 +182,11 @@ def find(claim: Claim, engines: dict[str, Engine]) -> Finding | None:
     ratios = solves[solves["setting"].map(claim.setting)] if not solves.empty else solves
     column = "implicit / direct norm"
     ratio = float(ratios[column].median()) if column in ratios and len(ratios) else math.nan
+    improves = compare("st", {"t": x}, "base", {"t": y})
     return Finding(
         claim, ratio, (len(x), len(y)), seed_test.mean_difference, seed_test.ci_low,
         seed_test.ci_high, seed_test.p, game_test.p, detectable_difference(x, y),
+        improves.improvement, improves.improvement_ci,
     )  # fmt: skip
 
 
@@ -218,28 +223,33 @@ def page(findings: list[tuple[Claim, Finding | None]], notes: list[str]) -> str:
         "test makes the page again and fails where it differs). **Per seed** is the unit to",
         "trust: each agent's mean score over its games is one value, ST-MADDPG's agents",
         "against MADDPG's (the U test; the interval is a 95% bootstrap interval of the",
-        "difference of means). **Detectable** is the smallest per-seed difference these",
-        "seeds would find with 80% probability (two-sided 5% t test at the seeds' pooled",
-        "spread): a difference smaller than that could be there and not be seen. **Term** is",
-        "the Stackelberg term's size in training: the median over ST-MADDPG's runs of the",
-        "implicit part's norm over the direct part's (at 0.3% the leader takes MADDPG's",
-        "step). Scores are the scored player's: player 0 (the paper's player 1, the hopper)",
-        "or, on fencing, the attacker.",
+        "difference of means). **P(ST > MADDPG)** is the probability that a seed of",
+        "ST-MADDPG scores higher than one of MADDPG, ties counting half, with a bootstrap",
+        "interval over seeds (as Agarwal et al. 2021 compare RL methods; with 4 seeds a",
+        "side a complete separation gives [1.00, 1.00]). **Detectable** is the smallest",
+        "per-seed difference these seeds would find with 80% probability (two-sided 5% t",
+        "test at the seeds' pooled spread): a difference smaller than that could be there",
+        "and not be seen. **Term** is the Stackelberg term's size in training: the median",
+        "over ST-MADDPG's runs of the implicit part's norm over the direct part's (at 0.3%",
+        "the leader takes MADDPG's step). Scores are the scored player's: player 0 (the",
+        "paper's player 1, the hopper) or, on fencing, the attacker.",
         "",
         "| the paper's claim | the paper | this sweep (learner) | term | seeds (ST v MADDPG) "
-        "| per seed: ST − MADDPG [95% CI] | p per seed (per game) | detectable (80%) "
-        "| verdict |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| per seed: ST − MADDPG [95% CI] | P(ST > MADDPG) [95% CI] | p per seed (per game) "
+        "| detectable (80%) | verdict |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for claim, f in findings:
         where = f"[`{claim.sweep}`]({claim.page}) ({claim.reading})"
         if f is None:
-            lines.append(f"| {claim.claim} | {claim.paper} | {where} | | | not run yet | | | |")
+            lines.append(f"| {claim.claim} | {claim.paper} | {where} | | | not run yet | | | | |")
             continue
         lines.append(
             f"| {claim.claim} | {claim.paper} | {where} | {share(f.ratio)} | "
             f"{f.seeds[0]} v {f.seeds[1]} | {number(f.difference)} [{number(f.low)}, "
-            f"{number(f.high)}] | {f.p_seed:.2g} ({f.p_game:.2g}) | {number(f.detectable)} | "
+            f"{number(f.high)}] | {f.improvement:.2f} [{f.improvement_ci[0]:.2f}, "
+            f"{f.improvement_ci[1]:.2f}] | {f.p_seed:.2g} ({f.p_game:.2g}) | "
+            f"{number(f.detectable)} | "
             f"{f.verdict()} |"
         )
     lines += ["", *(f"- {note}" for note in notes)]
