@@ -163,7 +163,9 @@ def find(claim: Claim, engines: dict[str, Engine]) -> Finding | None:
     engine = engines.get(claim.root)
     if engine is None:  # read-only: nothing is written beside a committed store
         path = RESULTS / claim.root / "arena.db"
-        engine = engines[claim.root] = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
+        engine = engines[claim.root] = create_engine(
+            f"sqlite:///file:{path}?mode=ro&immutable=1&uri=true"
+        )
     if not stored(engine, claim.sweep):
         return None
     data = load_many(engine, [claim.sweep])

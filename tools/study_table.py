@@ -214,7 +214,7 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=Path("arena"))
     args = parser.parse_args()
     path = (args.root / "arena.db").resolve()  # read-only: nothing written beside the store
-    engine = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
+    engine = create_engine(f"sqlite:///file:{path}?mode=ro&immutable=1&uri=true")
     print("| game (sweep) | setting | games | mean | median | range | win / draw / loss "
           "| vs baseline: p per game (Holm) | p per seed (Holm) |")  # fmt: skip
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
