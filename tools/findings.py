@@ -123,8 +123,8 @@ CLAIMS = [
              "(λ = 500, 50); the top five all from MADDPG or LA1"),
             (0, "protector-led settings (LA0)", "none of the top five from LA0"),
         ]
-        for sweep, reading in [("fencing-machine", f"{MEAN}, `cg`, 4 seeds × 3 λ"),
-                               ("fencing-sum-machine", f"{SUM}, 4 seeds × 3 λ")]
+        for sweep, reading in [("fencing-machine", f"{MEAN}, `cg`, 4 seeds a λ"),
+                               ("fencing-sum-machine", f"{SUM}, 4 seeds a λ")]
     ),
 ]  # fmt: skip
 
@@ -142,6 +142,7 @@ class Finding:
     detectable: float
     improvement: float  # P(a seed of ST-MADDPG scores higher than one of MADDPG)
     improvement_ci: tuple[float, float]
+    lambdas: tuple[float, ...]  # the λ values of the ST-MADDPG settings compared
 
     def verdict(self) -> str:
         if self.p_seed < 0.05:
@@ -189,6 +190,8 @@ def find(claim: Claim, engines: dict[str, Engine]) -> Finding | None:
         claim, ratio, (len(x), len(y)), seed_test.mean_difference, seed_test.ci_low,
         seed_test.ci_high, seed_test.p, game_test.p, detectable_difference(x, y),
         improves.improvement, improves.improvement_ci,
+        tuple(sorted({float(r.lam) for r in data.runs.itertuples()
+                      if claim.setting(r.setting) and r.lam == r.lam})),
     )  # fmt: skip
 
 
@@ -243,6 +246,8 @@ def page(findings: list[tuple[Claim, Finding | None]], notes: list[str]) -> str:
     ]
     for claim, f in findings:
         where = f"[`{claim.sweep}`]({claim.page}) ({claim.reading})"
+        if f is not None and f.lambdas:
+            where = where[:-1] + f"; λ = {', '.join(f'{x:g}' for x in f.lambdas)})"
         if f is None:
             lines.append(f"| {claim.claim} | {claim.paper} | {where} | | | not run yet | | | | |")
             continue
