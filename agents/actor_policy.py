@@ -21,8 +21,8 @@ class ActorPolicy:
         self.actor = actor.to(device).eval().requires_grad_(False)
         self.name = name
         self.device = torch.device(device)
-        self.obs_dim: int = actor.net[0].in_features
-        self.act_dim: int = actor.net[-1].out_features
+        self.obs_dim = int(getattr(actor.net[0], "in_features"))  # noqa: B009 (a Linear)
+        self.act_dim = int(getattr(actor.net[-1], "out_features"))  # noqa: B009
         self.env_id: str | None = None
         self.env_options: dict[str, object] = {}
         self.player: int | None = None

@@ -191,7 +191,7 @@ def evaluate(
                 f"player{i} must be a policy (an object with act) or a scripted player's "
                 f"name, got {type(player).__name__}"
             )
-    trained = [p for p in players if isinstance(getattr(p, "env_id", None), str)]
+    trained: list[Any] = [p for p in players if isinstance(getattr(p, "env_id", None), str)]
     if game is None:
         if not trained:
             raise ConfigError("game: give the game (neither player says what it was trained on)")

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, insert, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
@@ -152,7 +152,7 @@ def adopt_finished(session: Session, run: Run) -> Run | None:
     ).all()
     if metrics:
         rows = [{"run_id": run.id, "step": s, "name": n, "value": v} for s, n, v in metrics]
-        session.execute(Metric.__table__.insert(), rows)
+        session.execute(insert(Metric), rows)
     return done
 
 
