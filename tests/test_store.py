@@ -128,7 +128,9 @@ def test_the_committed_stores_of_earlier_releases_key_their_runs_as_today(tmp_pa
                 assert stored <= planned, (committed.parent.name, sweep.name)
                 checked += 1
         engine.dispose()
-    assert checked == 13  # cartpoles (5 sweeps), fencing, hopper, solvers (6: its phases)
+    # cartpoles (5 sweeps), fencing and hopper (2 each: λ on the mean and the summed
+    # loss), solvers (6: its phases)
+    assert checked == 15
 
 
 def test_a_release_7_tournament_is_found_again_after_its_record_loses_the_legacy_keys(

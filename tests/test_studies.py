@@ -151,7 +151,9 @@ def test_a_quick_study_runs_resumes_and_grows_through_the_cli(tmp_path, capsys) 
     report = root / "reports" / "report-cartpoles-quick.html"
     assert report.is_file() and (root / "reports" / "report-cartpoles-quick.pdf").is_file()
     page = report.read_text()
-    top = page[page.index("The experiment") : page.index("cartpoles-symmetric-quick: Runs")]
+    body = page[page.index("</nav>") :]  # (after the table of contents)
+    assert "<nav class='toc'><h2>Contents</h2>" in page
+    top = body[body.index("The experiment") : body.index("cartpoles-symmetric-quick: Runs")]
     assert "cartpoles-symmetric-quick: Tournament 1 (round-robin): " in top  # verdicts,
     assert "scores higher than" in top and "<img" in top  # and the score by setting
     with sqlite3.connect(root / "arena.db") as c:
