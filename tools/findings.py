@@ -15,6 +15,7 @@ A sweep not in its store yet is listed as such. The paper's numbers are the pape
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -160,19 +161,35 @@ def stored(engine: Engine, sweep: str) -> bool:
         return session.scalar(select(Sweep.id).where(Sweep.name == sweep)) is not None
 
 
-def find(claim: Claim, engines: dict[str, Engine]) -> Finding | None:
-    engine = engines.get(claim.root)
-    if engine is None:  # read-only: nothing is written beside a committed store
-        path = RESULTS / claim.root / "arena.db"
-        engine = engines[claim.root] = create_engine(
-            f"sqlite:///file:{path}?mode=ro&immutable=1&uri=true"
-        )
-    if not stored(engine, claim.sweep):
+@functools.cache
+def _engine(root: str) -> Engine:
+    """A committed root's store, opened immutable: nothing is written beside it."""
+    path = RESULTS / root / "arena.db"
+    return create_engine(f"sqlite:///file:{path}?mode=ro&immutable=1&uri=true")
+
+
+@functools.cache
+def _loaded(root: str, sweep: str) -> ReportData | None:
+    """A sweep's report data, loaded once for every row and note that reads it (None:
+    not in its store yet)."""
+    engine = _engine(root)
+    return load_many(engine, [sweep]) if stored(engine, sweep) else None
+
+
+def _scored(claim: Claim) -> tuple[ReportData, pd.DataFrame] | None:
+    """The claim's sweep and its scored player's games (None: not there yet)."""
+    data = _loaded(claim.root, claim.sweep)
+    scores = claim.scores.of(data) if data is not None else None
+    if data is None or scores is None or scores.empty:
         return None
-    data = load_many(engine, [claim.sweep])
-    scores = claim.scores.of(data)
-    if scores is None or scores.empty:
+    return data, scores
+
+
+def find(claim: Claim) -> Finding | None:
+    scored = _scored(claim)
+    if scored is None:
         return None
+    data, scores = scored
     base = data.baseline
     st_games = scores[scores["setting"].map(claim.setting)]
     base_games = scores[scores["setting"] == base]
@@ -195,16 +212,12 @@ def find(claim: Claim, engines: dict[str, Engine]) -> Finding | None:
     )  # fmt: skip
 
 
-def top_five(claim: Claim, engines: dict[str, Engine]) -> str | None:
+def top_five(claim: Claim) -> str | None:
     """The sweep's five best agents of the scored player, by mean score: their settings."""
-    engine = engines[claim.root]
-    if not stored(engine, claim.sweep):
+    scored = _scored(claim)
+    if scored is None:
         return None
-    data = load_many(engine, [claim.sweep])
-    scores = claim.scores.of(data)
-    if scores is None or scores.empty:
-        return None
-    agents = scores.groupby(["setting", "seed"])["score"].mean().nlargest(5)
+    agents = scored[1].groupby(["setting", "seed"])["score"].mean().nlargest(5)
     named = ", ".join(f"{s} #{int(seed)} ({v:.1f})" for (s, seed), v in agents.items())
     return f"The five best attackers of `{claim.sweep}` (mean score per game): {named}."
 
@@ -274,11 +287,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=RESULTS / "README.md")
     args = parser.parse_args()
-    engines: dict[str, Engine] = {}
-    findings = [(claim, find(claim, engines)) for claim in CLAIMS]
+    findings = [(claim, find(claim)) for claim in CLAIMS]
     fencing = dict.fromkeys(c.sweep for c in CLAIMS if c.scores is ATTACKERS)
     first = {c.sweep: c for c in CLAIMS if c.scores is ATTACKERS}
-    notes = [n for sweep in fencing if (n := top_five(first[sweep], engines))]
+    notes = [n for sweep in fencing if (n := top_five(first[sweep]))]
     args.out.write_text(page(findings, notes), encoding="utf-8")
     print(f"wrote {args.out}: {sum(f is not None for _, f in findings)} of {len(findings)} rows")
 

@@ -137,6 +137,8 @@ class ConjugateGradient(Solver):
     summary: ClassVar[str] = (
         "CG on H + λI with a non-positive-curvature stop (keeps the partial sum)"
     )
+    through: ClassVar[bool] = False  # step on through non-positive curvature
+    abs_tol: ClassVar[float | None] = None  # stop at rᵀr below it (None: cg_tol·‖b‖)
 
     def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
         solution, _ = conjugate_gradient(
@@ -146,32 +148,22 @@ class ConjugateGradient(Solver):
             system.tol,
             lam=system.lam,
             blocks=(system.block("r"), system.block("p")),
+            through=self.through,
+            abs_tol=self.abs_tol,
         )
         return solution
 
 
-class ReferenceConjugateGradient(Solver):
+class ReferenceConjugateGradient(ConjugateGradient):
     """The co-author's CG (Zheng et al.'s Stackelberg actor-critic, after Schäfer's CGD
     utilities): no curvature guard, an absolute stop on rᵀr. It never truncates; where
     it meets pᵀAp ≤ 0 its stats say so (`nonpositive`, `nonpositive_at`) and it steps
-    on. `cg_tol` does not apply: its stop is the code's, `RESIDUAL_TOL` on rᵀr."""
+    on. `cg_tol` does not apply: its stop is the code's, 1e-18 on rᵀr."""
 
     name: ClassVar[str] = "cg-reference"
     curvature: ClassVar[str] = "hessian"
     summary: ClassVar[str] = (
         "the paper's CG as its co-author's code runs it: no curvature guard, goes on"
     )
-    RESIDUAL_TOL: ClassVar[float] = 1e-18  # the code's stop: rᵀr below it
-
-    def solve(self, system: System, state: dict[str, Tensor]) -> Solution:
-        solution, _ = conjugate_gradient(
-            system.operator(self.curvature),
-            system.b,
-            system.iters,
-            system.tol,
-            lam=system.lam,
-            blocks=(system.block("r"), system.block("p")),
-            through=True,
-            abs_tol=self.RESIDUAL_TOL,
-        )
-        return solution
+    through: ClassVar[bool] = True
+    abs_tol: ClassVar[float | None] = 1e-18  # the code's stop: rᵀr below it
